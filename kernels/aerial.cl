@@ -75,3 +75,50 @@ __kernel void aerial(int width, int height, float x0, float y0, int col0, int ro
         out[o] = accumulate ? out[o] + acc[k] : acc[k];
     }
 }
+
+/* The facade twin of L: the unoccluded direct illuminance of every lamp within reach, at the centre of
+ * each facade texel (no shadows: like L, the light the buildings would get if they hid nothing).
+ * Work-item: block b = (chart, x0, y0) of 4 × 4 atlas texels and its lamps
+ * lamp_list[lamp_start[b] .. lamp_start[b + 1]), summed in that order; out: the flat atlas array. */
+__kernel void aerial_facades(int n_blocks, __global const int4 *block, __global const int *lamp_start,
+                             __global const int *lamp_list, float r_max, __global const float4 *lamp_pos,
+                             __global const float *lamp_rot, __global const int *lamp_prof,
+                             __global const ProfileHead *prof_head, __global const float4 *prof_param,
+                             __global const float *prof_data, __global const float4 *tri_normal,
+                             __global const float4 *tri_vert, __global const float4 *tri_uv_inv,
+                             __global const int *atlas_w, __global const long *atlas_offset,
+                             __global const int *owner, __global const int *chart, __global const int *chart_rect,
+                             __global float *out)
+{
+    int b = get_global_id(0);
+    if (b >= n_blocks) return;
+    int4 bk = block[b];
+    int c = bk.y;
+    __global const int *rc = chart_rect + 5 * c;
+    int at = rc[0], rx = rc[1], ry = rc[2], rw = rc[3], rh = rc[4];
+    int W = atlas_w[at];
+    long off = atlas_offset[at];
+    float16 px, py, pz, nx, ny, nz;
+    int16 valid = (int16)(0);
+    for (int k = 0; k < 16; ++k) {
+        int x = bk.z + (k & 3), y = bk.w + (k >> 2);
+        int o = x < rx + rw && y < ry + rh ? owner[off + (long)y * W + x] : -1;
+        bool ok = o >= 0 && chart[off + (long)y * W + x] == c && as_int(tri_normal[o].w) != MAT_GLASS;
+        o = ok ? o : 0;
+        float4 m = tri_uv_inv[2 * o], u0 = tri_uv_inv[2 * o + 1], n = tri_normal[o];
+        float du = x + 0.5f - u0.x, dv = y + 0.5f - u0.y;
+        float bu = m.x * du + m.y * dv, bv = m.z * du + m.w * dv;
+        float3 p = tri_vert[3 * o].xyz + bu * tri_vert[3 * o + 1].xyz + bv * tri_vert[3 * o + 2].xyz;
+        px[k] = p.x; py[k] = p.y; pz[k] = p.z;
+        nx[k] = n.x; ny[k] = n.y; nz[k] = n.z;
+        valid[k] = ok ? -1 : 0;
+    }
+    float16 e = (float16)(0.0f);
+    for (int i = lamp_start[b]; i < lamp_start[b + 1]; ++i)
+        e += direct16(lamp_list[i], px, py, pz, nx, ny, nz, r_max * r_max, valid, lamp_pos, lamp_rot, lamp_prof,
+                      prof_head, prof_param, prof_data);
+    for (int k = 0; k < 16; ++k) {
+        int x = bk.z + (k & 3), y = bk.w + (k >> 2);
+        if (valid[k]) out[off + (long)y * W + x] = e[k];
+    }
+}

@@ -29,6 +29,11 @@
 #define KIND_COSINE 1
 #define KIND_TABLE 2
 
+#define MAT_WALL 0
+#define MAT_ROOF 1
+#define MAT_GLASS 2
+#define SHADOW_OFFSET 1e-3f /* m: shadow rays leave a surface this far along its normal */
+
 typedef struct {
     float t;
     int prim;   /* original triangle index, PRIM_FLOOR or PRIM_SKY */
@@ -123,48 +128,189 @@ inline Hit closest_hit(__global const float4 *nodes, __global const float4 *tris
     return h;
 }
 
+/* ----------------------------------------------------------------------------- packets
+ * Sixteen rays at once in float16 lanes (one AVX-512 register, two AVX2 ones): coherent rays
+ * (the shadow rays of neighbouring texels toward one lamp) visit nearly the same nodes, so one
+ * traversal serves all sixteen and every box and triangle test is one vector instruction. */
+
+typedef struct {
+    float16 ox, oy, oz;   /* origins */
+    float16 dx, dy, dz;   /* unit directions */
+    float16 tmax;         /* segment lengths: hits at 0 < t < tmax count */
+} Packet16;
+
+/* Which lanes of ``active`` have a triangle on their segment (any-hit, early exit per lane:
+ * a lane stops once blocked, the packet once every lane is). */
+inline int16 occluded16(__global const float4 *nodes, __global const float4 *tris, int n_nodes, Packet16 r,
+                        int16 active) {
+    int16 blocked = (int16)(0);
+    if (n_nodes == 0 || !any(active)) return blocked;
+    const float16 big = (float16)(1e30f);
+    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(1e-30f)));
+    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(1e-30f)));
+    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(1e-30f)));
+    int16 live = active;
+    int stack[BVH_STACK];
+    int sp = 0;
+    stack[sp++] = 0;
+    while (sp > 0) {
+        int ref = stack[--sp];
+        if (ref < 0) { /* a leaf: -1 - (first << 4 | count) */
+            int code = -1 - ref, first = code >> 4, count = code & 15;
+            for (int k = first; k < first + count; ++k) {
+                float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
+                float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
+                float16 pz = r.dx * e2.y - r.dy * e2.x;
+                float16 det = e1.x * px + e1.y * py + e1.z * pz;
+                float16 inv = 1.0f / det;
+                float16 sx = r.ox - v0.x, sy = r.oy - v0.y, sz = r.oz - v0.z;
+                float16 u = (sx * px + sy * py + sz * pz) * inv;
+                float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
+                float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
+                float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
+                int16 h = isgreater(fabs(det), (float16)(1e-20f)) & isgreaterequal(u, (float16)(-1e-7f))
+                          & isgreaterequal(v, (float16)(-1e-7f)) & islessequal(u + v, (float16)(1.0f + 1e-7f))
+                          & isgreater(t, (float16)(0.0f)) & isless(t, r.tmax);
+                blocked |= h & live;
+                live &= ~h;
+            }
+            if (!any(live)) return blocked;
+            continue;
+        }
+        __global const float4 *nd = nodes + 7 * ref;
+        float4 lox = nd[0], loy = nd[1], loz = nd[2], hix = nd[3], hiy = nd[4], hiz = nd[5];
+        int4 child = as_int4(nd[6]);
+        for (int c = 3; c >= 0; --c) {
+            float16 ax = (lox[c] - r.ox) * ix, bx = (hix[c] - r.ox) * ix;
+            float16 ay = (loy[c] - r.oy) * iy, by = (hiy[c] - r.oy) * iy;
+            float16 az = (loz[c] - r.oz) * iz, bz = (hiz[c] - r.oz) * iz;
+            float16 tn = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), (float16)(0.0f)));
+            float16 tf = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), r.tmax));
+            if (any(live & islessequal(tn, tf)) && sp < BVH_STACK) stack[sp++] = child[c];
+        }
+    }
+    return blocked;
+}
+
+typedef struct {
+    float16 t;   /* distance (tmax of the packet where nothing was hit) */
+    int16 prim;  /* original triangle index, PRIM_FLOOR or PRIM_SKY */
+    float16 u, v;
+} Hits16;
+
+/* Closest hits of sixteen rays against the buildings and the analytic floor, for 0 < t < r.tmax,
+ * lanes of ``active`` only (the others report PRIM_SKY). Children are visited nearest first (by
+ * the packet's nearest entry), and a subtree is skipped once no lane can find a nearer hit in it. */
+inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tris, int n_nodes, Packet16 r,
+                        int16 active) {
+    Hits16 h;
+    h.t = r.tmax; h.prim = (int16)(PRIM_SKY); h.u = (float16)(0.0f); h.v = (float16)(0.0f);
+    /* the floor sits FLOOR_EPS below z = 0, so buildings' undersides win the tie */
+    float16 tf = -(r.oz + FLOOR_EPS) / r.dz;
+    int16 floor_hit = active & isless(r.dz, (float16)(0.0f)) & isgreater(tf, (float16)(0.0f)) & isless(tf, h.t);
+    h.t = select(h.t, tf, floor_hit);
+    h.prim = select(h.prim, (int16)(PRIM_FLOOR), floor_hit);
+    if (n_nodes == 0 || !any(active)) return h;
+    const float16 big = (float16)(1e30f);
+    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(1e-30f)));
+    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(1e-30f)));
+    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(1e-30f)));
+    int stack_ref[BVH_STACK];
+    float stack_t[BVH_STACK];
+    int sp = 0;
+    stack_ref[sp] = 0; stack_t[sp] = 0.0f; ++sp;
+    while (sp > 0) {
+        --sp;
+        /* the farthest lane's current hit: nothing beyond it matters */
+        float reach = -INFINITY;
+        for (int k = 0; k < 16; ++k) if (active[k]) reach = fmax(reach, h.t[k]);
+        if (stack_t[sp] > reach) continue;
+        int ref = stack_ref[sp];
+        if (ref < 0) {
+            int code = -1 - ref, first = code >> 4, count = code & 15;
+            for (int k = first; k < first + count; ++k) {
+                float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
+                float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
+                float16 pz = r.dx * e2.y - r.dy * e2.x;
+                float16 det = e1.x * px + e1.y * py + e1.z * pz;
+                float16 inv = 1.0f / det;
+                float16 sx = r.ox - v0.x, sy = r.oy - v0.y, sz = r.oz - v0.z;
+                float16 u = (sx * px + sy * py + sz * pz) * inv;
+                float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
+                float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
+                float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
+                int16 hit = active & isgreater(fabs(det), (float16)(1e-20f)) & isgreaterequal(u, (float16)(-1e-7f))
+                            & isgreaterequal(v, (float16)(-1e-7f)) & islessequal(u + v, (float16)(1.0f + 1e-7f))
+                            & isgreater(t, (float16)(0.0f)) & isless(t, h.t);
+                h.t = select(h.t, t, hit);
+                h.u = select(h.u, u, hit);
+                h.v = select(h.v, v, hit);
+                h.prim = select(h.prim, (int16)(as_int(v0.w)), hit);
+            }
+            continue;
+        }
+        __global const float4 *nd = nodes + 7 * ref;
+        float4 lox = nd[0], loy = nd[1], loz = nd[2], hix = nd[3], hiy = nd[4], hiz = nd[5];
+        int4 child = as_int4(nd[6]);
+        float kt[4];
+        int kr[4], m = 0;
+        for (int c = 0; c < 4; ++c) {
+            float16 ax = (lox[c] - r.ox) * ix, bx = (hix[c] - r.ox) * ix;
+            float16 ay = (loy[c] - r.oy) * iy, by = (hiy[c] - r.oy) * iy;
+            float16 az = (loz[c] - r.oz) * iz, bz = (hiz[c] - r.oz) * iz;
+            float16 tn = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), (float16)(0.0f)));
+            float16 tx = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), h.t));
+            int16 in = active & islessequal(tn, tx);
+            if (!any(in)) continue;
+            float16 entry = select((float16)(INFINITY), tn, in);
+            float e8 = fmin(fmin(fmin(entry.s0, entry.s1), fmin(entry.s2, entry.s3)),
+                            fmin(fmin(entry.s4, entry.s5), fmin(entry.s6, entry.s7)));
+            float e16 = fmin(fmin(fmin(entry.s8, entry.s9), fmin(entry.sa, entry.sb)),
+                             fmin(fmin(entry.sc, entry.sd), fmin(entry.se, entry.sf)));
+            kt[m] = fmin(e8, e16); kr[m] = child[c]; ++m;
+        }
+        for (int a = 1; a < m; ++a) { /* insertion sort, farthest first: the nearest is popped next */
+            float tv = kt[a];
+            int rv = kr[a], b = a - 1;
+            while (b >= 0 && kt[b] < tv) { kt[b + 1] = kt[b]; kr[b + 1] = kr[b]; --b; }
+            kt[b + 1] = tv; kr[b + 1] = rv;
+        }
+        for (int a = 0; a < m && sp < BVH_STACK; ++a) { stack_ref[sp] = kr[a]; stack_t[sp] = kt[a]; ++sp; }
+    }
+    return h;
+}
+
 /* ----------------------------------------------------------------------------- fast math
  * PoCL's atan2/pow/log2/exp2 cost 25-65 ns a call on the CPU; these branch-free versions
- * vectorise and are accurate to ~3e-7 rad (atan2) and ~2e-6 relative (exp2, log2). */
+ * (nb_math.h, for float and float16) vectorise and are accurate to ~3e-7 rad (atan2) and
+ * ~2e-6 relative (exp2, log2). */
 
-inline float nb_atan2(float y, float x) {
-    /* Cephes atanf after reduction to [0, 1] and to |t| <= tan(pi/8) */
-    float ax = fabs(x), ay = fabs(y);
-    float a = fmin(ax, ay) / fmax(fmax(ax, ay), 1e-37f);
-    int big = a > 0.41421356237f;
-    float t = big ? (a - 1.0f) / (a + 1.0f) : a;
-    float z = t * t;
-    float p = (((8.05374449538e-2f * z - 1.38776856032e-1f) * z + 1.99777106478e-1f) * z
-               - 3.33329491539e-1f) * z * t + t;
-    float r = (big ? 0.78539816339f : 0.0f) + p;
-    r = ay > ax ? 1.57079632679f - r : r;
-    r = x < 0.0f ? NB_PI - r : r;
-    return y < 0.0f ? -r : r;
-}
-
-inline float nb_log2(float x) { /* x > 0, normal */
-    int i = as_int(x);
-    int e = ((i >> 23) & 0xff) - 127;
-    float m = as_float((i & 0x007fffff) | 0x3f800000); /* [1, 2) */
-    int hi = m > 1.41421356f;
-    m = hi ? m * 0.5f : m;
-    e += hi;
-    float f = m - 1.0f, s = f / (2.0f + f), s2 = s * s; /* ln m = 2 atanh s */
-    float l = s * (2.0f + s2 * (0.666666667f + s2 * (0.4f + s2 * (0.285714286f + s2 * 0.222222222f))));
-    return (float)e + l * 1.44269504089f;
-}
-
-inline float nb_exp2(float x) {
-    x = clamp(x, -126.0f, 126.0f);
-    float fl = floor(x), g = (x - fl) * 0.69314718056f;
-    float p = 1.0f + g * (1.0f + g * (0.5f + g * (0.166666667f + g * (0.0416666667f + g * (0.00833333333f
-              + g * (0.00138888889f + g * 0.000198412698f))))));
-    return p * as_float(((int)fl + 127) << 23);
-}
-
-inline float nb_pow_pos(float c, float n) { /* c^n for c > 0 */
-    return nb_exp2(n * nb_log2(c));
-}
+#define NB_T float
+#define NB_IT int
+#define NB_AS_T as_float
+#define NB_AS_IT as_int
+#define NB_TO_T convert_float
+#define NB_TO_IT convert_int
+#include "nb_math.h"
+#undef NB_T
+#undef NB_IT
+#undef NB_AS_T
+#undef NB_AS_IT
+#undef NB_TO_T
+#undef NB_TO_IT
+#define NB_T float16
+#define NB_IT int16
+#define NB_AS_T as_float16
+#define NB_AS_IT as_int16
+#define NB_TO_T convert_float16
+#define NB_TO_IT convert_int16
+#include "nb_math.h"
+#undef NB_T
+#undef NB_IT
+#undef NB_AS_T
+#undef NB_AS_IT
+#undef NB_TO_T
+#undef NB_TO_IT
 
 /* sin and cos of x (|x| < 1e5): Cody–Waite reduction to [-π/4, π/4], Cephes polynomials; ~1e-7 */
 inline float2 nb_sincos(float x) {
@@ -238,6 +384,67 @@ inline float profile_intensity(int p, float3 dl, __global const ProfileHead *hea
     if (h.kind == KIND_ISOTROPIC) return 0.25f / NB_PI;
     if (h.kind == KIND_COSINE) return intensity_cosine(dl, param[p].x);
     return intensity_table(h, param[p], data, dl);
+}
+
+/* The same for sixteen directions at once (dl: the directions' components, any length > 0); lanes
+ * outside ``want`` may read 0. */
+inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz, int16 want,
+                                   __global const ProfileHead *head, __global const float4 *param,
+                                   __global const float *data) {
+    ProfileHead h = head[p];
+    if (h.kind == KIND_ISOTROPIC) return (float16)(0.25f / NB_PI);
+    if (h.kind == KIND_COSINE) {
+        float n = param[p].x;
+        float16 c = -dlz * rsqrt(dlx * dlx + dly * dly + dlz * dlz);
+        float16 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float16)(1e-30f)), (float16)(n));
+        return select((float16)(0.0f), lobe, isgreater(c, (float16)(0.0f)));
+    }
+    float16 theta = nb_atan2(sqrt(dlx * dlx + dly * dly), -dlz);
+    float16 phi = nb_atan2(dly, dlx);
+    phi = select(phi, phi + 2.0f * NB_PI, isless(phi, (float16)(0.0f)));
+    float16 out = (float16)(0.0f);
+    float4 q = param[p];
+    for (int k = 0; k < 16; ++k) { /* the table's cells: one lookup per lane */
+        int i, j;
+        if (want[k]) out[k] = table_at(h, q, data, theta[k], phi[k], &i, &j);
+    }
+    return out;
+}
+
+/* Unoccluded direct illuminance (lux) from lamp l at sixteen points p of surfaces with normals n:
+ * Φ i(θ, φ) cos θ_s / d², 0 beyond the lamp's reach (horizontal distance² > r2max), where the
+ * surface faces away and in lanes not ``active``. lamp_pos: xyz and flux; lamp_rot: 9 per lamp,
+ * world → luminaire frame. */
+inline float16 direct16(int l, float16 px, float16 py, float16 pz, float16 nx, float16 ny, float16 nz, float r2max,
+                        int16 active,
+                        __global const float4 *lamp_pos, __global const float *lamp_rot, __global const int *lamp_prof,
+                        __global const ProfileHead *head, __global const float4 *param, __global const float *data) {
+    float4 q = lamp_pos[l];
+    float16 wx = q.x - px, wy = q.y - py, wz = q.z - pz; /* surface → lamp */
+    float16 r2 = wx * wx + wy * wy;
+    float16 d2 = r2 + wz * wz;
+    float16 c = nx * wx + ny * wy + nz * wz;
+    __global const float *m = lamp_rot + 9 * l;
+    float16 dlx = -(m[0] * wx + m[1] * wy + m[2] * wz), dly = -(m[3] * wx + m[4] * wy + m[5] * wz);
+    float16 dlz = -(m[6] * wx + m[7] * wy + m[8] * wz);
+    int16 lit = active & islessequal(r2, (float16)(r2max)) & isgreater(c, (float16)(0.0f))
+                & isgreater(d2, (float16)(0.0f));
+    if (!any(lit)) return (float16)(0.0f);
+    float16 e = q.w * profile_intensity16(lamp_prof[l], dlx, dly, dlz, lit, head, param, data) * c / (d2 * sqrt(d2));
+    return select((float16)(0.0f), e, lit);
+}
+
+/* A packet of shadow rays from sixteen points toward the lamp at q (origins lifted by ``lift`` along n). */
+inline Packet16 toward_lamp16(float4 q, float16 px, float16 py, float16 pz, float16 nx, float16 ny, float16 nz,
+                              float lift) {
+    Packet16 r;
+    float16 wx = q.x - px, wy = q.y - py, wz = q.z - pz;
+    float16 len = sqrt(wx * wx + wy * wy + wz * wz);
+    float16 inv = 1.0f / fmax(len, (float16)(1e-30f));
+    r.ox = px + lift * nx; r.oy = py + lift * ny; r.oz = pz + lift * nz;
+    r.dx = wx * inv; r.dy = wy * inv; r.dz = wz * inv;
+    r.tmax = len * (1.0f - 1e-6f);
+    return r;
 }
 
 #endif

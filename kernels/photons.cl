@@ -11,24 +11,23 @@
  * Hit records: D = 1 + diffuse_bounces slots per photon; slot = (a, b, 0, energy)
  * with prim = PRIM_FLOOR (a, b = x, y) or a triangle index (a, b = barycentrics u, v),
  * PRIM_SKY for an unused slot. Ledger per photon (quanta): emitted, absorbed,
- * escaped, outside, bounced, stored; then the numbers of floor and facade records.
+ * escaped, outside, bounced, stored, direct (first diffuse hits not stored because the gather
+ * computes direct light); then the numbers of floor and facade records.
  */
 #include "nightbake.h"
 #include <pyopencl-random123/philox.cl>
 
 #define DEFENSIVE 0.01f
-#define LEDGER 8
+#define LEDGER 9
 #define L_EMITTED 0
 #define L_ABSORBED 1
 #define L_ESCAPED 2
 #define L_OUTSIDE 3
 #define L_BOUNCED 4
 #define L_STORED 5
-#define L_N_FLOOR 6  /* counts, not energies */
-#define L_N_FACADE 7
-#define MAT_WALL 0
-#define MAT_ROOF 1
-#define MAT_GLASS 2
+#define L_DIRECT 6   /* first diffuse hits left to the gather (store_direct = 0) */
+#define L_N_FLOOR 7  /* counts, not energies */
+#define L_N_FACADE 8
 
 /* Work item i of a launch → (lamp slot, photon index) through the launch's chunk table:
  * chunk c covers items [start[c], start[c+1]) = photons info[c].y ... of lamp info[c].x. */
@@ -174,16 +173,17 @@ inline long quanta(float e, double inv_q) { return (long)rint((double)e * inv_q)
 #define SCENE_ARGS uint seed, float r_max, __global const float4 *nodes, __global const float4 *tris, int n_nodes, \
                    __global const float4 *tri_normal, __global const float *albedo, float ax0, float ay0, \
                    float atx, float aty, int aw, int ah, float floor_albedo, float facade_albedo, \
-                   float roof_albedo, float glass_ior, int specular_depth, int diffuse_bounces
+                   float roof_albedo, float glass_ior, int specular_depth, int diffuse_bounces, \
+                   int store_direct
 #define SCENE_PASS seed, r_max, nodes, tris, n_nodes, tri_normal, albedo, ax0, ay0, atx, aty, aw, ah, floor_albedo, \
-                   facade_albedo, roof_albedo, glass_ior, specular_depth, diffuse_bounces
+                   facade_albedo, roof_albedo, glass_ior, specular_depth, diffuse_bounces, store_direct
 
 /* Follow photon i (lamp l, index k) from o along d with energy w; writes its hit records and ledger. */
 inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, float2 centre, double inv_q,
                          __global const uint2 *lamp_key, SCENE_ARGS,
                          __global float4 *hit_a, __global int *hit_prim, __global long *ledger) {
     const int D = 1 + diffuse_bounces;
-    long led[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0};
+    long led[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     led[L_EMITTED] = quanta(w, inv_q);
     for (int s = 0; s < D; ++s) hit_prim[i * D + s] = PRIM_SKY;
     int rec = 0, spec = 0, bounce = 0;
@@ -231,10 +231,14 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
                 rho = mat == MAT_ROOF ? roof_albedo : facade_albedo;
             }
         }
-        hit_prim[i * D + rec] = h.prim;
-        led[L_STORED] += quanta(w, inv_q);
-        led[h.prim == PRIM_FLOOR ? L_N_FLOOR : L_N_FACADE] += 1;
-        ++rec;
+        if (store_direct || spec > 0 || bounce > 0) {
+            hit_prim[i * D + rec] = h.prim;
+            led[L_STORED] += quanta(w, inv_q);
+            led[h.prim == PRIM_FLOOR ? L_N_FLOOR : L_N_FACADE] += 1;
+            ++rec;
+        } else { /* direct light: the gather has it */
+            led[L_DIRECT] += quanta(w, inv_q);
+        }
         if (bounce >= diffuse_bounces) break;
         /* diffuse bounce: Russian roulette on the reflectance keeps the energy of survivors */
         float4 u = uniforms(seed, lamp_key[l], k, (uint)(1 + bounce));
@@ -280,7 +284,7 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
 {
     int g = get_global_id(0);
     if (g >= n_groups) return;
-    long acc[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0};
+    long acc[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int i = range[g].x; i < range[g].y; ++i)
         for (int c = 0; c < LEDGER; ++c) acc[c] += ledger[i * LEDGER + c];
     for (int c = 0; c < LEDGER; ++c) partial[g * LEDGER + c] = acc[c];
@@ -295,16 +299,31 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
  * texel keeps its own deposit. */
 
 /* 1 where the texel centre lies inside a building: a ray up from just above the floor
- * meets the building's surface from behind (its roof seen from inside). */
+ * meets the building's surface from behind (its roof seen from inside). One work-item: a
+ * 4 × 4 block of texels of a region, sixteen vertical rays in one packet. */
 __kernel void floor_mask(int n_regions, int side, __global const int2 *region, float texel,
                          __global const float4 *nodes, __global const float4 *tris, int n_nodes,
                          __global const float4 *tri_normal, float z_top, __global uchar *mask)
 {
-    int gx = get_global_id(0), gy = get_global_id(1), s = get_global_id(2);
-    if (gx >= side || gy >= side || s >= n_regions) return;
-    float3 o = (float3)((region[s].x + gx + 0.5f) * texel, (region[s].y + gy + 0.5f) * texel, 1e-3f);
-    Hit h = closest_hit(nodes, tris, n_nodes, o, (float3)(0.0f, 0.0f, 1.0f), 0.0f, z_top + 1.0f);
-    mask[((long)s * side + gy) * side + gx] = h.prim >= 0 && tri_normal[h.prim].z > 0.0f;
+    int bx = get_global_id(0), by = get_global_id(1), s = get_global_id(2);
+    if (4 * bx >= side || 4 * by >= side || s >= n_regions) return;
+    Packet16 r;
+    int16 active;
+    for (int k = 0; k < 16; ++k) {
+        int gx = 4 * bx + (k & 3), gy = 4 * by + (k >> 2);
+        r.ox[k] = (region[s].x + gx + 0.5f) * texel;
+        r.oy[k] = (region[s].y + gy + 0.5f) * texel;
+        active[k] = gx < side && gy < side ? -1 : 0;
+    }
+    r.oz = (float16)(1e-3f);
+    r.dx = (float16)(0.0f); r.dy = (float16)(0.0f); r.dz = (float16)(1.0f);
+    r.tmax = (float16)(z_top + 1.0f);
+    Hits16 h = closest16(nodes, tris, n_nodes, r, active);
+    for (int k = 0; k < 16; ++k) {
+        int gx = 4 * bx + (k & 3), gy = 4 * by + (k >> 2);
+        if (gx < side && gy < side)
+            mask[((long)s * side + gy) * side + gx] = h.prim[k] >= 0 && tri_normal[h.prim[k]].z > 0.0f;
+    }
 }
 
 /* S over the inner (side - 2R)² texels of each mask region (side²). */

@@ -7,8 +7,10 @@ illuminance of every lamp within ``r_max`` (horizontal distance):
 
 summed over lamps. It is computed in ``kernels/aerial.cl`` (one work-item per
 texel gathering nearby lamps from a bin grid); :func:`aerial_reference` is the
-numpy reference the tests compare it with. Facades get the paper's
-approximation, :func:`facade_factor`.
+numpy reference the tests compare it with. Its facade twin, :func:`facade_map`,
+holds the same unoccluded illuminance on every facade texel (the default facade
+light of untraced lamps); the paper's approximation, :func:`facade_factor`, dims
+L below a wall point with its height.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from nightbake.cl import runtime
+from nightbake.facades import FacadeTexels
 from nightbake.lamps import Lamps
 from nightbake.photometry.profile import pack
 from nightbake.raster import Grid
@@ -107,6 +110,77 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
         if progress:
             progress(r0 + band, height)
     return out
+
+
+def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, rows: np.ndarray | None = None,
+               base: np.ndarray | None = None) -> np.ndarray:
+    """(T,) float32 lux over the scene's flat atlas array: the facade twin of L, every lamp's exact
+    unoccluded illuminance E = Φ i(θ, φ) cos θ / d² at each facade texel centre within its reach.
+
+    With ``rows`` (blocks of :attr:`FacadeTexels.blocks`), only those blocks are computed, onto a copy
+    of ``base``: the same texels as a whole bake gives, bit for bit (each block sums its lamps in
+    lamp order)."""
+    blk, _, lo, hi = texels.blocks
+    out = np.zeros(texels.atlases.n_texels, np.float32) if base is None else base.copy()
+    if not len(blk) or not len(lamps):
+        return out
+    wanted = None if rows is None else np.zeros(len(blk), bool)
+    if wanted is not None:
+        wanted[rows] = True
+        out[_texel_in_blocks(texels, rows)] = 0.0
+        # only the lamps whose reach meets one of these blocks can light them
+        near = _lamps_near_boxes(lamps, lo[rows], hi[rows], r_max)
+    else:
+        near = np.arange(len(lamps))
+    pairs = []
+    for i in near:
+        r = texels.lit_blocks(lamps, int(i), r_max)
+        if wanted is not None:
+            r = r[wanted[r]]
+        pairs.append(np.stack([r, np.full(len(r), i)], axis=1))
+    pairs = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    if not len(pairs):
+        return out
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    used, first = np.unique(pairs[:, 0], return_index=True)
+    start = np.append(first, len(pairs)).astype(np.int32)
+    rt = runtime()
+    buf = rt.to_device(out, writable=True)
+    pos = np.concatenate([lamps.position, lamps.flux[:, None]], axis=1).astype(np.float32)
+    rt.launch(rt.kernel("aerial", "aerial_facades"), (len(used),), np.int32(len(used)),
+              rt.to_device(np.concatenate([np.zeros((len(used), 1), np.int64), blk[used]], 1).astype(np.int32)),
+              rt.to_device(start), rt.to_device(pairs[:, 1].astype(np.int32)), np.float32(r_max), rt.to_device(pos),
+              rt.to_device(lamps.rotation.astype(np.float32).ravel()), rt.to_device(lamps.profile_index.astype(np.int32)),
+              *(rt.to_device(a) for a in pack(lamps.profiles)), texels.tri_normal, *texels.bufs, buf)
+    return rt.from_device(buf, out.shape, np.float32)
+
+
+def _texel_in_blocks(texels: FacadeTexels, rows: np.ndarray) -> np.ndarray:
+    """(T,) bool: the texels of the given blocks that their chart owns."""
+    a = texels.atlases
+    blk = texels.blocks[0][rows]
+    k = np.repeat(np.arange(len(blk)), 16)
+    x = blk[k, 1] + np.tile(np.arange(16) % 4, len(blk))
+    y = blk[k, 2] + np.tile(np.arange(16) // 4, len(blk))
+    at, rx, ry, rw, rh = (a.chart_rect[blk[k, 0], j].astype(np.int64) for j in range(5))
+    ok = (x < rx + rw) & (y < ry + rh)
+    t = a.offset[at[ok]] + y[ok] * a.width[at[ok]] + x[ok]
+    mine = a.chart[t] == blk[k[ok], 0]
+    out = np.zeros(a.n_texels, bool)
+    out[t[mine]] = True
+    return out
+
+
+def _lamps_near_boxes(lamps: Lamps, lo: np.ndarray, hi: np.ndarray, r_max: float) -> np.ndarray:
+    """Indices of the lamps within r_max (horizontally) of the union box of the boxes."""
+    if not len(lo):
+        return np.zeros(0, np.int64)
+    p = lamps.position
+    x0, y0 = lo[:, 0].min(), lo[:, 1].min()
+    x1, y1 = hi[:, 0].max(), hi[:, 1].max()
+    dx = np.maximum(np.maximum(x0 - p[:, 0], p[:, 0] - x1), 0.0)
+    dy = np.maximum(np.maximum(y0 - p[:, 1], p[:, 1] - y1), 0.0)
+    return np.flatnonzero(dx * dx + dy * dy <= r_max**2)
 
 
 def facade_factor(z: np.ndarray, lamp_height: float) -> np.ndarray:

@@ -91,8 +91,9 @@ def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4
     return rows
 
 
-def box_city(folder: Path, n_side: int = 20, seed: int = 7) -> Path:
-    """A procedural city of n_side² box buildings (30 m blocks, 12 m streets) and ~460 street lamps."""
+def box_city(folder: Path, n_side: int = 20, seed: int = 7, profile: str = "cosine:3") -> Path:
+    """A procedural city of n_side² box buildings (30 m blocks, 12 m streets) and ~460 street lamps
+    (``profile``: their photometry; ``street`` writes the sample city's asymmetric street optic)."""
     import trimesh
 
     rng = np.random.default_rng(seed)
@@ -107,13 +108,18 @@ def box_city(folder: Path, n_side: int = 20, seed: int = 7) -> Path:
             boxes.append(m)
     folder.mkdir(parents=True, exist_ok=True)
     trimesh.util.concatenate(boxes).export(str(folder / "city.ply"))
+    if profile == "street":
+        from nightbake.photometry.write import street_luminaire_ies
+
+        (folder / "street.ies").write_text(street_luminaire_ies("BENCH-STREET", 10000.0, 0.85))
+        profile = "street.ies"
     rows = ["id,x,y,z,flux_lm,profile,azimuth_deg"]
     k = 0
     for s in range(n_side + 1):
         c = street / 2 + s * pitch
-        for a in np.linspace(street, n_side * pitch, 11):
-            rows.append(f"X{k},{a:.2f},{c + 4.0:.2f},8,10000,cosine:3,0")
-            rows.append(f"Y{k},{c - 4.0:.2f},{a:.2f},8,10000,cosine:3,90")
+        for a in np.linspace(street, n_side * pitch, 11):  # C90 (the street side) toward the street's axis
+            rows.append(f"X{k},{a:.2f},{c + 4.0:.2f},8,10000,{profile},180")
+            rows.append(f"Y{k},{c - 4.0:.2f},{a:.2f},8,10000,{profile},270")
             k += 1
     (folder / "lamps.csv").write_text("\n".join(rows) + "\n")
     (folder / "scene.toml").write_text('[scene]\nname = "box_city"\n[buildings]\nmesh = "city.ply"\n'
@@ -169,7 +175,7 @@ def bench_trace(say: Callable[[str], None] = print, quick: bool = False) -> list
         widths = [18, 7, 10, 11, 12, 12, 10]
         _print(say, ["scene", "lamps", "triangles", "trace s", "M photons/s", "end-to-end", "× Embree"], widths)
         for name, scene_file in scenes:
-            overrides = {"photons": {"per_lamp": 20000 if quick else 75000}}
+            overrides = {"photons": {"per_lamp": 20000 if quick else 75000, "direct": "photons"}}
             ws = pipeline.Workspace(load_scene(scene_file, overrides), Path(tmp) / f"out-{name[:3]}",
                                     Reporter(quiet=True))
             pipeline.run_preprocess(ws)
@@ -207,6 +213,208 @@ def bench_trace(say: Callable[[str], None] = print, quick: bool = False) -> list
             rows.append(dict(scene=name, lamps=len(lamps), seconds=t_trace, photons_per_s=photons / t_trace,
                              memory_mb=memory, peak_mb=peak))
     return rows
+
+
+def embree_scene(triangles: np.ndarray):
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, np.asarray(triangles, np.float32))
+    return scene
+
+
+def embree_run(scene, o: np.ndarray, d: np.ndarray, dist: np.ndarray | float, query: str, threads: int = 2
+               ) -> np.ndarray:
+    """Embree 4 queries (embreex) on ``threads`` threads (embreex releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = len(o)
+    dist = np.broadcast_to(np.asarray(dist, np.float32), (n,))
+    parts = np.array_split(np.arange(n), threads)
+    with ThreadPoolExecutor(threads) as ex:
+        out = list(ex.map(lambda idx: scene.run(np.ascontiguousarray(o[idx], np.float32),
+                                                np.ascontiguousarray(d[idx], np.float32),
+                                                dists=np.ascontiguousarray(dist[idx]), query=query), parts))
+    return np.concatenate(out)
+
+
+def embree_floor_gather(triangles: np.ndarray, lamps: Lamps, r_max: float, texel: float, threads: int = 2
+                        ) -> tuple[float, int, np.ndarray]:
+    """The baseline of direct light: every floor texel centre within a lamp's reach asks it by one Embree 4
+    occlusion ray, E = I cos θ / d² in numpy (``threads`` lamps at a time). Seconds, rays, and the
+    lamps' floor flux (lm)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from nightbake.bake import lamp_illuminance
+
+    scene = embree_scene(triangles)
+
+    def one(i: int) -> tuple[int, float]:
+        q = lamps.position[i]
+        n = int(math.ceil(2 * r_max / texel)) + 1
+        a0, b0 = math.floor((q[0] - r_max) / texel), math.floor((q[1] - r_max) / texel)
+        xs, ys = (a0 + np.arange(n) + 0.5) * texel, (b0 + np.arange(n) + 0.5) * texel
+        X, Y = np.meshgrid(xs, ys)
+        ok = (X - q[0]) ** 2 + (Y - q[1]) ** 2 <= r_max * r_max
+        px, py = X[ok], Y[ok]
+        e = lamp_illuminance(lamps, i, px, py, r_max)
+        o = np.stack([px, py, np.zeros_like(px)], axis=1)
+        d = q - o
+        length = np.linalg.norm(d, axis=1)
+        d /= length[:, None]
+        hit = scene.run(o.astype(np.float32), d.astype(np.float32), dists=(length * (1 - 1e-6)).astype(np.float32),
+                        query="OCCLUDED")
+        return len(px), float((e * (hit < 0)).sum() * texel * texel)
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(threads) as ex:
+        res = list(ex.map(one, range(len(lamps))))
+    return time.perf_counter() - t0, sum(r[0] for r in res), np.array([r[1] for r in res])
+
+
+def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> list[dict]:
+    """Whole-city direct light on ~400 box buildings and ~460 lamps (the sample city's street optic) at
+    0.25 m floor texels: the gather (floor and facades) against the photon estimator (75,000 photons a
+    lamp) and against an Embree 4 gather of the floor alone (one occlusion ray per texel, 2 threads)."""
+    from nightbake import pipeline
+    from nightbake.config import load_scene
+    from nightbake.progress import Reporter
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scene_file = box_city(Path(tmp) / "box", profile="street")
+        base = load_scene(scene_file)
+        probe = pipeline.Workspace(base, Path(tmp) / "probe", Reporter(quiet=True))
+        pipeline.run_preprocess(probe)
+        lamps = probe.lamps if not quick else probe.lamps.subset(np.arange(40))
+        s = probe.trace_settings
+        say(f"whole-city direct light: {len(probe.prepared.buildings) // 12} buildings, {len(lamps)} lamps, "
+            f"{len(probe.prepared.buildings):,} triangles, floor texel {s.floor_texel_m:g} m, r_max {s.r_max_m:g} m, "
+            f"gather_samples {s.gather_samples}")
+        have_embree = _have_embree(say)
+        widths = [44, 9, 13, 13]
+        _print(say, ["estimator", "seconds", "M points/s", "× Embree"], widths)
+        t_emb = None
+        if have_embree:
+            t_emb, n_emb, _ = embree_floor_gather(probe.prepared.buildings.triangles, lamps, s.r_max_m, s.floor_texel_m)
+            _print(say, ["Embree 4 gather, floor only, 1 ray/texel", f"{t_emb:.2f}", f"{n_emb / t_emb / 1e6:.1f}",
+                         "1.00 (baseline)"], widths)
+        # the points the gather evaluates: floor texels in reach and facade texels lit, N each
+        ws = pipeline.Workspace(base, Path(tmp) / "gather", Reporter(quiet=True))
+        pipeline.run_preprocess(ws)
+        tr = ws.tracer
+        n_floor = len(lamps) * math.pi * s.r_max_m**2 / s.floor_texel_m**2 * s.gather_samples
+        n_facade = sum(len(tr.texels.lit_blocks(lamps, i, s.r_max_m)) for i in range(len(lamps))) * 16 * s.gather_samples
+        for label in ("cold: its floor masks made on the way", "warm"):
+            t0 = time.perf_counter()
+            for _ in tr.trace(lamps):
+                pass
+            dt = time.perf_counter() - t0
+            ratio = f"{t_emb / dt:.2f}" if t_emb else ""
+            _print(say, [f"nightbake gather, floor + facades ({label})", f"{dt:.2f}",
+                         f"{(n_floor + n_facade) / dt / 1e6:.1f}", ratio], widths)
+            rows.append(dict(estimator=f"gather ({label.split(':')[0]})", seconds=dt, points=n_floor + n_facade,
+                             ratio_embree=t_emb / dt if t_emb else None))
+        ph = pipeline.Workspace(load_scene(scene_file, {"photons": {"direct": "photons",
+                                                                    "per_lamp": 20000 if quick else 75000}}),
+                                Path(tmp) / "photons", Reporter(quiet=True))
+        pipeline.run_preprocess(ph)
+        list(ph.tracer.trace(lamps.subset([0])))
+        t0 = time.perf_counter()
+        for _ in ph.tracer.trace(lamps):
+            pass
+        dt = time.perf_counter() - t0
+        n_ph = len(lamps) * ph.trace_settings.photons
+        _print(say, [f"nightbake photons, {ph.trace_settings.photons:,} a lamp", f"{dt:.2f}",
+                     f"{n_ph / dt / 1e6:.1f}", f"{t_emb / dt:.2f}" if t_emb else ""], widths)
+        rows.append(dict(estimator="photons", seconds=dt, points=n_ph, ratio_embree=t_emb / dt if t_emb else None))
+        say(f"points: floor {n_floor / 1e6:.1f} M and facades {n_facade / 1e6:.1f} M texel points for the gather "
+            f"(each a direct-light evaluation and a shadow test); photons for the photon estimator")
+    return rows
+
+
+def _have_embree(say) -> bool:
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        say("embreex is not installed (pip install embreex): no Embree baseline in this run")
+        return False
+    return True
+
+
+def bench_rays(say: Callable[[str], None] = print, quick: bool = False) -> list[dict]:
+    """The ray kernels on the 400-building city against Embree 4 (embreex, 2 threads), the same rays:
+    photon rays from the lamps (closest hit, one ray at a time), a street camera's primary rays
+    (closest hit, packets of 16) and the gather's shadow rays to a lamp (any hit, packets of 16)."""
+    from nightbake import bvh
+    from nightbake.geometry import load_mesh_triangles
+    from nightbake.rays import DeviceScene
+
+    rng = np.random.default_rng(3)
+    with tempfile.TemporaryDirectory() as tmp:
+        scene_file = box_city(Path(tmp) / "box")
+        tri = load_mesh_triangles(scene_file.parent / "city.ply")[0]
+    t0 = time.perf_counter()
+    tree = bvh.build(tri)
+    say(f"{len(tri):,} triangles; SAH BVH built in {time.perf_counter() - t0:.3f} s")
+    dev = DeviceScene(tree, tri)
+    n = 200_000 if quick else 2_000_000
+    cases = {}
+    # photons: from lamps on the streets, isotropic, within 60 m
+    o = np.c_[rng.uniform(12, 840, n), 10.0 + 42.0 * rng.integers(0, 21, n), np.full(n, 8.0)]
+    d = rng.normal(size=(n, 3))
+    cases["photon rays (closest hit)"] = (o, d / np.linalg.norm(d, axis=1, keepdims=True), 60.0, "closest", False)
+    # a street camera, 1280 × 720, pixels in 4 × 4 tiles
+    from nightbake.compose import tile_order
+
+    w, h = (640, 360) if quick else (1280, 720)
+    px = (2 * (np.arange(w) + 0.5) / w - 1) * math.tan(math.radians(30)) * w / h
+    py = (1 - 2 * (np.arange(h) + 0.5) / h) * math.tan(math.radians(30))
+    dd = (np.array([0, 1.0, 0])[None, None] + px[None, :, None] * np.array([1.0, 0, 0]) + py[:, None, None]
+          * np.array([0, 0, 1.0])).reshape(-1, 3)[tile_order(h, w)]
+    dd /= np.linalg.norm(dd, axis=1, keepdims=True)
+    cases["primary rays (closest hit, packets)"] = (np.broadcast_to([200.0, 10.0, 1.7], dd.shape), dd, 1e7,
+                                                    "closest", True)
+    # shadow rays: floor texels in 4 × 4 blocks around a lamp, toward it
+    lamp = np.array([400.0, 10.0, 8.0])
+    g = np.arange(-30.0, 30.0, 0.25) + 0.125
+    X, Y = np.meshgrid(g, g)
+    k = len(g) // 4
+    X = X.reshape(k, 4, k, 4).transpose(0, 2, 1, 3).ravel()
+    Y = Y.reshape(k, 4, k, 4).transpose(0, 2, 1, 3).ravel()
+    pts = np.c_[lamp[0] + X, lamp[1] + Y, np.zeros(len(X))]
+    reps = max(1, n // len(pts))
+    pts = np.tile(pts, (reps, 1))
+    wv = lamp - pts
+    length = np.linalg.norm(wv, axis=1)
+    cases["shadow rays (any hit, packets)"] = (pts, wv / length[:, None], length * (1 - 1e-6), "any", True)
+    have_embree = _have_embree(say)
+    scene = embree_scene(tri) if have_embree else None
+    widths = [38, 10, 16, 16, 10]
+    _print(say, ["rays", "count", "nightbake M/s", "Embree 4 M/s", "ratio"], widths)
+    rows = []
+    for name, (o, d, tmax, kind, coherent) in cases.items():
+        run = (lambda: dev.closest_hits(o, d, np.float32(tmax) if np.isscalar(tmax) else tmax, coherent=coherent)) \
+            if kind == "closest" else (lambda: dev.occluded(o, d, tmax))
+        run()
+        t_nb = min(_timed(run) for _ in range(2))
+        t_emb = None
+        if scene is not None:
+            query = "INTERSECT" if kind == "closest" else "OCCLUDED"
+            t_emb = min(_timed(lambda: embree_run(scene, o, d, tmax, query)) for _ in range(2))
+        _print(say, [name, f"{len(o):,}", f"{len(o) / t_nb / 1e6:.2f}",
+                     f"{len(o) / t_emb / 1e6:.2f}" if t_emb else "", f"{t_emb / t_nb:.2f}" if t_emb else ""], widths)
+        rows.append(dict(rays=name, count=len(o), nightbake_per_s=len(o) / t_nb,
+                         embree_per_s=len(o) / t_emb if t_emb else None))
+    say("(each with the host's transfers and packing; the best of two runs)")
+    return rows
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def bench_compose(say: Callable[[str], None] = print, quick: bool = False) -> list[dict]:
@@ -387,5 +595,5 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
     return rows
 
 
-SUITES: dict[str, Callable] = {"bake": bench_bake, "trace": bench_trace, "compose": bench_compose,
-                                "growth": bench_growth}
+SUITES: dict[str, Callable] = {"bake": bench_bake, "trace": bench_trace, "direct": bench_direct, "rays": bench_rays,
+                                "compose": bench_compose, "growth": bench_growth}

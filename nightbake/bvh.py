@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 LEAF_SIZE = 4
+SAH_BINS = 16     # centroid slabs the surface area heuristic weighs per node
 FAR = 1e30        # where empty 4-wide slots put their (point) boxes
 STACK_LIMIT = 64  # deepest binary tree the kernels' stack (BVH_STACK = 192) is sized for
 
@@ -100,99 +101,125 @@ def widen(tree: BVH) -> np.ndarray:
     return out
 
 
-def _spread_bits(v: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between each of the low 21 bits of v (uint64)."""
-    v = v & np.uint64(0x1FFFFF)
-    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
-                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
-        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
-    return v
+def _surface(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Half the surface area of boxes (..., 3); 0 for empty (inverted) boxes."""
+    d = np.maximum(hi - lo, 0.0)
+    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
 
 
-def morton_codes(points: np.ndarray) -> np.ndarray:
-    """(n, 3) points → (n,) uint64 63-bit Morton codes over their bounding box."""
-    lo = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - lo, 1e-12)
-    q = np.clip(((points - lo) / span * (2**21 - 1)).astype(np.int64), 0, 2**21 - 1).astype(np.uint64)
-    return (_spread_bits(q[:, 0]) << np.uint64(2)) | (_spread_bits(q[:, 1]) << np.uint64(1)) | _spread_bits(q[:, 2])
+def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BINS) -> BVH:
+    """Build a BVH over (n, 3, 3) triangles (n ≥ 1) by the surface area heuristic, binned.
 
-
-def _highest_bit(x: np.ndarray) -> np.ndarray:
-    """Index of the highest set bit of each nonzero uint64 (vectorised, exact)."""
-    x = x.copy()
-    hb = np.zeros(len(x), np.int64)
-    for s in (32, 16, 8, 4, 2, 1):
-        m = (x >> np.uint64(s)) != 0
-        hb += m * s
-        x = np.where(m, x >> np.uint64(s), x)
-    return hb
-
-
-def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE) -> BVH:
-    """Build a BVH over (n, 3, 3) triangles (n ≥ 1)."""
+    Top down and breadth first, every level one vectorised step over all its nodes: each node's
+    triangles are binned by centroid along the longest axis of their centroid box into ``bins``
+    slabs, and the node is split at the slab boundary of least expected cost (area × triangles on
+    either side); a node becomes a leaf when it holds ``leaf_size`` triangles or fewer. The children
+    of a node are adjacent in the node arrays.
+    """
     tri = np.asarray(triangles, np.float64)
     n = len(tri)
-    tmin, tmax = tri.min(axis=1), tri.max(axis=1)
-    codes = morton_codes(tri.mean(axis=1))
-    order = np.argsort(codes, kind="stable")
-    codes = codes[order]
-
-    # top-down, one vectorised step per level; children of a node are adjacent
-    starts, ends, child, count = [np.array([0])], [np.array([n])], [], []
-    level_start = [0]
-    level = 0
+    # the triangles of the current level's inner nodes, node after node: bounds (float32, rounded
+    # outward, so every box built from them holds its triangles), centroid, index (int32 bits)
+    work = np.empty((n, 10), np.float32)
+    work[:, 0:3] = np.nextafter(tri.min(axis=1).astype(np.float32), np.float32(-np.inf))
+    work[:, 3:6] = np.nextafter(tri.max(axis=1).astype(np.float32), np.float32(np.inf))
+    work[:, 6:9] = tri.mean(axis=1)
+    work[:, 9] = np.arange(n, dtype=np.int32).view(np.float32)
+    done = np.empty_like(work)  # the records in their final BVH slots
+    child = np.zeros(max(2 * n - 1, 1), np.int64)
+    count = np.zeros(max(2 * n - 1, 1), np.int64)
+    # nodes of the current level: first slot, size, node index
+    lv_start, lv_size, lv_node = np.array([0]), np.array([n]), np.array([0])
+    levels = [0]  # first node of each level: breadth first, a level's nodes are contiguous
     total = 1
-    while True:
-        s, e = starts[level], ends[level]
-        size = e - s
-        leaf = size <= leaf_size
-        inner = np.flatnonzero(~leaf)
-        si, ei = s[inner], e[inner]
-        xor = codes[si] ^ codes[ei - 1]
-        split = (si + ei) // 2  # identical codes: split in the middle
-        diff = xor != 0
-        if diff.any():
-            hb = _highest_bit(xor[diff]).astype(np.uint64)
-            key = ((codes[si[diff]] >> hb) | np.uint64(1)) << hb
-            split[diff] = np.searchsorted(codes, key, side="left")
-        c = np.where(leaf, s, 0).astype(np.int64)
-        c[inner] = total + 2 * np.arange(len(inner))
-        child.append(c)
-        count.append(np.where(leaf, size, 0))
-        if len(inner) == 0:
+    while len(lv_start):
+        leaf = lv_size <= leaf_size
+        child[lv_node[leaf]], count[lv_node[leaf]] = lv_start[leaf], lv_size[leaf]
+        row0 = np.concatenate([[0], np.cumsum(lv_size)[:-1]])  # each node's first row in ``work``
+        if leaf.any():  # leaves leave the work array for their final slots
+            rows = np.repeat(row0[leaf], lv_size[leaf]) + _ranks(lv_size[leaf])
+            done[np.repeat(lv_start[leaf], lv_size[leaf]) + _ranks(lv_size[leaf])] = work[rows]
+            keep = np.repeat(~leaf, lv_size)
+            work = work[keep]
+        inner = ~leaf
+        if not inner.any():
             break
-        total += 2 * len(inner)
-        starts.append(np.stack([si, split], axis=1).ravel())
-        ends.append(np.stack([split, ei], axis=1).ravel())
-        level_start.append(level_start[-1] + len(s))
-        level += 1
+        s, m, node = lv_start[inner], lv_size[inner], lv_node[inner]
+        k = len(m)
+        first = np.concatenate([[0], np.cumsum(m)[:-1]])
+        seg = np.repeat(np.arange(k), m)
+        c = work[:, 6:9]
+        cmin = np.minimum.reduceat(c, first, axis=0)
+        ext = np.maximum.reduceat(c, first, axis=0) - cmin
+        axis = np.argmax(ext, axis=1)
+        span = ext[np.arange(k), axis]
+        ca = np.take_along_axis(c, axis[seg, None], axis=1)[:, 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            b = np.where(span[seg] > 0, (ca - cmin[seg, axis[seg]]) / span[seg] * np.float32(bins), 0.0)
+        b = np.clip(b.astype(np.int64), 0, bins - 1)
+        # sort each node's triangles by slab: the slabs' counts and bounds, and any split, follow
+        key = seg * bins + b
+        perm = np.argsort(key, kind="stable")
+        work, key = work[perm], key[perm]
+        heads = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+        cnt = np.zeros(k * bins, np.int64)
+        blo = np.full((k * bins, 3), np.inf, np.float32)
+        bhi = np.full((k * bins, 3), -np.inf, np.float32)
+        cnt[key[heads]] = np.diff(np.append(heads, len(key)))
+        blo[key[heads]] = np.minimum.reduceat(work[:, 0:3], heads, axis=0)
+        bhi[key[heads]] = np.maximum.reduceat(work[:, 3:6], heads, axis=0)
+        cnt, blo, bhi = cnt.reshape(k, bins), blo.reshape(k, bins, 3), bhi.reshape(k, bins, 3)
+        # split after slab j (j = 0 … bins-2): left = slabs ≤ j
+        l_lo, l_hi = np.minimum.accumulate(blo, axis=1), np.maximum.accumulate(bhi, axis=1)
+        r_lo = np.minimum.accumulate(blo[:, ::-1], axis=1)[:, ::-1]
+        r_hi = np.maximum.accumulate(bhi[:, ::-1], axis=1)[:, ::-1]
+        n_l = np.cumsum(cnt, axis=1)[:, :-1]
+        cost = _surface(l_lo[:, :-1], l_hi[:, :-1]) * n_l + _surface(r_lo[:, 1:], r_hi[:, 1:]) * (m[:, None] - n_l)
+        cost = np.where((n_l > 0) & (n_l < m[:, None]), cost, np.inf)
+        split = np.argmin(cost, axis=1)
+        # nodes that binning cannot split (all centroids in one slab) are cut in the middle
+        n_left = np.where(np.isfinite(cost[np.arange(k), split]), n_l[np.arange(k), split], m // 2)
+        kids = total + 2 * np.arange(k)
+        child[node] = kids
+        levels.append(total)
+        total += 2 * k
+        lv_start = np.stack([s, s + n_left], axis=1).ravel()
+        lv_size = np.stack([n_left, m - n_left], axis=1).ravel()
+        lv_node = np.stack([kids, kids + 1], axis=1).ravel()
 
-    child_all = np.concatenate(child).astype(np.int32)
-    count_all = np.concatenate(count).astype(np.int32)
-    m = len(child_all)
-    lo = np.empty((m, 3))
-    hi = np.empty((m, 3))
-    # leaves tile [0, n) in BVH order: reduce over their ranges, sorted by first slot
-    leaf_nodes = np.flatnonzero(count_all > 0)
-    leaf_nodes = leaf_nodes[np.argsort(child_all[leaf_nodes])]
-    first = child_all[leaf_nodes]
-    lo[leaf_nodes] = np.minimum.reduceat(tmin[order], first, axis=0)
-    hi[leaf_nodes] = np.maximum.reduceat(tmax[order], first, axis=0)
-    # inner nodes bottom-up, one level at a time
-    for lv in range(len(level_start) - 1, -1, -1):
-        a = level_start[lv]
-        b = level_start[lv + 1] if lv + 1 < len(level_start) else m
+    child_all = child[:total].astype(np.int32)
+    count_all = count[:total].astype(np.int32)
+    lo, hi = _node_bounds(child_all, count_all, done[:, 0:3], done[:, 3:6], levels + [total])
+    if len(levels) > STACK_LIMIT:
+        raise RuntimeError(f"BVH depth {len(levels)} exceeds the kernel stack ({STACK_LIMIT})")
+    return BVH(lo, hi, child_all, count_all, np.ascontiguousarray(done[:, 9]).view(np.int32).copy(),
+               depth=len(levels))
+
+
+def _ranks(sizes: np.ndarray) -> np.ndarray:
+    """0 … size-1 for each of the sizes, concatenated."""
+    return np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+
+
+def _node_bounds(child: np.ndarray, count: np.ndarray, tmin: np.ndarray, tmax: np.ndarray, levels: list[int]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes of every node: leaves reduce their triangle ranges (triangle bounds in BVH order),
+    inner nodes their two children, level by level from the deepest (``levels``: each level's
+    first node, then the node count)."""
+    m = len(child)
+    lo = np.empty((m, 3), tmin.dtype)
+    hi = np.empty((m, 3), tmax.dtype)
+    leaves = np.flatnonzero(count > 0)
+    leaves = leaves[np.argsort(child[leaves])]
+    lo[leaves] = np.minimum.reduceat(tmin, child[leaves], axis=0)
+    hi[leaves] = np.maximum.reduceat(tmax, child[leaves], axis=0)
+    for a, b in zip(levels[-2::-1], levels[:0:-1]):
         nodes = np.arange(a, b)
-        nodes = nodes[count_all[nodes] == 0]
-        lc = child_all[nodes]
+        nodes = nodes[count[nodes] == 0]
+        lc = child[nodes]
         lo[nodes] = np.minimum(lo[lc], lo[lc + 1])
         hi[nodes] = np.maximum(hi[lc], hi[lc + 1])
-    # round boxes outward so float32 never shrinks them below the float64 triangles
-    lo32 = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
-    hi32 = np.nextafter(hi.astype(np.float32), np.float32(np.inf))
-    if len(level_start) > STACK_LIMIT:
-        raise RuntimeError(f"BVH depth {len(level_start)} exceeds the kernel stack ({STACK_LIMIT})")
-    return BVH(lo32, hi32, child_all, count_all, order.astype(np.int32), depth=len(level_start))
+    return lo, hi
 
 
 def closest_hit_reference(bvh: BVH, triangles: np.ndarray, o: np.ndarray, d: np.ndarray,

@@ -29,6 +29,9 @@ def kernel_dir() -> Path:
     raise NightbakeError("OpenCL kernels not found (broken installation?)", here)
 
 
+LOCAL = {1: (64,), 2: (8, 1), 3: (8, 1, 1)}  # work-group shape per number of dimensions
+
+
 class KernelBuildError(NightbakeError):
     """A kernel failed to compile; carries the options and the build log."""
 
@@ -54,7 +57,9 @@ class CLRuntime:
         """Build ``kernels/<name>.cl`` once per set of defines and keep the program."""
         import pyopencl as cl
 
-        defines = dict(sorted((defines or {}).items()))
+        from nightbake.contract import defines as shared
+
+        defines = dict(sorted({**shared(), **(defines or {})}.items()))
         key = (name, tuple(defines.items()))
         if key not in self._programs:
             src = (kernel_dir() / f"{name}.cl").read_text(encoding="utf-8")
@@ -69,6 +74,16 @@ class CLRuntime:
                 raise KernelBuildError(f"building {name}.cl with {' '.join(options)} failed:\n{e}",
                                        kernel_dir() / f"{name}.cl") from None
         return self._programs[key]
+
+    def launch(self, kernel, global_size: tuple[int, ...], *args, local: tuple[int, ...] | None = None) -> None:
+        """Enqueue ``kernel`` over at least ``global_size`` work-items (kernels check their bounds).
+
+        The work-group shape is fixed per dimensionality (``LOCAL``) and the global size padded to
+        it: PoCL compiles a kernel once per work-group shape, so a shape that followed each call's
+        size would recompile for every new size."""
+        loc = local or LOCAL[len(global_size)]
+        padded = tuple(max(-(-int(g) // k), 1) * k for g, k in zip(global_size, loc))
+        kernel(self.queue, padded, loc, *args)
 
     def to_device(self, array: np.ndarray, writable: bool = False):
         import pyopencl as cl
@@ -94,6 +109,15 @@ class CLRuntime:
         cl.enqueue_fill_buffer(self.queue, buf, np.zeros(1, np.uint8), 0, buf.size)
         return buf
 
+    def fetch(self, buf, shape, dtype, finish=None) -> Deferred:
+        """Start copying a buffer to the host behind the work already queued; the result, waited for
+        when asked (``finish`` applied to the array), so the host can go on meanwhile."""
+        import pyopencl as cl
+
+        out = np.empty(shape, dtype)
+        event = cl.enqueue_copy(self.queue, out, buf, is_blocking=False) if out.nbytes else None
+        return Deferred(event, out, finish)
+
     def from_device(self, buf, shape, dtype) -> np.ndarray:
         import pyopencl as cl
 
@@ -101,6 +125,22 @@ class CLRuntime:
         if out.nbytes:
             cl.enqueue_copy(self.queue, out, buf)
         return out
+
+
+class Deferred:
+    """An array the device is still filling; :meth:`result` waits for it."""
+
+    def __init__(self, event, array: np.ndarray, finish=None):
+        self.event, self.array, self.finish = event, array, finish
+        self._done = False
+
+    def result(self):
+        if not self._done:
+            if self.event is not None:
+                self.event.wait()
+            self.array = self.finish(self.array) if self.finish else self.array
+            self._done = True
+        return self.array
 
 
 @cache

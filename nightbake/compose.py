@@ -78,10 +78,11 @@ def primary_rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def shade(device: DeviceScene, normals: np.ndarray, material: np.ndarray, mats: Materials, light: Lighting,
-          origin: np.ndarray, direction: np.ndarray, sky: float, ambient: float, depth: int = 0
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Luminance (k, 3) cd/m² seen along rays, and the hit distance (k,) (inf for sky)."""
-    t, prim, u, v = device.closest_hits(origin, direction, np.float32(1e7))
+          origin: np.ndarray, direction: np.ndarray, sky: float, ambient: float, depth: int = 0,
+          coherent: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance (k, 3) cd/m² seen along rays, and the hit distance (k,) (inf for sky); ``coherent``:
+    neighbouring rays travel alike (a camera's pixels in tiles)."""
+    t, prim, u, v = device.closest_hits(origin, direction, np.float32(1e7), coherent=coherent)
     t = t.astype(np.float64)
     p = origin + t[:, None] * direction
     out = np.zeros((len(t), 3))
@@ -119,6 +120,13 @@ def shade(device: DeviceScene, normals: np.ndarray, material: np.ndarray, mats: 
     return out, np.where(prim == PRIM_SKY, np.inf, t)
 
 
+def tile_order(height: int, width: int, tile: int = 4) -> np.ndarray:
+    """(H·W,) the row-major pixel indices in tile order: tile × tile blocks, row by row."""
+    r, c = np.divmod(np.arange(height * width), width)
+    key = ((r // tile) * -(-width // tile) + c // tile) * tile * tile + (r % tile) * tile + c % tile
+    return np.argsort(key, kind="stable")
+
+
 def draw_lamp_heads(image: np.ndarray, depth: np.ndarray, cam: Camera, lamp_pos: np.ndarray) -> None:
     """Paint visible luminaires as small emissive discs (in place; image (H, W, 3) cd/m²)."""
     if len(lamp_pos) == 0:
@@ -147,8 +155,11 @@ def render(cam: Camera, device: DeviceScene, normals: np.ndarray, material: np.n
            light: Lighting, lamp_pos: np.ndarray, sky: float, ambient: float) -> np.ndarray:
     """(H, W, 3) float32 luminance in cd/m², row 0 at the top of the picture."""
     eye, dirs = primary_rays(cam)
+    order = tile_order(cam.height, cam.width)  # 4 × 4 pixel tiles: the rays of a packet travel alike
     origin = np.broadcast_to(eye, dirs.shape)
-    lum, depth = shade(device, normals, material, mats, light, origin, dirs, sky, ambient)
+    lum, depth = np.empty((len(dirs), 3)), np.empty(len(dirs))
+    lum[order], depth[order] = shade(device, normals, material, mats, light, origin, dirs[order], sky, ambient,
+                                     coherent=True)
     image = lum.reshape(cam.height, cam.width, 3)
     draw_lamp_heads(image, depth.reshape(cam.height, cam.width), cam, lamp_pos)
     return image.astype(np.float32)

@@ -31,9 +31,10 @@ Bounds = tuple[float, float, float, float]
 
 
 def param(default: Any = dataclasses.MISSING, doc: str = "", *, unit: str = "", ge: float | None = None,
-          gt: float | None = None, le: float | None = None, lt: float | None = None) -> Any:
-    """A documented, range-checked configuration field."""
-    meta = {"doc": doc, "unit": unit, "ge": ge, "gt": gt, "le": le, "lt": lt}
+          gt: float | None = None, le: float | None = None, lt: float | None = None,
+          choices: tuple[str, ...] | None = None) -> Any:
+    """A documented, range-checked configuration field (``choices``: the values a string may take)."""
+    meta = {"doc": doc, "unit": unit, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
     if default is dataclasses.MISSING:
         return field(metadata=meta)
     if isinstance(default, (list, tuple)):
@@ -89,6 +90,10 @@ class AerialTable:
     texel_m: float = param(0.5, "Texel size of the aerial light map L", unit="m", gt=0.0)
     r_max_m: float = param(30.0, "Influence radius of a lamp (horizontal), in L and photon maps alike",
                            unit="m", gt=0.0)
+    facade_model: str = param("unoccluded", "Facade light of the lamps never traced: `unoccluded` (exact "
+                                            "E = I cos θ / d² on every facade texel within reach, no shadows) or "
+                                            "`paper` (L below the point, dimmed with height)",
+                              choices=("unoccluded", "paper"))
 
 
 @dataclass(frozen=True)
@@ -100,6 +105,11 @@ class PhotonsTable:
     diffuse_bounces: int = param(0, "Diffuse bounces after the first hit (paper: 0)", ge=0, le=16)
     specular_depth: int = param(4, "Most glass reflections one photon may take", ge=0, le=32)
     seed: int = param(1, "Seed of the counter-based random numbers", ge=0, lt=2**32)
+    direct: str = param("gather", "Estimator of a traced lamp's direct light: `gather` (each texel asks the lamp: "
+                                  "exact shadows, no noise) or `photons` (the paper's photon splat)",
+                        choices=("gather", "photons"))
+    gather_samples: int = param(4, "Sub-texel points per texel of the gather (a square number: 1, 4, 9, 16, ...)",
+                                ge=1, le=256)
 
 
 @dataclass(frozen=True)
@@ -271,6 +281,8 @@ def _coerce(value: Any, hint: Any, meta: dict, where: str, file: Path, line: int
     if hint is str:
         if not isinstance(value, str):
             fail("expected a string")
+        if meta.get("choices") and value not in meta["choices"]:
+            fail(f"choose one of {', '.join(repr(c) for c in meta['choices'])}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -307,6 +319,9 @@ def _cross_checks(scene: Scene, file: Path, text: str) -> None:
             f"[improve] texel_m ({scene.improve.texel_m}) must be a power-of-two multiple of "
             f"[photons] floor_texel_m ({scene.photons.floor_texel_m}) so that photon maps mip down onto it",
             file, _line_of(text, "improve", "texel_m"))
+    if math.isqrt(scene.photons.gather_samples) ** 2 != scene.photons.gather_samples:
+        raise NightbakeError(f"[photons] gather_samples = {scene.photons.gather_samples} must be a square number "
+                             "(1, 4, 9, 16, ...)", file, _line_of(text, "photons", "gather_samples"))
     if scene.photons.splat_radius_m >= scene.aerial.r_max_m:
         raise NightbakeError("[photons] splat_radius_m must be smaller than [aerial] r_max_m", file,
                              _line_of(text, "photons", "splat_radius_m"))

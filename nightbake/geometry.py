@@ -32,7 +32,7 @@ class Buildings:
     side: np.ndarray       # (n,) uint8: EXTERIOR or INTERIOR
     block_names: tuple[str, ...]
     footprints: tuple      # per block, a shapely (Multi)Polygon in local xy
-    dropped: int = 0       # degenerate (zero-area) triangles removed at load
+    dropped: int = 0       # degenerate (zero-area) and repeated triangles removed at load
 
     def __len__(self) -> int:
         return len(self.triangles)
@@ -120,6 +120,15 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     keep = area2 > 2 * MIN_AREA_M2
     dropped = int((~keep).sum())
     tri, n, area2, part = tri[keep], n[keep], area2[keep], part[keep]
+    # a triangle given twice is one surface: light gathered on both copies would count it twice
+    r = np.round(tri, 5)
+    order = np.lexsort((r[..., 2], r[..., 1], r[..., 0]), axis=-1)  # corners in one order, whatever the winding
+    _, first = np.unique(np.take_along_axis(r, order[..., None], axis=1).reshape(len(r), 9), axis=0,
+                         return_index=True)
+    unique = np.zeros(len(tri), bool)
+    unique[first] = True
+    dropped += int((~unique).sum())
+    tri, n, area2, part = tri[unique], n[unique], area2[unique], part[unique]
     if len(tri) == 0:
         return Buildings.empty()
     normals = n / area2[:, None]

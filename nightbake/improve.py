@@ -164,3 +164,19 @@ def remaining_aerial(L: np.ndarray, grid: Grid, lamps: Lamps, aerial_ids: set[st
             continue
         out[r0:r1, c0:c1] = aerial_map(remaining, grid, r_max, rows=slice(r0, r1), cols=slice(c0, c1))
     return out
+
+
+def remaining_facades(base: np.ndarray | None, texels, lamps: Lamps, aerial_ids: set[str], new_ids: list[str] | None,
+                      r_max: float) -> np.ndarray:
+    """The facade twin of L for the lamps in ``aerial_ids`` only: all of it (``new_ids`` None), or
+    ``base`` re-baked on the blocks the newly computed lamps ``new_ids`` light (the same texels a
+    whole bake gives, bit for bit)."""
+    from nightbake.bake import facade_map
+
+    keep = np.array([i in aerial_ids for i in lamps.ids], bool)
+    remaining = lamps.subset(np.flatnonzero(keep))
+    if new_ids is None:
+        return facade_map(remaining, texels, r_max)
+    rows = [texels.lit_blocks(lamps, lamps.index_of(i), r_max) for i in new_ids]
+    rows = np.unique(np.concatenate(rows + [np.zeros(0, np.int64)]))
+    return facade_map(remaining, texels, r_max, rows=rows, base=base)

@@ -1,8 +1,8 @@
 """Where illuminance comes from when a view or a measurement asks for it.
 
-:class:`AerialLighting` answers from the aerial light map L alone (floor) and
-the paper's facade approximation (walls and roofs: L below the point, dimmed
-with height).
+:class:`AerialLighting` answers from the aerial light map L (floor) and its
+facade twin (or the paper's facade approximation: L below the point, dimmed
+with height); :class:`TotalLighting` adds the improved maps I and the cache.
 """
 
 from __future__ import annotations
@@ -17,17 +17,24 @@ from nightbake.raster import Grid
 
 @dataclass(frozen=True)
 class AerialLighting:
+    """The light of the lamps never computed: L on the floor; on facades its twin (the lamps'
+    unoccluded illuminance per facade texel, ``facades``) or, without it, the paper's approximation."""
+
     L: np.ndarray          # (H, W) float32 lux
     grid: Grid
     lamp_height: float     # typical mounting height, m (facade dimming)
     triangles: np.ndarray  # (n, 3, 3) building triangles
     normals: np.ndarray    # (n, 3)
+    facades: np.ndarray | None = None  # (T,) float32 lux over the flat atlas array
+    atlases: object = None             # AtlasSet, with ``facades``
 
     def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return self.grid.sample(self.L, x, y).astype(np.float64)
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
-        # read L a step in front of the wall, on the lit side
+        if self.facades is not None:
+            return self.atlases.lookup(self.facades, tri, u, v)
+        # the paper: L read a step in front of the wall, on the lit side, dimmed with height
         q = p[:, :2] + 0.1 * self.normals[tri, :2]
         return self.floor(q[:, 0], q[:, 1]) * facade_factor(p[:, 2], self.lamp_height)
 

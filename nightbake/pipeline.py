@@ -103,6 +103,46 @@ class Workspace:
 
     # ------------------------------------------------------------------ photons
     @cached_property
+    def facade_texels(self):
+        from nightbake.facades import FacadeTexels
+
+        return FacadeTexels(self.prepared.buildings, self.prepared.atlases)
+
+    @property
+    def unoccluded_facades(self) -> bool:
+        """Whether untraced lamps light the facades with the facade twin of L (else the paper's dimming)."""
+        return self.scene.aerial.facade_model == "unoccluded" and self.prepared.atlases.n_texels > 0
+
+    def facade_names(self, prefix: str) -> list[str]:
+        return [f"{prefix}_{a}" for a in range(self.prepared.atlases.n_atlases)]
+
+    def save_facades(self, prefix: str, folder: str, flat: np.ndarray, **info) -> None:
+        """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr``."""
+        a = self.prepared.atlases
+        for k in range(a.n_atlases):
+            self.save_exr(f"{prefix}_{k}", f"{folder}/facade_{k}.exr", a.image(flat, k), "lux", atlas=k, **info)
+
+    def load_facades(self, prefix: str) -> np.ndarray:
+        """The flat (T,) float32 facade map saved by :meth:`save_facades`."""
+        a = self.prepared.atlases
+        out = np.zeros(a.n_texels, np.float32)
+        for k, name in enumerate(self.facade_names(prefix)):
+            out[a.offset[k]:a.offset[k + 1]] = read_exr(self._need(name)).ravel()
+        return out
+
+    def aerial_lighting(self, remaining: bool = True) -> AerialLighting:
+        """L and the facade light of the lamps never computed (``remaining``), or of every lamp."""
+        b = self.prepared.buildings
+        rem = self.manifest.output_path("L_remaining")
+        use_rem = remaining and rem is not None and rem.is_file()
+        L = read_exr(rem) if use_rem else self.load_L()
+        facades = None
+        if self.unoccluded_facades:
+            facades = self.load_facades("L_facade_remaining" if use_rem else "L_facade")
+        return AerialLighting(L, self.aerial_grid(), self.typical_lamp_height(), b.triangles, b.normals, facades,
+                              self.prepared.atlases)
+
+    @cached_property
     def trace_settings(self):
         from nightbake.trace import TraceSettings
 
@@ -119,7 +159,7 @@ class Workspace:
         if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
             albedo = (np.ascontiguousarray(m.floor_image @ REC709.astype(np.float32)), m.floor_grid)
         return PhotonTracer(b, self.prepared.atlases, self.device, self.trace_settings, albedo, m.floor_albedo,
-                            m.facade_albedo, m.roof_albedo, m.glass_ior)
+                            m.facade_albedo, m.roof_albedo, m.glass_ior, self.facade_texels)
 
     @cached_property
     def cache(self):
@@ -136,7 +176,7 @@ class Workspace:
         if len(misses) > self.scene.cache.capacity_lamps:
             self.report.warn(f"{len(misses)} lamps to trace but the cache holds {self.scene.cache.capacity_lamps}: "
                              "the least recently used leave it (for I) as they are traced")
-        regions = []
+        regions, new_ids = [], []
         if misses:
             lamps = self.lamps.subset([self.lamps.index_of(i) for i in misses])
             n_ph = self.trace_settings.photons
@@ -153,13 +193,14 @@ class Workspace:
                         self.manifest.data["improved"]["lamps"].append(result.lamp_id)
                         in_improved.add(result.lamp_id)
                         regions.append(result.floor_grid)
+                        new_ids.append(result.lamp_id)
                     done += 1
                     up(done)
                 seconds = time.perf_counter() - t0
             self.report.info(f"  traced {len(misses)} lamps in {seconds:.2f} s "
                              f"({len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s)")
         self.cache.flush()
-        wrote = self._save_improved(regions)
+        wrote = self._save_improved(regions, new_ids)
         return {"requested": len(ids), "hits": len(hits), "traced": len(misses), "improved": wrote}
 
     def built(self, grid: Grid) -> np.ndarray:
@@ -169,7 +210,7 @@ class Workspace:
             xs, ys = grid.centres()
             return self.prepared.buildings.inside(xs[None, :], ys[:, None]).astype(np.uint8)
         side = max(grid.width, grid.height)
-        return self.tracer.masks.slot(*off, side)[0][:grid.height, :grid.width]
+        return self.tracer.masks.slot(*off, side, normaliser=False)[0][:grid.height, :grid.width]
 
     # ------------------------------------------------------------------ improved maps (push-pull)
     def _improved_key(self) -> str:
@@ -201,10 +242,11 @@ class Workspace:
             self.manifest.data["improved"]["lamps"].append(lamp_id)
         return maps
 
-    def _save_improved(self, regions: list) -> bool:
-        """Write I and L of the remaining lamps where they changed; record every lamp's state.
-        Returns whether anything was written."""
-        from nightbake.improve import remaining_aerial
+    def _save_improved(self, regions: list, new_ids: list[str] = ()) -> bool:
+        """Write I and L of the remaining lamps (floor and facades) where they changed; record every
+        lamp's state. ``regions``: the floor slots, ``new_ids``: the lamps newly computed. Returns
+        whether anything was written."""
+        from nightbake.improve import remaining_aerial, remaining_facades
 
         imp = self.improved  # (creates the manifest's record when I starts anew)
         rec = self.manifest.data["improved"]
@@ -237,6 +279,21 @@ class Workspace:
                 self.save_exr("L_remaining", "aerial_L_remaining.exr", L_rem, "lux", grid, lamps=len(aerial_ids))
                 rec["L_base"] = L_hash
                 wrote = True
+        if self.unoccluded_facades and self.manifest.outputs_intact(self.facade_names("L_facade")):
+            LF_hash = sha256_json(self.manifest.output_hashes(self.facade_names("L_facade")))
+            aerial_ids = set(self.lamps.ids) - computed
+            r_max = self.scene.aerial.r_max_m
+            if rec.get("LF_base") != LF_hash or not self.manifest.outputs_intact(self.facade_names("L_facade_remaining")):
+                LF_rem = remaining_facades(None, self.facade_texels, self.lamps, aerial_ids, None, r_max)
+            elif new_ids:
+                LF_rem = remaining_facades(self.load_facades("L_facade_remaining"), self.facade_texels, self.lamps,
+                                           aerial_ids, new_ids, r_max)
+            else:
+                LF_rem = None
+            if LF_rem is not None:
+                self.save_facades("L_facade_remaining", "aerial_facades_remaining", LF_rem, lamps=len(aerial_ids))
+                rec["LF_base"] = LF_hash
+                wrote = True
         states = self.manifest.data["lamps"]
         cached = set(self.cache.cached)
         for i in self.lamps.ids:
@@ -248,10 +305,7 @@ class Workspace:
         """The lighting compose and measure use: E_total, with the cache for close views."""
         from nightbake.lighting import TotalLighting
 
-        b = self.prepared.buildings
-        rem = self.manifest.output_path("L_remaining")
-        L = read_exr(rem) if rem is not None and rem.is_file() else self.load_L()
-        aerial = AerialLighting(L, self.aerial_grid(), self.typical_lamp_height(), b.triangles, b.normals)
+        aerial = self.aerial_lighting()
         if not close:  # far views: L and I, as the paper's aerial approach
             return TotalLighting.build(aerial, self.improved, [], np.zeros(self.prepared.atlases.n_texels, np.float32),
                                        self.scene.improve.texel_m)
@@ -325,7 +379,7 @@ def run_preprocess(ws: Workspace) -> None:
             ws.save_exr("floor_albedo", "floor_albedo.exr", image, "reflectance (linear)", grid)
         prepared = preprocess.prepare_geometry(s, ws.lamps)
         if prepared.buildings.dropped:
-            ws.report.warn(f"{prepared.buildings.dropped} degenerate (zero-area) triangles dropped "
+            ws.report.warn(f"{prepared.buildings.dropped} degenerate (zero-area) or repeated triangles dropped "
                            f"from {s.buildings.mesh}")
         path = ws.out / "prepared.npz"
         with atomic_path(path) as tmp:
@@ -348,14 +402,19 @@ def run_bake(ws: Workspace) -> None:
            "aerial": ws.manifest.data["parameters"]["aerial"], "default_profile": s.lamps.default_profile,
            "prepared": ws.manifest.output_hashes(["prepared"]), "improve_texel": s.improve.texel_m}
 
+    facades = ws.facade_names("L_facade") if ws.unoccluded_facades else []
+
     def work() -> None:
         grid = ws.aerial_grid()
         with ws.report.bar(f"aerial map L, {len(ws.lamps)} lamps, {grid.width}×{grid.height}", grid.height) as up:
             L = bake.aerial_map(ws.lamps, grid, s.aerial.r_max_m, progress=lambda d, t: up(d))
         ws.save_exr("L", "aerial_L.exr", L, "lux", grid, lamps=len(ws.lamps))
+        if facades:  # the facade twin of L: every lamp's unoccluded light on every facade texel in its reach
+            ws.save_facades("L_facade", "aerial_facades",
+                            bake.facade_map(ws.lamps, ws.facade_texels, s.aerial.r_max_m), lamps=len(ws.lamps))
         ws.manifest.data["lamps"] = {i: {"state": "aerial"} for i in ws.lamps.ids}
 
-    ws.run_stage("bake", key, ["L"], work)
+    ws.run_stage("bake", key, ["L"] + facades, work)
 
 
 def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_only: bool = False) -> Path:
@@ -371,14 +430,14 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
     state = {"cache": ws.cache.cached, "improved": ws.manifest.data.get("improved", {}).get("lamps", [])}
     key = {"camera": sha256_file(Path(camera_file)), "compose": ws.manifest.data["parameters"]["compose"],
            "materials": [ws.manifest.data["parameters"].get(t) for t in ("floor", "buildings")],
-           "upstream": ws.manifest.output_hashes(["prepared", "L", "L_remaining", "I_floor", "floor_albedo"]),
+           "upstream": ws.manifest.output_hashes(["prepared", "L", "L_remaining", "I_floor", "floor_albedo"]
+                                                 + ws.facade_names("L_facade") + ws.facade_names("L_facade_remaining")),
            "state": None if aerial_only else state, "close": close, "aerial_only": aerial_only}
     names = [f"view:{name}:exr", f"view:{name}:png"]
 
     def work() -> None:
         if aerial_only:
-            b = ws.prepared.buildings
-            light = AerialLighting(ws.load_L(), ws.aerial_grid(), ws.typical_lamp_height(), b.triangles, b.normals)
+            light = ws.aerial_lighting(remaining=False)
             sources = {"aerial": list(ws.lamps.ids), "improved": [], "cached": []}
         else:
             light = ws.lighting(close)

@@ -24,22 +24,26 @@ import math
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from nightbake.atlas import AtlasSet
-from nightbake.cl import runtime
+from nightbake.cl import Deferred, runtime
+from nightbake.facades import FacadeTexels
 from nightbake.config import PhotonsTable
-from nightbake.geometry import Buildings
+from nightbake.geometry import GLASS, Buildings
 from nightbake.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
 from nightbake.raster import Grid
+from nightbake.shadows import MAX_EDGES, TILE as SHADOW_TILE, Receivers, TriangleGrid, bin_tiles, shadow_polygons
 
-LEDGER = ("emitted", "absorbed", "escaped", "outside", "bounced", "stored")  # + 2 counts in the kernel
+LEDGER = ("emitted", "absorbed", "escaped", "outside", "bounced", "stored", "direct")  # + 2 counts in the kernel
 LEDGER_GROUP = 4096      # photons per partial sum of the ledger on the device
 CHUNK = 1 << 20          # photons of one lamp traced together; fixed, so results never depend on it
 BATCH_PHOTONS = 1 << 21  # photons per kernel launch (several lamps share a launch)
 HEADROOM = 2.0**61       # integer sums stay below 2^63 with a factor 4 to spare
+GROUP_LAMPS = 32         # lamps computed together when photons do not set the group size
 
 
 @dataclass(frozen=True)
@@ -55,11 +59,13 @@ class TraceSettings:
     seed: int
     r_max_m: float
     improve_texel_m: float
+    direct: str = "gather"     # "gather" (per texel) or "photons" (the paper's estimator)
+    gather_samples: int = 4    # sub-texel points per texel of the gather (a square number)
 
     @classmethod
     def from_tables(cls, p: PhotonsTable, r_max: float, improve_texel: float) -> TraceSettings:
         return cls(p.per_lamp, p.floor_texel_m, p.facade_texel_m, p.splat_radius_m, p.diffuse_bounces,
-                   p.specular_depth, p.seed, r_max, improve_texel)
+                   p.specular_depth, p.seed, r_max, improve_texel, p.direct, p.gather_samples)
 
     @property
     def margin_m(self) -> float:
@@ -87,6 +93,91 @@ class TraceSettings:
         return np.floor((np.asarray(xy, np.float64) - self.r_max_m - self.margin_m) / t) * t
 
 
+def gather_pattern(n: int) -> np.ndarray:
+    """(n, 2) float32 sub-texel points of the gather, in texel units: one point in each cell of a
+    k × k grid (n = k²), sheared so that no two points share a row or a column of the n × n grid
+    (a rotated grid): straight shadow edges of any direction, axis-aligned ones included, cut the
+    points in n + 1 ways, not k + 1. k = 1 is the texel centre."""
+    k = math.isqrt(n)
+    if k * k != n:
+        raise ValueError(f"gather_samples = {n} is not a square number")
+    i, j = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+    x = (i + (j + 0.5) / k) / k
+    y = (j + (k - 1 - i + 0.5) / k) / k
+    return np.stack([x.ravel(), y.ravel()], axis=1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class FacadeLayout:
+    """Where a group of lamps keeps its facade maps: for lamp i, the texel rectangles of the charts
+    in its reach, one after another (``chart_local[i, c]``: start of chart c's rectangle, -1 when
+    out of reach), lamp after lamp (lamp i's texels start at ``start[i]``)."""
+
+    chart_local: np.ndarray  # (n_lamps, n_charts) int64
+    reach: tuple             # per lamp, the chart indices in reach
+    start: np.ndarray        # (n_lamps + 1,) int64
+
+    @property
+    def size(self) -> int:
+        return int(self.start[-1])
+
+    @property
+    def n_charts(self) -> int:
+        return self.chart_local.shape[1]
+
+    @classmethod
+    def of(cls, tracer: PhotonTracer, lamps: Lamps) -> FacadeLayout:
+        """The charts in each lamp's reach (photons may land on any of them: bounces, glass)."""
+        tx, r_max = tracer.texels, tracer.s.r_max_m
+        rects = tx.atlases.chart_rect
+        nl = len(lamps)
+        local = np.full((nl, max(len(rects), 1)), -1, np.int64)
+        reach = tuple(tx.charts_in_reach(lamps.position[i, :2], r_max) for i in range(nl))
+        start = np.zeros(nl + 1, np.int64)
+        for i, charts in enumerate(reach):
+            sizes = rects[charts, 3].astype(np.int64) * rects[charts, 4]
+            local[i, charts] = start[i] + np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+            start[i + 1] = start[i] + int(sizes.sum())
+        return cls(local, reach, start)
+
+    def lamp_of_texel(self, per_lamp: np.ndarray) -> np.ndarray:
+        """(size,) a per-lamp value spread over each lamp's texels."""
+        return np.repeat(per_lamp, np.diff(self.start)) if self.size else np.zeros(1)
+
+    def sparse(self, a: AtlasSet, values: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Each lamp's nonzero facade texels as (flat atlas index (k,) int64, lux (k,) float32)."""
+        nz = np.flatnonzero(values[:self.size])
+        lamp = np.searchsorted(self.start, nz, side="right") - 1
+        # the (lamp, chart) rectangles lie one after another: which one holds each texel
+        pair_lamp = np.concatenate([np.full(len(c), i) for i, c in enumerate(self.reach)] + [np.zeros(0, np.int64)])
+        pair_chart = np.concatenate(list(self.reach) + [np.zeros(0, np.int64)]).astype(np.int64)
+        first = self.chart_local[pair_lamp, pair_chart]
+        k = np.searchsorted(first, nz, side="right") - 1
+        c = pair_chart[k]
+        at, rx, ry, rw = (a.chart_rect[c, j].astype(np.int64) for j in range(4))
+        off = nz - first[k]
+        idx = a.offset[at] + (ry + off // rw) * a.width[at].astype(np.int64) + rx + off % rw
+        val = values[nz].astype(np.float64)
+        # a photon may land in another chart's rectangle: sum each lamp's entries per texel
+        order = np.lexsort((idx, lamp))
+        lamp, idx, val = lamp[order], idx[order], val[order]
+        starts = np.flatnonzero(np.concatenate([[True], (lamp[1:] != lamp[:-1]) | (idx[1:] != idx[:-1])])) \
+            if len(idx) else np.zeros(0, np.int64)
+        val = np.add.reduceat(val, starts) if len(starts) else val
+        lamp, idx = lamp[starts], idx[starts]
+        cut = np.searchsorted(lamp, np.arange(len(self.reach) + 1))
+        return [(idx[cut[i]:cut[i + 1]], val[cut[i]:cut[i + 1]].astype(np.float32)) for i in range(len(self.reach))]
+
+
+def merge_sparse(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Two sparse facade maps summed: (flat texels, lux), each texel once, sorted."""
+    idx = np.concatenate([a[0], b[0]])
+    if not len(idx):
+        return idx, np.zeros(0, np.float32)
+    idx, inv = np.unique(idx, return_inverse=True)
+    return idx, np.bincount(inv, weights=np.concatenate([a[1], b[1]]).astype(np.float64)).astype(np.float32)
+
+
 @dataclass
 class LampPhotons:
     """The accurate solution of one lamp."""
@@ -103,8 +194,9 @@ class FloorMasks:
     """Free-floor masks and splat normalisers of the global floor-texel grid, in cached tiles.
 
     Tile (i, j) holds texels [i·TILE, (i+1)·TILE) × [j·TILE, ...) of the grid whose texel
-    (a, b) has its centre at ((a + ½) t, (b + ½) t). Least recently used tiles are dropped,
-    so memory stays bounded on any city.
+    (a, b) has its centre at ((a + ½) t, (b + ½) t), with a border of R texels (the splat's
+    reach) for the normalisers, which are made only when photons are splatted. Least recently
+    used tiles are dropped, so memory stays bounded on any city.
     """
 
     TILE = 128
@@ -114,7 +206,8 @@ class FloorMasks:
         s = tracer.s
         self.texel, self.R = s.floor_texel_m, s.splat_texels
         self.kr2 = 1.0 / (s.splat_radius_m / s.floor_texel_m) ** 2
-        self.tiles: OrderedDict = OrderedDict()
+        self.tiles: OrderedDict = OrderedDict()  # key → bordered mask (T + 2R)², uint8
+        self.norms: OrderedDict = OrderedDict()  # key → normaliser T², float32
 
     def _compute(self, keys: list[tuple[int, int]]) -> None:
         rt, T, R = self.tr.rt, self.TILE, self.R
@@ -122,46 +215,67 @@ class FloorMasks:
         if not keys:
             return
         if self.tr.dev.n_nodes == 0:  # an empty floor: nothing is inside a building
-            k = np.arange(-R, R + 1)
-            full = np.maximum(0.0, 1.0 - (k[:, None] ** 2 + k[None, :] ** 2) * self.kr2).sum()
             for key in keys:
-                self.tiles[key] = (np.zeros((T, T), np.uint8), np.full((T, T), full, np.float32))
+                self.tiles[key] = np.zeros((side, side), np.uint8)
             return
         regions = np.array([(i * T - R, j * T - R) for i, j in keys], np.int32)
         n = len(keys)
         mask = rt.empty((n, side, side), np.uint8)
-        norm = rt.empty((n, T, T), np.float32)
-        rt.kernel("photons", "floor_mask")(rt.queue, (side, side, n), None, np.int32(n), np.int32(side),
-                                           rt.to_device(regions), np.float32(self.texel), self.tr.dev.nodes,
-                                           self.tr.dev.tris, np.int32(self.tr.dev.n_nodes), self.tr.tri_normal,
-                                           np.float32(self.tr.z_top), mask)
-        rt.kernel("photons", "floor_normaliser")(rt.queue, (T, T, n), None, np.int32(n), np.int32(side),
-                                                 np.int32(R), np.float32(self.kr2), mask, norm)
+        blocks = -(-side // 4)
+        rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
+                  rt.to_device(regions), np.float32(self.texel), self.tr.dev.nodes, self.tr.dev.tris,
+                  np.int32(self.tr.dev.n_nodes), self.tr.tri_normal, np.float32(self.tr.z_top), mask)
         m = rt.from_device(mask, (n, side, side), np.uint8)
+        for k, key in enumerate(keys):
+            self.tiles[key] = m[k]
+
+    def _normalise(self, keys: list[tuple[int, int]]) -> None:
+        rt, T, R = self.tr.rt, self.TILE, self.R
+        if not keys:
+            return
+        side = T + 2 * R
+        n = len(keys)
+        norm = rt.empty((n, T, T), np.float32)
+        rt.launch(rt.kernel("photons", "floor_normaliser"), (T, T, n), np.int32(n), np.int32(side), np.int32(R),
+                  np.float32(self.kr2), rt.to_device(np.stack([self.tiles[k] for k in keys])), norm)
         nm = rt.from_device(norm, (n, T, T), np.float32)
         for k, key in enumerate(keys):
-            self.tiles[key] = (np.ascontiguousarray(m[k, R:R + T, R:R + T]), nm[k])
+            self.norms[key] = nm[k]
 
-    def slot(self, ix: int, iy: int, side: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mask (1 = inside a building) and normaliser of texels [ix, ix+side) × [iy, iy+side)."""
-        T = self.TILE
+    def slot(self, ix: int, iy: int, side: int, normaliser: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Mask (1 = inside a building) and (if asked) normaliser of texels [ix, ix+side) × [iy, iy+side)."""
+        T, R = self.TILE, self.R
         tx = range(ix // T, (ix + side - 1) // T + 1)
         ty = range(iy // T, (iy + side - 1) // T + 1)
         keys = [(i, j) for j in ty for i in tx]
         self._compute([k for k in keys if k not in self.tiles])
-        for k in keys:
-            self.tiles.move_to_end(k)
+        if normaliser:
+            self._normalise([k for k in keys if k not in self.norms])
         mask = np.empty((len(ty) * T, len(tx) * T), np.uint8)
-        norm = np.empty((len(ty) * T, len(tx) * T), np.float32)
+        norm = np.empty((len(ty) * T, len(tx) * T), np.float32) if normaliser else None
         for a, j in enumerate(ty):
             for b, i in enumerate(tx):
-                mk, nm = self.tiles[(i, j)]
-                mask[a * T:(a + 1) * T, b * T:(b + 1) * T] = mk
-                norm[a * T:(a + 1) * T, b * T:(b + 1) * T] = nm
-        while len(self.tiles) > self.capacity:
-            self.tiles.popitem(last=False)
+                self.tiles.move_to_end((i, j))
+                mask[a * T:(a + 1) * T, b * T:(b + 1) * T] = self.tiles[(i, j)][R:R + T, R:R + T]
+                if normaliser:
+                    self.norms.move_to_end((i, j))
+                    norm[a * T:(a + 1) * T, b * T:(b + 1) * T] = self.norms[(i, j)]
+        for cache in (self.tiles, self.norms):
+            while len(cache) > self.capacity:
+                cache.popitem(last=False)
         oy, ox = iy - ty[0] * T, ix - tx[0] * T
-        return mask[oy:oy + side, ox:ox + side], norm[oy:oy + side, ox:ox + side]
+        return mask[oy:oy + side, ox:ox + side], None if norm is None else norm[oy:oy + side, ox:ox + side]
+
+    def state(self, ix: int, iy: int, side: int) -> np.ndarray:
+        """(side, side) uint8 for the gather: 0 free floor, 1 under a building (the mask), 2 free
+        floor with a building texel among its eight neighbours (its sub-texel points are checked)."""
+        mask = self.slot(ix - 1, iy - 1, side + 2, normaliser=False)[0]
+        near = np.zeros((side, side), bool)
+        for dy in range(3):
+            for dx in range(3):
+                near |= mask[dy:dy + side, dx:dx + side] > 0
+        inner = mask[1:-1, 1:-1] > 0
+        return np.where(inner, 1, np.where(near, 2, 0)).astype(np.uint8)
 
 
 class PhotonTracer:
@@ -169,31 +283,28 @@ class PhotonTracer:
 
     def __init__(self, buildings: Buildings, atlases: AtlasSet, device, settings: TraceSettings,
                  albedo: tuple[np.ndarray, Grid] | None = None, floor_albedo: float = 0.2,
-                 facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5):
+                 facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5,
+                 texels: FacadeTexels | None = None):
         self.b, self.atlases, self.dev, self.s = buildings, atlases, device, settings
         self.rt = runtime()
         rt = self.rt
-        nrm = np.zeros((max(len(buildings), 1), 4), np.float32)
-        if len(buildings):
-            nrm[:, :3] = buildings.normals
-            nrm[:, 3] = buildings.material.astype(np.int32).view(np.float32)
-        self.tri_normal = rt.to_device(nrm)
+        self.texels = texels if texels is not None else FacadeTexels(buildings, atlases)
+        self.tri_normal = self.texels.tri_normal
         a = atlases
-        width, offset, chart = (rt.to_device(x) for x in (a.width.astype(np.int32), a.offset[:-1].astype(np.int64),
-                                                            a.chart.astype(np.int32)))
+        width, offset, chart = self.texels.width, self.texels.offset, self.texels.chart
         # the facade splat's normalisers, once per scene (chart-aware kernel sums)
         r_t = settings.splat_radius_m / settings.facade_texel_m
         self.facade_kernel = (math.ceil(r_t), 1.0 / r_t**2)
         norm = rt.empty((max(a.n_texels, 1),), np.float32)
         if a.n_texels:
             texel_atlas = np.repeat(np.arange(a.n_atlases, dtype=np.int32), np.diff(a.offset))
-            rt.kernel("photons", "facade_normaliser")(
-                rt.queue, (a.n_texels,), None, np.int64(a.n_texels), rt.to_device(texel_atlas), width,
+            rt.launch(rt.kernel("photons", "facade_normaliser"), (a.n_texels,), np.int64(a.n_texels), rt.to_device(texel_atlas), width,
                 rt.to_device(a.height.astype(np.int32)), offset, chart, np.int32(self.facade_kernel[0]),
                 np.float32(self.facade_kernel[1]), norm)
         self.atlas_bufs = [rt.to_device(a.tri_uv.astype(np.float32).ravel()), rt.to_device(a.tri_chart.astype(np.int32)),
                            rt.to_device(a.tri_texel_area.astype(np.float32)), width, offset, chart,
-                           rt.to_device(a.chart_rect.astype(np.int32).ravel()), norm]
+                           self.texels.chart_rect, norm]
+        self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
         if albedo is not None:
             img, g = albedo
             self.albedo = (rt.to_device(img.astype(np.float32)), g.x0, g.y0, g.texel, g.texel_y, g.width, g.height)
@@ -202,17 +313,16 @@ class PhotonTracer:
         self.materials = (floor_albedo, facade_albedo, roof_albedo, glass_ior)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
         self.masks = FloorMasks(self)
+        self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
+
+    @property
+    def traces_photons(self) -> bool:
+        """Photons are traced only for what the scene needs: all light when they are the direct
+        estimator, else glass reflections and diffuse bounces (none in a scene without either)."""
+        s = self.s
+        return s.direct == "photons" or s.diffuse_bounces > 0 or self.has_glass
 
     # ------------------------------------------------------------------ per-lamp setup
-    def charts_in_reach(self, xy: np.ndarray) -> np.ndarray:
-        """Indices of the charts whose triangles come within r_max of the lamp (horizontally)."""
-        bb = self.atlases.chart_box
-        if not len(bb):
-            return np.zeros(0, np.int64)
-        dx = np.maximum(np.maximum(bb[:, 0] - xy[0], xy[0] - bb[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
-        return np.flatnonzero(dx * dx + dy * dy <= self.s.r_max_m**2)
-
     @staticmethod
     def max_weight_ratio(lamps: Lamps) -> np.ndarray:
         """(n,) bound on I/pdf over directions (a photon carries at most flux/N times this)."""
@@ -231,21 +341,140 @@ class PhotonTracer:
         return ratio[lamps.profile_index] * 1.01
 
     # ------------------------------------------------------------------ tracing
-    def trace(self, lamps: Lamps, progress: Callable[[int], None] | None = None) -> Iterator[LampPhotons]:
-        """Trace every lamp of ``lamps``; yields one result per lamp, in order."""
-        per_batch = max(1, BATCH_PHOTONS // max(self.s.photons, 1))
-        for start in range(0, len(lamps), per_batch):
-            idx = np.arange(start, min(len(lamps), start + per_batch))
-            yield from self._trace_group(lamps.subset(idx))
-            if progress:
-                progress(len(idx))
+    def lamps_per_group(self) -> int:
+        """Lamps computed together: enough photons for a full launch, at most GROUP_LAMPS."""
+        if not self.traces_photons:
+            return GROUP_LAMPS
+        return max(1, min(GROUP_LAMPS, BATCH_PHOTONS // max(self.s.photons, 1)))
 
-    def _trace_group(self, lamps: Lamps) -> Iterator[LampPhotons]:
+    def trace(self, lamps: Lamps, progress: Callable[[int], None] | None = None) -> Iterator[LampPhotons]:
+        """The accurate solution of every lamp of ``lamps``; yields one result per lamp, in order.
+
+        Lamps go in groups; the host prepares a group (shadow polygons, blocks) while the device
+        computes the one before."""
+        per_group = self.lamps_per_group()
+        pending = None
+        for start in range(0, len(lamps) + per_group, per_group):
+            idx = np.arange(start, min(len(lamps), start + per_group))
+            job = self._start_group(lamps.subset(idx)) if len(idx) else None
+            if pending is not None:
+                yield from self._finish_group(*pending)
+                if progress:
+                    progress(len(pending[0]))
+            pending = job
+            if job is None:
+                break
+
+    def _start_group(self, lamps: Lamps) -> tuple:
+        """Queue a group's work: the gathers run on the device behind whatever is queued (the host goes
+        on), photons are traced at once. Returns what :meth:`_finish_group` needs."""
+        s = self.s
+        origin = s.slot_origin(lamps.position[:, :2])
+        slot_idx = np.rint(origin / s.floor_texel_m).astype(np.int64)
+        gather = (self._gather_floor(lamps, slot_idx), self._gather_facade(lamps)) if s.direct == "gather" else None
+        photons = None
+        if self.traces_photons:
+            layout = FacadeLayout.of(self, lamps)
+            photons = (layout, *self._photons(lamps, slot_idx, layout, store_direct=s.direct == "photons"))
+        return lamps, origin, gather, photons
+
+    def _finish_group(self, lamps: Lamps, origin: np.ndarray, gather, photons) -> Iterator[LampPhotons]:
+        s = self.s
+        nl, side = len(lamps), s.slot_side
+        area = s.floor_texel_m**2
+        floor = np.zeros((nl, side, side), np.float32)
+        facades = [(np.zeros(0, np.int64), np.zeros(0, np.float32))] * nl  # per lamp: flat texels, lux
+        gathered = np.zeros((nl, 2))
+        ledger = np.zeros((nl, len(LEDGER)))
+        counts = np.zeros((nl, 2), np.int64)
+        if gather is not None:
+            floor += gather[0].result()
+            facades = gather[1].result()
+            gathered[:, 0] = floor.sum(axis=(1, 2), dtype=np.float64) * area
+            gathered[:, 1] = [self.texels.flux(*f) for f in facades]
+        if photons is not None:
+            layout, p_floor, p_facade, ledger, counts = photons
+            floor += p_floor
+            facades = [merge_sparse(a, b) for a, b in zip(facades, layout.sparse(self.atlases, p_facade))]
+        for i, (idx, val) in enumerate(facades):
+            grid = Grid(float(origin[i, 0]), float(origin[i, 1]), s.floor_texel_m, side, side)
+            stats = {"estimator": s.direct, "photons": int(s.photons) if photons is not None else 0,
+                     **{name: float(v) for name, v in zip(LEDGER, ledger[i])},
+                     "floor": float(floor[i].sum(dtype=np.float64) * area),
+                     "facades": self.texels.flux(idx, val) if photons is not None else float(gathered[i, 1]),
+                     "gathered_floor": float(gathered[i, 0]), "gathered_facades": float(gathered[i, 1]),
+                     "photons_on_floor": int(counts[i, 0]), "photons_on_facades": int(counts[i, 1]),
+                     "flux_lm": float(lamps.flux[i])}
+            yield LampPhotons(lamps.ids[i], floor[i], grid, idx, val, stats)
+
+    @cached_property
+    def tri_grid(self) -> TriangleGrid:
+        return TriangleGrid(self.b.triangles)
+
+    def floor_shadows(self, lamps: Lamps, slot_idx: np.ndarray) -> Receivers:
+        """The shadow polygons of the buildings on each lamp's floor slot (slot texel frame)."""
+        s = self.s
+        t, side = s.floor_texel_m, s.slot_side
+        near = [self.tri_grid.near(q[0], q[1], s.r_max_m, z_below=q[2]) for q in lamps.position]
+        lamp_of = np.repeat(np.arange(len(lamps)), [len(k) for k in near])
+        k = np.concatenate(near + [np.zeros(0, np.int64)])
+        to_2d = np.zeros((len(k), 2, 4))
+        to_2d[:, 0, 0] = to_2d[:, 1, 1] = 1.0 / t
+        to_2d[:, :, 3] = -slot_idx[lamp_of]
+        up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (len(k), 3))
+        edges, box, pair = shadow_polygons(self.b.triangles[k], lamps.position[lamp_of], up, np.zeros(len(k)), to_2d)
+        n = len(lamps)
+        return bin_tiles(box, lamp_of[pair], np.full(n, side), np.full(n, side), edges)
+
+    def _gather_floor(self, lamps: Lamps, slot_idx: np.ndarray, raster: bool = True) -> Deferred:
+        """(n, side, side) float32 lux of direct light gathered on the lamps' floor slots (deferred);
+        visibility from the shadow polygons (``raster``) or from shadow rays through the BVH."""
+        rt, s = self.rt, self.s
+        nl, side = len(lamps), s.slot_side
+        state = np.stack([self.masks.state(int(x), int(y), side) for x, y in slot_idx])
+        shadows = self.floor_shadows(lamps, slot_idx) if raster else None
+        poly = [np.zeros((1, MAX_EDGES, 4), np.float32), np.zeros(2, np.int32), np.zeros(1, np.int32)] \
+            if shadows is None else [shadows.edges, shadows.tile_start, shadows.tile_poly]
+        out = rt.empty((nl, side, side), np.float32)
+        blocks = -(-side // 4)
+        rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), np.int32(nl), np.int32(side), np.float32(s.floor_texel_m),
+            np.float32(s.r_max_m), rt.to_device(slot_idx.astype(np.int32)), *self._lamp_args(lamps)[:3],
+            *self._profile_args(lamps), np.int32(s.gather_samples), self.pattern, self.dev.nodes, self.dev.tris,
+            np.int32(self.dev.n_nodes), self.tri_normal, np.float32(self.z_top), rt.to_device(state),
+            np.int32(raster), *(rt.to_device(a) for a in poly), np.int32(-(-side // SHADOW_TILE)), out)
+        return rt.fetch(out, (nl, side, side), np.float32)
+
+    def _gather_facade(self, lamps: Lamps) -> Deferred:
+        """Each lamp's direct light gathered on the facade texels it may light (deferred): a list of
+        (flat texels (k,) int64, lux (k,) float32) per lamp, in the order of its blocks."""
+        rt, s, tx = self.rt, self.s, self.texels
+        rows = [tx.lit_blocks(lamps, i, s.r_max_m) for i in range(len(lamps))]
+        lamp = np.repeat(np.arange(len(lamps)), [len(r) for r in rows])
+        blk = tx.blocks[0][np.concatenate(rows + [np.zeros(0, np.int64)])]
+        n = len(blk)
+        out = rt.empty((max(16 * n, 1),), np.float32)
+        if n:
+            rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n),
+                      rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32)), np.float32(s.r_max_m),
+                      *self._lamp_args(lamps)[:3], *self._profile_args(lamps), np.int32(s.gather_samples),
+                      self.pattern, self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes), self.tri_normal,
+                      *tx.bufs, out)
+        idx = tx.block_texels(blk).ravel()
+
+        def per_lamp(val: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+            lit = np.flatnonzero(val[:16 * n] > 0)  # only texels the chart owns carry light
+            cut = np.searchsorted(np.repeat(lamp, 16)[lit], np.arange(len(lamps) + 1))
+            return [(idx[lit[cut[i]:cut[i + 1]]], val[lit[cut[i]:cut[i + 1]]]) for i in range(len(lamps))]
+
+        return rt.fetch(out, (max(16 * n, 1),), np.float32, per_lamp)
+
+    def _photons(self, lamps: Lamps, slot_idx: np.ndarray, layout: FacadeLayout, store_direct: bool):
+        """Photon maps of the lamps: floor (n, side, side) and facades (layout.size,) float32 lux, the
+        ledger (n, len(LEDGER)) lm and the photons stored on floor and facades (n, 2)."""
         rt, s, n_ph = self.rt, self.s, self.s.photons
         nl = len(lamps)
         D = 1 + s.diffuse_bounces
         side = s.slot_side
-        origin = s.slot_origin(lamps.position[:, :2])
         floor_area = s.floor_texel_m**2
         facade_area = 0.5 * s.facade_texel_m**2  # xatlas charts stretch a little; stay on the safe side
         w_max = lamps.flux / n_ph * self.max_weight_ratio(lamps)
@@ -254,30 +483,20 @@ class PhotonTracer:
         inv_q = rt.to_device((1.0 / q).astype(np.float64))
 
         # free-floor masks and splat normalisers of the slots (1 = inside a building)
-        slot_idx = np.rint(origin / s.floor_texel_m).astype(np.int64)
         parts = [self.masks.slot(int(x), int(y), side) for x, y in slot_idx]
         mask = rt.to_device(np.stack([m for m, _ in parts]))
         norm = rt.to_device(np.stack([n for _, n in parts]))
         slot_buf = rt.to_device(slot_idx.astype(np.int32))
         floor_acc = rt.zeros((nl, side, side), np.int64)
+        facade_acc = rt.zeros((max(layout.size, 1),), np.int64)
 
-        # facade accumulators: the texel rectangles of the charts within each lamp's reach
-        rects = self.atlases.chart_rect
-        n_charts = max(len(rects), 1)
-        chart_local = np.full((nl, n_charts), -1, np.int64)
-        reach = [self.charts_in_reach(lamps.position[i, :2]) for i in range(nl)]
-        cursor = 0
-        for i, charts in enumerate(reach):
-            sizes = rects[charts, 3].astype(np.int64) * rects[charts, 4]
-            chart_local[i, charts] = cursor + np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-            cursor += int(sizes.sum())
-        facade_acc = rt.zeros((max(cursor, 1),), np.int64)
-
-        ledger_sum = np.zeros((nl, len(LEDGER) + 2), np.int64)
+        n_led = len(LEDGER) + 2
+        ledger_sum = np.zeros((nl, n_led), np.int64)
         k_trace = rt.kernel("photons", "emit_trace")
         k_bin, k_facade = rt.kernel("photons", "bin_floor"), rt.kernel("photons", "splat_facade")
         k_reduce = rt.kernel("photons", "reduce_ledger")
-        chart_local_buf = rt.to_device(chart_local)
+        chart_local_buf = rt.to_device(layout.chart_local)
+        scene_args = self._scene_args(store_direct)
         # chunks (lamp, first photon, count) of at most CHUNK photons, launched BATCH_PHOTONS at a time;
         # results never depend on the split (integer sums), only on each photon's id
         chunks = [(i, c0, min(CHUNK, n_ph - c0)) for i in range(nl) for c0 in range(0, n_ph, CHUNK)]
@@ -294,44 +513,34 @@ class PhotonTracer:
                      rt.to_device(np.array([(i, c0) for i, c0, _ in part], np.int32))]
             n = int(counts.sum())
             hit_a, hit_prim = rt.empty((n * D, 4), np.float32), rt.empty((n * D,), np.int32)
-            ledger = rt.empty((n, len(LEDGER) + 2), np.int64)
-            k_trace(rt.queue, (n,), None, np.int32(n), *table, *lamp_bufs, *prof_bufs, inv_q, *self._scene_args(),
-                    hit_a, hit_prim, ledger)
-            k_bin(rt.queue, (n * D,), None, np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, slot_buf, inv_q,
+            led = rt.empty((n, n_led), np.int64)
+            rt.launch(k_trace, (n,), np.int32(n), *table, *lamp_bufs, *prof_bufs, inv_q, *scene_args,
+                    hit_a, hit_prim, led)
+            rt.launch(k_bin, (n * D,), np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, slot_buf, inv_q,
                   np.int32(side), np.float32(s.floor_texel_m), norm, floor_acc)
-            k_facade(rt.queue, (n * D,), None, np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, inv_q,
-                     *self.atlas_bufs, np.int32(n_charts), chart_local_buf, np.int32(self.facade_kernel[0]),
+            rt.launch(k_facade, (n * D,), np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, inv_q,
+                     *self.atlas_bufs, np.int32(layout.n_charts), chart_local_buf, np.int32(self.facade_kernel[0]),
                      np.float32(self.facade_kernel[1]), facade_acc)
             # integer sums of the ledger in groups that never straddle two chunks
             ranges = np.concatenate([np.stack([np.arange(st, st + c, LEDGER_GROUP),
                                                np.minimum(np.arange(st, st + c, LEDGER_GROUP) + LEDGER_GROUP,
                                                           st + c)], 1) for st, c in zip(starts, counts)])
             lamp_of = np.repeat([i for i, _, _ in part], -(-counts // LEDGER_GROUP))
-            partial = rt.empty((len(ranges), len(LEDGER) + 2), np.int64)
-            k_reduce(rt.queue, (len(ranges),), None, np.int32(len(ranges)), rt.to_device(ranges.astype(np.int32)),
-                     ledger, partial)
-            np.add.at(ledger_sum, lamp_of, rt.from_device(partial, (len(ranges), len(LEDGER) + 2), np.int64))
+            partial = rt.empty((len(ranges), n_led), np.int64)
+            rt.launch(k_reduce, (len(ranges),), np.int32(len(ranges)), rt.to_device(ranges.astype(np.int32)),
+                     led, partial)
+            np.add.at(ledger_sum, lamp_of, rt.from_device(partial, (len(ranges), n_led), np.int64))
             b0 = b1
         energy, lux = rt.empty((nl, side, side), np.float32), rt.empty((nl, side, side), np.float32)
-        rt.kernel("photons", "deposits_energy")(rt.queue, (side, side, nl), None, np.int32(nl), np.int32(side),
+        rt.launch(rt.kernel("photons", "deposits_energy"), (side, side, nl), np.int32(nl), np.int32(side),
                                                 rt.to_device(q.astype(np.float64)), floor_acc, energy)
-        rt.kernel("photons", "spread_floor")(rt.queue, (side, side, nl), None, np.int32(nl), np.int32(side),
+        rt.launch(rt.kernel("photons", "spread_floor"), (side, side, nl), np.int32(nl), np.int32(side),
                                              np.int32(s.splat_texels), np.float32(self.masks.kr2),
                                              np.float32(1.0 / floor_area), mask, norm, energy, lux)
         floor_lux = rt.from_device(lux, (nl, side, side), np.float32)
-        facade = rt.from_device(facade_acc, (max(cursor, 1),), np.int64)
-        a = self.atlases
-        for i in range(nl):
-            grid = Grid(float(origin[i, 0]), float(origin[i, 1]), s.floor_texel_m, side, side)
-            idx, val = self._facade_sparse(facade, chart_local[i], reach[i], q[i])
-            owner = a.owner[idx]
-            area = np.where(owner >= 0, a.tri_texel_area[np.maximum(owner, 0)], s.facade_texel_m**2)
-            led = ledger_sum[i]
-            stats = {name: float(v * q[i]) for name, v in zip(LEDGER, led)}
-            stats.update(photons=int(n_ph), floor=float(floor_lux[i].sum(dtype=np.float64) * floor_area),
-                         facades=float((val.astype(np.float64) * area).sum()), photons_on_floor=int(led[6]),
-                         photons_on_facades=int(led[7]), flux_lm=float(lamps.flux[i]))
-            yield LampPhotons(lamps.ids[i], floor_lux[i], grid, idx, val, stats)
+        facade = rt.from_device(facade_acc, (max(layout.size, 1),), np.int64) * layout.lamp_of_texel(q)
+        return (floor_lux, facade.astype(np.float32), ledger_sum[:, :len(LEDGER)] * q[:, None],
+                ledger_sum[:, len(LEDGER):len(LEDGER) + 2])
 
     def _lamp_args(self, lamps: Lamps) -> list:
         """The lamp buffers of kernels/photons.cl: position and flux, rotation, profile, RNG key, 1/N."""
@@ -348,15 +557,15 @@ class PhotonTracer:
         """A chunk table of one chunk: lamp 0 from its photon 0."""
         return [np.int32(1), self.rt.to_device(np.zeros(1, np.int32)), self.rt.to_device(np.zeros((1, 2), np.int32))]
 
-    def _scene_args(self) -> list:
-        """SCENE_ARGS of kernels/photons.cl."""
+    def _scene_args(self, store_direct: bool = True) -> list:
+        """SCENE_ARGS of kernels/photons.cl; ``store_direct`` off leaves first diffuse hits to the gather."""
         s = self.s
         alb, ax0, ay0, atx, aty, aw, ah = self.albedo
         fa, fca, ra, ior = self.materials
         return [np.uint32(s.seed), np.float32(s.r_max_m), self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes),
                 self.tri_normal, alb, np.float32(ax0), np.float32(ay0), np.float32(atx), np.float32(aty),
                 np.int32(aw), np.int32(ah), np.float32(fa), np.float32(fca), np.float32(ra), np.float32(ior),
-                np.int32(s.specular_depth), np.int32(s.diffuse_bounces)]
+                np.int32(s.specular_depth), np.int32(s.diffuse_bounces), np.int32(store_direct)]
 
     # ------------------------------------------------------------------ single steps (tests, checks)
     def emitted_rays(self, lamps: Lamps, lamp: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -364,7 +573,7 @@ class PhotonTracer:
         rt, n = self.rt, self.s.photons
         sub = lamps.subset(np.array([lamp]))
         ray_o, ray_d = rt.empty((n, 4), np.float32), rt.empty((n, 4), np.float32)
-        rt.kernel("photons", "emit")(rt.queue, (n,), None, np.int32(n), *self._single_chunk(), np.uint32(self.s.seed),
+        rt.launch(rt.kernel("photons", "emit"), (n,), np.int32(n), *self._single_chunk(), np.uint32(self.s.seed),
                                      *self._lamp_args(sub), *self._profile_args(sub), ray_o, ray_d)
         o = rt.from_device(ray_o, (n, 4), np.float32)
         d = rt.from_device(ray_d, (n, 4), np.float32)
@@ -385,28 +594,9 @@ class PhotonTracer:
         ledger = rt.empty((n, len(LEDGER) + 2), np.int64)
         q = max(float(np.abs(energy).max()) * D / HEADROOM * n, 1e-300)
         pos = np.array([[centre[0], centre[1], 0.0, 0.0]], np.float32)
-        rt.kernel("photons", "trace")(
-            rt.queue, (n,), None, np.int32(n), *self._single_chunk(), rt.to_device(o4), rt.to_device(d4),
+        rt.launch(rt.kernel("photons", "trace"), (n,), np.int32(n), *self._single_chunk(), rt.to_device(o4), rt.to_device(d4),
             rt.to_device(pos), rt.to_device(np.array([1.0 / q])), rt.to_device(np.zeros((1, 2), np.uint32)),
             *self._scene_args(), hit_a, hit_prim, ledger)
         led = rt.from_device(ledger, (n, len(LEDGER) + 2), np.int64).sum(axis=0)
         return (rt.from_device(hit_a, (n, D, 4), np.float32), rt.from_device(hit_prim, (n, D), np.int32),
                 {name: float(v * q) for name, v in zip(LEDGER, led)})
-
-    def _facade_sparse(self, facade: np.ndarray, local: np.ndarray, charts: np.ndarray, q: float
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """The lamp's nonzero facade texels as (flat atlas index, lux), duplicates summed."""
-        a = self.atlases
-        idx_parts, val_parts = [], []
-        for c in charts:
-            at, rx, ry, rw, rh = (int(v) for v in a.chart_rect[c])
-            seg = facade[local[c]:local[c] + rw * rh]
-            nz = np.flatnonzero(seg)
-            if len(nz):
-                idx_parts.append(a.offset[at] + (ry + nz // rw) * a.width[at] + rx + nz % rw)
-                val_parts.append(seg[nz])
-        if not idx_parts:
-            return np.zeros(0, np.int64), np.zeros(0, np.float32)
-        idx, inv = np.unique(np.concatenate(idx_parts), return_inverse=True)
-        val = np.bincount(inv, weights=np.concatenate(val_parts).astype(np.float64) * q)
-        return idx, val.astype(np.float32)

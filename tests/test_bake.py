@@ -80,3 +80,54 @@ def test_zero_flux_and_no_lamps():
 
 def test_facade_factor():
     np.testing.assert_allclose(facade_factor([0.0, 8.0, 16.0, 40.0], 8.0), [1.0, 0.5, 0.0, 0.0])
+
+
+# ----------------------------------------------------------------------------- the facade twin of L
+
+def facade_workspace(tmp_path, lamps, extra=""):
+    from nightbake import pipeline
+    from nightbake.config import load_scene
+
+    from conftest import write_scene
+
+    boxes = [(10.0, -20.0, 14.0, 20.0, 20.0), (-12.0, 6.0, -6.0, 16.0, 9.0)]
+    scene = write_scene(tmp_path / "s", lamps, boxes=boxes, names=["w/0", "v/0"],
+                        extra="[photons]\ngather_samples = 1\n" + extra)
+    ws = pipeline.Workspace(load_scene(scene), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    pipeline.run_bake(ws)
+    return ws
+
+
+LAMPS = [dict(id="A", x=0.0, y=0.0, z=8.0, flux_lm=10000.0, profile="isotropic"),
+         dict(id="B", x=2.0, y=9.0, z=6.0, flux_lm=7000.0, profile="cosine:2"),
+         dict(id="C", x=-3.0, y=-12.0, z=10.0, flux_lm=12000.0, profile="cosine:1")]
+
+
+def test_facade_map_is_the_unoccluded_closed_form(tmp_path):
+    """Every facade texel within a lamp's reach gets E = I cos θ / d² of it, shadows or not: where
+    nothing stands between (one lamp, the walls it faces), exactly what the gather's texel centres see."""
+    ws = facade_workspace(tmp_path, LAMPS[:1])
+    flat = ws.load_facades("L_facade")
+    (res,) = list(ws.tracer.trace(ws.lamps))
+    lit = np.zeros_like(flat)
+    lit[res.facade_index] = res.facade_value
+    assert flat.any()
+    np.testing.assert_allclose(flat, lit, rtol=1e-5, atol=1e-6 * flat.max())
+
+
+def test_facade_twin_is_pushed_and_pulled(tmp_path):
+    """A traced lamp leaves the facade twin of L exactly: the remaining map is the bake of the others."""
+    from nightbake.bake import facade_map
+
+    ws = facade_workspace(tmp_path, LAMPS)
+    ws.ensure_traced(["A"])
+    rest = ws.lamps.subset([1, 2])
+    np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"),
+                                  facade_map(rest, ws.facade_texels, ws.scene.aerial.r_max_m))
+    # compose reads the untraced lamps' facade light from it, not from the paper's dimming of L
+    light = ws.aerial_lighting()
+    assert light.facades is not None
+    paper = facade_workspace(tmp_path / "paper", LAMPS, extra='[aerial]\nfacade_model = "paper"\n')
+    assert paper.aerial_lighting().facades is None
+    assert not [n for n in paper.manifest.data["outputs"] if n.startswith("L_facade")]

@@ -93,3 +93,31 @@ def test_rays_parallel_to_walls_and_grazing_the_floor():
     assert prim[4] >= 0 and t[4] == pytest.approx(5.0)   # a direction with a denormal-sized z
 
 
+
+
+def test_packets_equal_single_rays_and_brute_force():
+    """The sixteen-ray packets (closest hits of coherent rays, shadow rays) against one ray at a time
+    and against testing every triangle."""
+    tri = random_soup(3000, seed=4)
+    dev = DeviceScene(bvh.build(tri), tri)
+    rng = np.random.default_rng(5)
+    eye = np.array([50.0, -20.0, 15.0])
+    d = rng.normal([0.0, 1.0, -0.2], 0.3, (4096, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(eye, d.shape)
+    one = dev.closest_hits(o, d, np.float32(500.0))
+    pack = dev.closest_hits(o, d, np.float32(500.0), coherent=True)
+    assert np.array_equal(one[1], pack[1])
+    same = one[1] == pack[1]
+    np.testing.assert_allclose(pack[0][same], one[0][same], rtol=1e-5)  # vector and scalar float rounding
+    # shadow rays: segments to a lamp, blocked exactly when brute force finds a triangle before its end
+    pts = rng.uniform([0.0, 0.0, 0.0], [100.0, 100.0, 0.0], (4096, 3))
+    lamp = np.array([40.0, 60.0, 35.0])
+    w = lamp - pts
+    length = np.linalg.norm(w, axis=1)
+    w /= length[:, None]
+    blocked = dev.occluded(pts, w, length)
+    t_bf, _ = bvh.brute_force_hits(tri, pts, w)
+    expect = t_bf < length
+    close = np.abs(t_bf - length) < 1e-4 * length  # a triangle touching the lamp: either answer
+    assert np.all((blocked == expect) | close) and 0.1 < expect.mean() < 0.9

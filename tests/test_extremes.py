@@ -21,11 +21,14 @@ from conftest import write_camera, write_scene
 BOX = [(4.0, -5.0, 12.0, 5.0, 10.0)]
 
 
+ESTIMATORS = ["gather", "photons"]
+
+
 def traced(tmp_path, lamps, boxes=BOX, names=("b/0",), n_photons=20000, extra="", mesh_name="buildings.glb",
-           origin=(0.0, 0.0), **overrides):
+           origin=(0.0, 0.0), direct="gather", **overrides):
     scene = write_scene(tmp_path / "s", lamps, boxes=boxes, names=list(names) if names else None, extra=extra,
                         origin=origin, mesh_name=mesh_name)
-    over = {"photons": {"per_lamp": n_photons}}
+    over = {"photons": {"per_lamp": n_photons, "direct": direct}}
     for table, values in overrides.items():
         over.setdefault(table, {}).update(values)
     ws = pipeline.Workspace(load_scene(scene, over), tmp_path / "out")
@@ -43,8 +46,13 @@ def assert_sane(ws, results):
         assert np.isfinite(r.floor).all() and r.floor.min() >= 0
         assert np.isfinite(r.facade_value).all() and (r.facade_value >= 0).all()
         assert all(np.isfinite(v) for v in st.values() if isinstance(v, float))
-        books = st["floor"] + st["facades"] + st["absorbed"] + st["escaped"] + st["outside"]
+        # the photons' books balance (none are traced by a gather in a scene without glass or bounces)
+        books = st["stored"] + st["direct"] + st["absorbed"] + st["escaped"] + st["outside"]
         assert abs(books - (st["emitted"] + st["bounced"])) <= 1e-6 * max(st["emitted"], 1e-300)
+        if st["estimator"] == "photons":
+            assert abs(st["floor"] + st["facades"] - st["stored"]) <= 1e-6 * max(st["emitted"], 1e-300)
+        else:  # direct light gathered never exceeds what the lamp emits
+            assert st["gathered_floor"] + st["gathered_facades"] <= st["flux_lm"] * (1 + 1e-4) + 1e-9
 
 
 def lamp(**kw):
@@ -57,7 +65,8 @@ def lamp(**kw):
 
 @pytest.mark.parametrize("photons", [1, 10_000_000])
 def test_one_photon_and_ten_million(tmp_path, photons):
-    ws, res = traced(tmp_path, [lamp(profile="isotropic")], boxes=None, names=None, n_photons=photons)
+    ws, res = traced(tmp_path, [lamp(profile="isotropic")], boxes=None, names=None, n_photons=photons,
+                     direct="photons")
     assert_sane(ws, res)
     st = res[0].stats
     if photons > 1:
@@ -66,9 +75,10 @@ def test_one_photon_and_ten_million(tmp_path, photons):
         assert abs(st["emitted"] / 10000.0 - 1) < 1e-3
 
 
+@pytest.mark.parametrize("direct", ESTIMATORS)
 @pytest.mark.parametrize("flux", [0.0, 1e9])
-def test_zero_and_huge_flux(tmp_path, flux):
-    ws, res = traced(tmp_path, [lamp(flux_lm=flux)])
+def test_zero_and_huge_flux(tmp_path, flux, direct):
+    ws, res = traced(tmp_path, [lamp(flux_lm=flux)], direct=direct)
     assert_sane(ws, res)
     if flux == 0:
         assert not res[0].floor.any() and not ws.load_L().any()
@@ -76,9 +86,10 @@ def test_zero_and_huge_flux(tmp_path, flux):
         assert res[0].floor.max() > 1e6  # a 10⁹ lm lamp is bright, and still finite
 
 
+@pytest.mark.parametrize("direct", ESTIMATORS)
 @pytest.mark.parametrize("z", [0.01, 1000.0])
-def test_lamp_at_one_centimetre_and_one_kilometre(tmp_path, z):
-    ws, res = traced(tmp_path, [lamp(z=z)])
+def test_lamp_at_one_centimetre_and_one_kilometre(tmp_path, z, direct):
+    ws, res = traced(tmp_path, [lamp(z=z)], direct=direct)
     assert_sane(ws, res)
     L = ws.load_L()
     grid = ws.aerial_grid()
@@ -90,8 +101,9 @@ def test_lamp_at_one_centimetre_and_one_kilometre(tmp_path, z):
 
 # ----------------------------------------------------------------------------- awkward lamp positions
 
+@pytest.mark.parametrize("direct", ESTIMATORS)
 @pytest.mark.parametrize("where", ["inside", "on_facade", "on_edge", "map_edge", "outside_ortho", "twins"])
-def test_awkward_lamp_positions(tmp_path, where):
+def test_awkward_lamp_positions(tmp_path, where, direct):
     lamps = {"inside": [lamp(x=8.0, y=0.0, z=5.0)],
              "on_facade": [lamp(x=4.0, y=0.0, z=5.0)],
              "on_edge": [lamp(x=4.0, y=5.0, z=10.0)],
@@ -103,14 +115,15 @@ def test_awkward_lamp_positions(tmp_path, where):
         (tmp_path / "s").mkdir(parents=True)
         write_exr(tmp_path / "s" / "ortho.exr", np.full((8, 8, 3), 0.4, np.float32))
         extra = '[floor]\northophoto = "ortho.exr"\nbounds = [-10.0, -10.0, 10.0, 10.0]\n'
-    ws, res = traced(tmp_path, lamps, extra=extra)
+    ws, res = traced(tmp_path, lamps, extra=extra, direct=direct)
     assert_sane(ws, res)
-    if where == "inside":  # every photon meets the walls from behind: all absorbed, none on the street
-        assert res[0].stats["absorbed"] == pytest.approx(res[0].stats["emitted"], rel=1e-6)
-        assert not res[0].floor.any()
+    if where == "inside":  # the walls seen from behind stop everything: none of it reaches the street
+        if direct == "photons":
+            assert res[0].stats["absorbed"] == pytest.approx(res[0].stats["emitted"], rel=1e-6)
+        assert not res[0].floor.any() and not res[0].facade_value.any()
     if where == "twins":  # two lamps at one spot: the same maps (their own random streams)
         assert res[0].stats["flux_lm"] == res[1].stats["flux_lm"]
-        assert abs(res[0].stats["floor"] / res[1].stats["floor"] - 1) < 0.02
+        assert abs(res[0].stats["floor"] / res[1].stats["floor"] - 1) < (0.02 if direct == "photons" else 1e-12)
     if where == "outside_ortho":
         img = compose_once(ws, tmp_path)
         assert np.isfinite(img).all() and img.min() >= 0
@@ -126,7 +139,8 @@ def compose_once(ws, tmp_path):
 
 # ----------------------------------------------------------------------------- geometry
 
-def test_degenerate_duplicated_and_open_meshes(tmp_path):
+@pytest.mark.parametrize("direct", ESTIMATORS)
+def test_degenerate_duplicated_and_open_meshes(tmp_path, direct):
     box = trimesh.creation.box(extents=(8, 10, 10))
     box.apply_translation((8, 0, 5))
     v = np.vstack([box.vertices, [[20, 0, 0], [20, 0, 0], [21, 1, 1]]])
@@ -136,13 +150,15 @@ def test_degenerate_duplicated_and_open_meshes(tmp_path):
     folder = tmp_path / "s"
     folder.mkdir()
     (folder / "odd.ply").write_bytes((tmp_path / "odd.ply").read_bytes())
-    ws, res = traced(tmp_path, [lamp()], boxes=None, names=None, extra='[buildings]\nmesh = "odd.ply"\n')
-    assert ws.prepared.buildings.dropped == 1
+    ws, res = traced(tmp_path, [lamp()], boxes=None, names=None, extra='[buildings]\nmesh = "odd.ply"\n',
+                     direct=direct)
+    assert ws.prepared.buildings.dropped == 5  # the zero-area face and the four repeated ones
     assert_sane(ws, res)
 
 
-def test_grazing_and_parallel_rays_stay_finite(tmp_path):
-    ws, res = traced(tmp_path, [lamp(x=0.0, y=-5.0, z=1e-4)])  # level with the floor, along the wall's face
+@pytest.mark.parametrize("direct", ESTIMATORS)
+def test_grazing_and_parallel_rays_stay_finite(tmp_path, direct):
+    ws, res = traced(tmp_path, [lamp(x=0.0, y=-5.0, z=1e-4)], direct=direct)  # level with the floor, along a wall
     assert_sane(ws, res)
     o = np.array([[0.0, -5.0, 5.0], [0.0, 0.0, 1e-7]])
     d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, -1e-9]])
@@ -150,13 +166,14 @@ def test_grazing_and_parallel_rays_stay_finite(tmp_path):
     assert np.isfinite(hits).all() and all(np.isfinite(v) for v in led.values())
 
 
-def test_utm_coordinates_give_the_same_maps(tmp_path):
+@pytest.mark.parametrize("direct", ESTIMATORS)
+def test_utm_coordinates_give_the_same_maps(tmp_path, direct):
     lamps = [lamp(), lamp(id="B", x=15.0, y=9.0, profile="isotropic")]
-    a, ra = traced(tmp_path / "a", lamps)
+    a, ra = traced(tmp_path / "a", lamps, direct=direct)
     off = (500000.0, 6700000.0)
     shifted = [dict(l, x=l["x"] + off[0], y=l["y"] + off[1]) for l in lamps]
     boxes = [(x0 + off[0], y0 + off[1], x1 + off[0], y1 + off[1], h) for x0, y0, x1, y1, h in BOX]
-    b, rb = traced(tmp_path / "b", shifted, boxes=boxes, origin=off)
+    b, rb = traced(tmp_path / "b", shifted, boxes=boxes, origin=off, direct=direct)
     la, lb = a.load_L(), b.load_L()
     assert la.shape == lb.shape
     np.testing.assert_allclose(lb, la, rtol=1e-5, atol=1e-5 * la.max())
@@ -179,11 +196,24 @@ def test_one_texel_and_16384_squared_maps():
     del big
 
 
-def test_reach_smaller_than_a_texel(tmp_path):
+@pytest.mark.parametrize("direct", ESTIMATORS)
+def test_reach_smaller_than_a_texel(tmp_path, direct):
     ws, res = traced(tmp_path, [lamp()], aerial={"r_max_m": 0.1, "texel_m": 0.5},
-                     photons={"splat_radius_m": 0.05, "floor_texel_m": 0.25})
+                     photons={"splat_radius_m": 0.05, "floor_texel_m": 0.25}, direct=direct)
     assert_sane(ws, res)
-    assert res[0].stats["outside"] > 0.99 * res[0].stats["emitted"] - res[0].stats["escaped"]
+    if direct == "photons":
+        assert res[0].stats["outside"] > 0.99 * res[0].stats["emitted"] - res[0].stats["escaped"]
+    else:  # exactly the texel points within 0.1 m of the lamp, each the closed form × its share of a texel
+        from nightbake.trace import gather_pattern
+
+        t = 0.25
+        a = np.arange(-2, 2)
+        pts = ((a[:, None, None, None] + gather_pattern(4)[None, None, :, 0]) * t,
+               (a[None, :, None, None] + gather_pattern(4)[None, None, :, 1]) * t)
+        x, y = np.broadcast_arrays(*pts)
+        e = lamp_illuminance(ws.lamps, 0, x.astype(np.float64), y.astype(np.float64), 0.1)
+        assert (e > 0).sum() == 4
+        assert res[0].stats["gathered_floor"] == pytest.approx(e.sum() * t * t / 4, rel=1e-5)
 
 
 def test_cache_of_one_lamp_and_zero_lamps(tmp_path):

@@ -1,4 +1,5 @@
-"""Photon tracing: convergence to the closed form, energy bookkeeping, shadows, glass, determinism."""
+"""Photon tracing (the paper's estimator): convergence to the closed form, energy bookkeeping, shadows,
+glass, determinism."""
 
 import math
 
@@ -15,8 +16,10 @@ from conftest import write_scene
 
 
 def workspace(tmp_path, lamps, boxes=None, names=None, extra="", **overrides):
+    """A prepared scene whose lamps are traced with the paper's photon estimator (these tests are its)."""
     scene = write_scene(tmp_path / "scene", lamps, boxes=boxes, names=names, extra=extra)
-    ws = pipeline.Workspace(load_scene(scene, overrides or None), tmp_path / "out")
+    overrides.setdefault("photons", {}).setdefault("direct", "photons")
+    ws = pipeline.Workspace(load_scene(scene, overrides), tmp_path / "out")
     pipeline.run_preprocess(ws)
     return ws
 

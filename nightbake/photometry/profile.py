@@ -66,6 +66,20 @@ class Profile:
         theta, phi = direction_angles(d_local)
         return self.intensity(theta, phi)
 
+    @cached_property
+    def theta_reach(self) -> float:
+        """The largest angle from the nadir at which the profile emits (radians): π/2 or less for a
+        full cut-off optic, which lights nothing above the lamp."""
+        if self.kind == ISOTROPIC:
+            return math.pi
+        if self.kind == COSINE:
+            return math.pi / 2
+        lit = np.flatnonzero((self.candela > 0).any(axis=1))
+        if not len(lit):
+            return 0.0
+        k = int(lit[-1])
+        return float(self.theta[min(k + 1, len(self.theta) - 1)])
+
     # ----------------------------------------------------------------- integrals
     def flux(self) -> float:
         """Φ = ∫∫ I sinθ dθ dφ in lm, exact for the interpolant (analytic kinds: 1)."""

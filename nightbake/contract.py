@@ -1,0 +1,11 @@
+"""Constants the host and the kernels share, defined here once and given to every kernel build
+as ``-D`` defines (so a constant can never differ between Python and OpenCL)."""
+
+from __future__ import annotations
+
+from nightbake import shadows
+
+
+def defines() -> dict[str, int | float]:
+    """The ``-D`` defines of every program build."""
+    return {"MAX_EDGES": shadows.MAX_EDGES, "SHADOW_TILE": shadows.TILE}

@@ -1,0 +1,175 @@
+"""Facade texels on the device: where every atlas texel lies on the buildings, in blocks of 4 × 4.
+
+The kernels that light facade texels (the gather of direct light, the unoccluded facade map of
+untraced lamps) work on blocks of 4 × 4 texels of one chart, sixteen lanes at a time. This module
+uploads once per scene what they need — each triangle's vertices, material and normal, its UV →
+barycentric map, the atlases' texel owners and charts — and finds, for a lamp, the blocks it can
+light: in its reach, in a chart it sees the front of, not above a full cut-off optic.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import numpy as np
+
+from nightbake.atlas import AtlasSet
+from nightbake.cl import runtime
+from nightbake.geometry import Buildings
+from nightbake.lamps import Lamps
+
+BLOCK = 4  # texels along a block side (the kernels' sixteen lanes)
+
+
+def ranks(sizes: np.ndarray) -> np.ndarray:
+    """0 … size-1 for each of the sizes, concatenated."""
+    sizes = np.asarray(sizes, np.int64)
+    return np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+
+
+def surface_frames(b: Buildings) -> np.ndarray:
+    """(n, 3, 4) float32 per triangle (original order): v0, e1 = v1 - v0, e2 = v2 - v0."""
+    out = np.zeros((max(len(b), 1), 3, 4), np.float32)
+    if len(b):
+        t = b.triangles.astype(np.float64)
+        out[:len(b), 0, :3], out[:len(b), 1, :3], out[:len(b), 2, :3] = t[:, 0], t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    return out
+
+
+def uv_inverse(a: AtlasSet) -> np.ndarray:
+    """(n, 2, 4) float32 per triangle: the matrix taking an atlas point's offset from the triangle's
+    first UV corner to barycentrics (u, v), then that corner: ((m00, m01, m10, m11), (u0, v0, 0, 0))."""
+    n = len(a.tri_uv)
+    out = np.zeros((max(n, 1), 2, 4), np.float32)
+    if n:
+        uv = a.tri_uv.astype(np.float64)
+        e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        out[:n, 0] = np.stack([e2[:, 1] * inv, -e2[:, 0] * inv, -e1[:, 1] * inv, e1[:, 0] * inv], axis=1)
+        out[:n, 1, :2] = uv[:, 0]
+    return out
+
+
+def chart_blocks(a: AtlasSet, charts: np.ndarray) -> np.ndarray:
+    """(m, 3) int64 (chart, x0, y0): every 4 × 4 block of the charts' texel rectangles."""
+    charts = np.asarray(charts, np.int64)
+    if not len(charts):
+        return np.zeros((0, 3), np.int64)
+    rx, ry, rw, rh = (a.chart_rect[charts, k].astype(np.int64) for k in (1, 2, 3, 4))
+    bw, bh = -(-rw // BLOCK), -(-rh // BLOCK)
+    n = bw * bh
+    k = np.repeat(np.arange(len(charts)), n)
+    local = ranks(n)
+    return np.stack([charts[k], rx[k] + BLOCK * (local % bw[k]), ry[k] + BLOCK * (local // bw[k])], axis=1)
+
+
+class FacadeTexels:
+    """A scene's facade texels as the lighting kernels read them (uploaded once)."""
+
+    def __init__(self, buildings: Buildings, atlases: AtlasSet):
+        self.b, self.atlases = buildings, atlases
+        rt = self.rt = runtime()
+        nrm = np.zeros((max(len(buildings), 1), 4), np.float32)
+        if len(buildings):
+            nrm[:, :3] = buildings.normals
+            nrm[:, 3] = buildings.material.astype(np.int32).view(np.float32)
+        self.tri_normal = rt.to_device(nrm)  # xyz: normal, w: material (int bits)
+        a = atlases
+        self.width, self.offset, self.chart = (rt.to_device(x) for x in (
+            a.width.astype(np.int32), a.offset[:-1].astype(np.int64), a.chart.astype(np.int32)))
+        self.chart_rect = rt.to_device(a.chart_rect.astype(np.int32).ravel())
+        # TEXEL_ARGS of kernels/gather.cl: surfaces, their UV maps, the atlases' owners and charts
+        self.bufs = [rt.to_device(surface_frames(buildings)), rt.to_device(uv_inverse(a)), self.width, self.offset,
+                     rt.to_device(a.owner.astype(np.int32)), self.chart, self.chart_rect]
+
+    # ------------------------------------------------------------------ charts
+    def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
+        """Indices of the charts whose triangles come within r_max of a point (horizontally)."""
+        bb = self.atlases.chart_box
+        if not len(bb):
+            return np.zeros(0, np.int64)
+        dx = np.maximum(np.maximum(bb[:, 0] - xy[0], xy[0] - bb[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
+        return np.flatnonzero(dx * dx + dy * dy <= r_max**2)
+
+    def facing_charts(self, xyz: np.ndarray, charts: np.ndarray) -> np.ndarray:
+        """Those of ``charts`` with a triangle whose front the point sees (the others get no direct light)."""
+        if not len(charts):
+            return charts
+        start, tri = self._chart_triangles
+        n = (start[charts + 1] - start[charts]).astype(np.int64)
+        rows = tri[np.repeat(start[charts], n) + ranks(n)]
+        t = self.b.triangles[rows].astype(np.float64)
+        facing = (np.einsum("kvi,ki->kv", xyz - t, self.b.normals[rows].astype(np.float64)) > 0).any(axis=1)
+        owner = np.repeat(np.arange(len(charts)), n)
+        return charts[np.bincount(owner, weights=facing, minlength=len(charts)) > 0]
+
+    @cached_property
+    def _chart_triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR of the triangles of each chart: (C + 1,) starts into (n,) triangle indices."""
+        tc = self.atlases.tri_chart
+        tri = np.flatnonzero(tc >= 0)
+        tri = tri[np.argsort(tc[tri], kind="stable")]
+        start = np.concatenate([[0], np.cumsum(np.bincount(tc[tri], minlength=self.atlases.n_charts))])
+        return start.astype(np.int64), tri
+
+    # ------------------------------------------------------------------ blocks
+    @cached_property
+    def blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The blocks of every chart that own a texel: (chart, x0, y0) (B, 3) int64 sorted by chart, the
+        CSR starts of each chart's blocks (C + 1,), and the boxes of their texel centres, widened by a
+        texel: lo, hi (B, 3) float64."""
+        rt, a = self.rt, self.atlases
+        if not a.n_charts:
+            return np.zeros((0, 3), np.int64), np.zeros(1, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        blk = chart_blocks(a, np.arange(a.n_charts))
+        lo, hi = rt.empty((len(blk), 4), np.float32), rt.empty((len(blk), 4), np.float32)
+        rt.launch(rt.kernel("gather", "facade_block_bounds"), (len(blk),), np.int32(len(blk)),
+                  rt.to_device(np.concatenate([np.zeros((len(blk), 1), np.int64), blk], 1).astype(np.int32)),
+                  self.tri_normal, *self.bufs, lo, hi)
+        lo = rt.from_device(lo, (len(blk), 4), np.float32).astype(np.float64)
+        hi = rt.from_device(hi, (len(blk), 4), np.float32).astype(np.float64)
+        keep = lo[:, 3] > 0
+        t = self.atlases.texel_m
+        blk, lo, hi = blk[keep], lo[keep, :3] - t, hi[keep, :3] + t
+        start = np.concatenate([[0], np.cumsum(np.bincount(blk[:, 0], minlength=a.n_charts))]).astype(np.int64)
+        return blk, start, lo, hi
+
+    def lit_blocks(self, lamps: Lamps, i: int, r_max: float, charts: np.ndarray | None = None) -> np.ndarray:
+        """Rows of :attr:`blocks` that lamp i may light: within its reach, in a chart whose front it sees
+        (of ``charts``, default all in reach), and not above it when its optic is a full cut-off."""
+        blk, start, lo, hi = self.blocks
+        q = lamps.position[i]
+        if charts is None:
+            charts = self.charts_in_reach(q[:2], r_max)
+        charts = self.facing_charts(q, charts)
+        n = start[charts + 1] - start[charts]
+        rows = np.repeat(start[charts], n) + ranks(n)
+        dx = np.maximum(np.maximum(lo[rows, 0] - q[0], q[0] - hi[rows, 0]), 0.0)
+        dy = np.maximum(np.maximum(lo[rows, 1] - q[1], q[1] - hi[rows, 1]), 0.0)
+        keep = dx * dx + dy * dy <= r_max**2
+        reach = lamps.profiles[lamps.profile_index[i]].theta_reach + math.radians(abs(lamps.tilt_deg[i]))
+        if reach <= math.pi / 2:  # a full cut-off optic lights nothing above the lamp
+            keep &= lo[rows, 2] <= q[2]
+        return rows[keep]
+
+    def block_texels(self, blk: np.ndarray) -> np.ndarray:
+        """(m, 16) int64 flat texel indices of blocks (chart, x0, y0) (m, 3), lane k = texel
+        (x0 + k % 4, y0 + k // 4); -1 for lanes beyond the chart's rectangle."""
+        a = self.atlases
+        lane = np.arange(BLOCK * BLOCK)
+        x = blk[:, 1:2] + lane % BLOCK
+        y = blk[:, 2:3] + lane // BLOCK
+        at, rx, ry, rw, rh = (a.chart_rect[blk[:, 0], k].astype(np.int64)[:, None] for k in range(5))
+        idx = a.offset[at] + y * a.width[at].astype(np.int64) + x
+        return np.where((x < rx + rw) & (y < ry + rh), idx, -1)
+
+    def flux(self, idx: np.ndarray, val: np.ndarray) -> float:
+        """The flux (lm) of a sparse facade map: lux times each texel's surface area."""
+        a = self.atlases
+        owner = a.owner[idx]
+        area = np.where(owner >= 0, a.tri_texel_area[np.maximum(owner, 0)], a.texel_m**2)
+        return float((val.astype(np.float64) * area).sum())
