@@ -30,6 +30,8 @@ bench: $(STAMP) sample_city/scene.toml
 	$(BIN)/python -m pip install --quiet embreex  # the baseline the trace benchmark measures against
 	$(BIN)/nightbake bench sample_city --out $(OUT)/bench
 	cp $(OUT)/bench/trade.png $(OUT)/bench/aerial_error.png sample_city/pictures/
+	$(BIN)/nightbake bench direct
+	$(BIN)/nightbake bench rays
 	$(BIN)/nightbake bench growth
 	$(BIN)/nightbake bench bake
 	$(BIN)/nightbake bench trace
@@ -38,7 +40,10 @@ bench: $(STAMP) sample_city/scene.toml
 # the README's pictures, from the views `make demo` composed
 pictures: demo
 	mkdir -p sample_city/pictures
-	for v in aerial street street-L; do \
+	$(BIN)/nightbake compose sample_city --out $(OUT)-photons --camera sample_city/cameras/crossing.json \
+	  --set photons.direct=photons
+	cp $(OUT)-photons/views/crossing.png $(OUT)/views/crossing-photons.png
+	for v in aerial street street-L crossing crossing-photons; do \
 	  $(BIN)/oiiotool $(OUT)/views/$$v.png --resize 960x540 --compression jpeg:88 -o sample_city/pictures/$$v.jpg; \
 	done
 

@@ -52,6 +52,24 @@ class AtlasSet:
         """View atlas ``a`` of a flat (T, ...) array as (height, width, ...)."""
         return flat[self.offset[a]:self.offset[a + 1]].reshape(self.height[a], self.width[a], *flat.shape[1:])
 
+    def texel_points(self, idx: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where texels lie on the buildings: their owner triangle (k,) and the barycentrics u, v (k,)
+        of their centres (flat indices ``idx`` of owned texels; ``triangles`` (n, 3, 3)), and the
+        centres (k, 3) float64."""
+        idx = np.asarray(idx, np.int64)
+        o = self.owner[idx]
+        at = self.tri_atlas[o]
+        local = idx - self.offset[at]
+        c = np.stack([local % self.width[at] + 0.5, local // self.width[at] + 0.5], 1)
+        uv = self.tri_uv[o].astype(np.float64)
+        e1, e2, q = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], c - uv[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        u = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
+        v = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
+        t = np.asarray(triangles, np.float64)[o]
+        p = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+        return o, np.stack([u, v], axis=1), p
+
     def lookup(self, values: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear lookup of flat texel ``values`` (T,) at surface points, within each point's chart.
 

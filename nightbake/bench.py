@@ -478,8 +478,8 @@ def _growth_point(task: str, arg) -> tuple[float, float]:
         lamps = random_lamps(10_000, 2048.0)
         grid = Grid(0.0, 0.0, 2048.0 / side, side, side)
         seconds = timed(lambda: aerial_map(lamps, grid, 30.0))
-    elif task in ("trace_lamps", "trace_photons"):
-        seconds = _trace_growth(*((arg, 75_000) if task == "trace_lamps" else (4, arg)))
+    elif task in ("trace_lamps", "trace_photons"):  # the gather against lamps; the photon estimator, photons
+        seconds = _trace_growth(*((arg, 75_000, "gather") if task == "trace_lamps" else (4, arg, "photons")))
     elif task == "trace_triangles":
         tri, o, d = _tessellated_city(arg)
         t0 = time.perf_counter()
@@ -495,14 +495,15 @@ def _growth_point(task: str, arg) -> tuple[float, float]:
     return seconds, peak_rss_mb()
 
 
-def _trace_growth(n_lamps: int, photons: int) -> float:
+def _trace_growth(n_lamps: int, photons: int, direct: str) -> float:
     from nightbake import pipeline
     from nightbake.config import load_scene
     from nightbake.progress import Reporter
 
     with tempfile.TemporaryDirectory() as tmp:
-        ws = pipeline.Workspace(load_scene(box_city(Path(tmp) / "c", 10), {"photons": {"per_lamp": photons}}),
-                                Path(tmp) / "o", Reporter(quiet=True))
+        over = {"photons": {"per_lamp": photons, "direct": direct}}
+        ws = pipeline.Workspace(load_scene(box_city(Path(tmp) / "c", 10, profile="street"), over), Path(tmp) / "o",
+                                Reporter(quiet=True))
         pipeline.run_preprocess(ws)
         lamps = ws.lamps.subset(np.arange(n_lamps))
         list(ws.tracer.trace(ws.lamps.subset(np.arange(n_lamps, n_lamps + 2))))
@@ -561,8 +562,9 @@ def _compose_growth(pixels: int) -> float:
 GROWTH = [  # (stage, task, axis name, values, quick values)
     ("aerial bake", "bake_lamps", "lamps", [10, 100, 1000, 10_000, 100_000], [100, 1000, 10_000]),
     ("aerial bake", "bake_texels", "map texels", [512**2, 1024**2, 2048**2, 4096**2], [256**2, 512**2, 1024**2]),
-    ("trace", "trace_lamps", "lamps", [1, 4, 16, 64], [1, 4]),
-    ("trace", "trace_photons", "photons per lamp", [1000, 10_000, 100_000, 1_000_000], [1000, 10_000, 100_000]),
+    ("trace, gather", "trace_lamps", "lamps", [1, 4, 16, 64], [1, 4]),
+    ("trace, photon estimator", "trace_photons", "photons per lamp", [1000, 10_000, 100_000, 1_000_000],
+     [1000, 10_000, 100_000]),
     ("closest hits", "trace_triangles", "triangles", [4_800, 19_200, 76_800, 307_200, 1_228_800],
      [4_800, 19_200, 76_800]),
     ("compose", "compose_pixels", "pixels", [57_600, 230_400, 921_600, 3_686_400], [57_600, 230_400]),

@@ -47,6 +47,8 @@ def command(name: str | None = None) -> Callable:
 SceneArg = Annotated[Path, typer.Argument(help="scene.toml, or the folder that holds it")]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: out/<scene name>]")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress or messages (errors still print)")]
+SetOpt = Annotated[Optional[list[str]], typer.Option(
+    "--set", help="Override a scene key for this run: TABLE.KEY=VALUE, e.g. photons.gather_samples=16 (repeatable)")]
 
 
 def _ids(text: str) -> list[str]:
@@ -54,29 +56,34 @@ def _ids(text: str) -> list[str]:
     return [i.strip() for i in text.split(",") if i.strip()]
 
 
-def _workspace(scene_path: Path, out: Path | None, quiet: bool, overrides: dict | None = None):
-    from nightbake.config import load_scene
+def _workspace(scene_path: Path, out: Path | None, quiet: bool, overrides: dict | None = None,
+               sets: list[str] | None = None):
+    from nightbake.config import load_scene, parse_overrides
     from nightbake.pipeline import Workspace
     from nightbake.progress import Reporter
 
-    scene = load_scene(scene_path, overrides)
+    merged = parse_overrides(sets)
+    for table, values in (overrides or {}).items():  # the commands' own options win over --set
+        merged.setdefault(table, {}).update({k: v for k, v in values.items() if v is not None})
+    scene = load_scene(scene_path, merged)
     return Workspace(scene, out if out is not None else Path("out") / scene.scene.name, Reporter(quiet))
 
 
 @command()
-def preprocess(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False) -> None:
+def preprocess(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Histogram-match the orthophoto to the night photo; prepare blocks, facades, atlases, BVH, lamp grid."""
     from nightbake import pipeline
 
-    pipeline.run_preprocess(_workspace(scene, out, quiet))
+    pipeline.run_preprocess(_workspace(scene, out, quiet, sets=sets))
 
 
 @command()
-def bake(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False) -> None:
+def bake(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Bake the aerial light map L (lux): every lamp's exact unoccluded floor illuminance, summed."""
     from nightbake import pipeline
 
-    ws = _workspace(scene, out, quiet)
+    ws = _workspace(scene, out, quiet, sets=sets)
+    pipeline.run_preprocess(ws)  # (skipped when up to date)
     pipeline.run_bake(ws)
 
 
@@ -92,14 +99,14 @@ def trace(scene: SceneArg, out: OutOpt = None,
           splat_radius: Annotated[Optional[float], typer.Option("--splat-radius", help="Splat radius, m")] = None,
           bounces: Annotated[Optional[int], typer.Option("--bounces", help="Diffuse bounces")] = None,
           seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed")] = None,
-          quiet: QuietOpt = False) -> None:
+          quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Trace photons per lamp into floor and facade photon maps (the LRU atlas cache)."""
     from nightbake import pipeline
     from nightbake.config import load_camera
 
     overrides = {"photons": {"per_lamp": photons, "floor_texel_m": floor_texel, "facade_texel_m": facade_texel,
                              "splat_radius_m": splat_radius, "diffuse_bounces": bounces, "seed": seed}}
-    ws = _workspace(scene, out, quiet, overrides)
+    ws = _workspace(scene, out, quiet, overrides, sets)
     if sum([lamps is not None, camera is not None, all_lamps]) != 1:
         raise NightbakeError("say which lamps to trace: one of --lamps ID,ID,..., --camera FILE or --all")
     pipeline.run_preprocess(ws)
@@ -115,11 +122,11 @@ def trace(scene: SceneArg, out: OutOpt = None,
 
 
 @command()
-def improve(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False) -> None:
+def improve(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Fold the computed lamps into the improved maps I and take them out of L (push-pull)."""
     from nightbake import pipeline
 
-    ws = _workspace(scene, out, quiet)
+    ws = _workspace(scene, out, quiet, sets=sets)
     pipeline.run_preprocess(ws)
     pipeline.run_bake(ws)
     pipeline.run_improve(ws)
@@ -135,11 +142,11 @@ def compose(scene: SceneArg,
                                                    "even for a close camera")] = False,
             aerial_only: Annotated[bool, typer.Option("--aerial-only", help="Render from L of every lamp alone "
                                                       "(view NAME-L)")] = False,
-            out: OutOpt = None, quiet: QuietOpt = False) -> None:
+            out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Render views (EXR in cd/m², tone-mapped PNG) from camera files, with E_total from L, I and the cache."""
     from nightbake import pipeline
 
-    ws = _workspace(scene, out, quiet)
+    ws = _workspace(scene, out, quiet, sets=sets)
     cams = camera or list(ws.scene.compose.cameras)
     if not cams:
         raise NightbakeError("no camera: pass --camera FILE or list cameras in [compose] cameras", ws.scene.path)
@@ -151,11 +158,11 @@ def compose(scene: SceneArg,
 
 
 @command()
-def run(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False) -> None:
+def run(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Run every stage in order and compose the scene's cameras."""
     from nightbake import pipeline
 
-    ws = _workspace(scene, out, quiet)
+    ws = _workspace(scene, out, quiet, sets=sets)
     result = pipeline.run_all(ws)
     for v in result.views:
         ws.report.info(f"view written: {v}")
@@ -170,14 +177,14 @@ def measure(scene: SceneArg,
             lamps: Annotated[Optional[str], typer.Option("--lamps", help="Only these lamp ids, comma-separated "
                                                          "[default: every lamp that reaches the window]")] = None,
             save: Annotated[Optional[Path], typer.Option("--save", help="Write the grid: .npy, .exr or .csv")]
-            = None, out: OutOpt = None, quiet: QuietOpt = False) -> None:
+            = None, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Floor illuminance (lux) over a window: prints e_avg, e_min, e_max, u0 and flux_lm as JSON."""
     import json
 
     from nightbake import pipeline
     from nightbake.measure import save as save_grid
 
-    ws = _workspace(scene, out, quiet)
+    ws = _workspace(scene, out, quiet, sets=sets)
     pipeline.run_preprocess(ws)
     if source == "total":
         pipeline.run_bake(ws)

@@ -101,7 +101,7 @@ class PhotonsTable:
     per_lamp: int = param(75000, "Photons emitted per lamp", ge=1, le=10**9)
     floor_texel_m: float = param(0.25, "Texel size of per-lamp floor photon maps", unit="m", gt=0.0)
     facade_texel_m: float = param(0.25, "Texel size of per-block facade photon maps", unit="m", gt=0.0)
-    splat_radius_m: float = param(1.0, "Radius of the constant-size photon splat", unit="m", gt=0.0)
+    splat_radius_m: float = param(0.5, "Radius of the constant-size photon splat", unit="m", gt=0.0)
     diffuse_bounces: int = param(0, "Diffuse bounces after the first hit (paper: 0)", ge=0, le=16)
     specular_depth: int = param(4, "Most glass reflections one photon may take", ge=0, le=32)
     seed: int = param(1, "Seed of the counter-based random numbers", ge=0, lt=2**32)
@@ -110,6 +110,9 @@ class PhotonsTable:
                         choices=("gather", "photons"))
     gather_samples: int = param(4, "Sub-texel points per texel of the gather (a square number: 1, 4, 9, 16, ...)",
                                 ge=1, le=256)
+    gather_edge_samples: int = param(16, "Points of a texel a shadow edge crosses (some of its points lit, some "
+                                         "not), instead of `gather_samples` (a square number; 0: none)",
+                                     ge=0, le=256)
 
 
 @dataclass(frozen=True)
@@ -319,9 +322,11 @@ def _cross_checks(scene: Scene, file: Path, text: str) -> None:
             f"[improve] texel_m ({scene.improve.texel_m}) must be a power-of-two multiple of "
             f"[photons] floor_texel_m ({scene.photons.floor_texel_m}) so that photon maps mip down onto it",
             file, _line_of(text, "improve", "texel_m"))
-    if math.isqrt(scene.photons.gather_samples) ** 2 != scene.photons.gather_samples:
-        raise NightbakeError(f"[photons] gather_samples = {scene.photons.gather_samples} must be a square number "
-                             "(1, 4, 9, 16, ...)", file, _line_of(text, "photons", "gather_samples"))
+    for key in ("gather_samples", "gather_edge_samples"):
+        n = getattr(scene.photons, key)
+        if math.isqrt(n) ** 2 != n:
+            raise NightbakeError(f"[photons] {key} = {n} must be a square number (1, 4, 9, 16, ...)", file,
+                                 _line_of(text, "photons", key))
     if scene.photons.splat_radius_m >= scene.aerial.r_max_m:
         raise NightbakeError("[photons] splat_radius_m must be smaller than [aerial] r_max_m", file,
                              _line_of(text, "photons", "splat_radius_m"))
@@ -442,6 +447,28 @@ def scene_toml(tables: dict[str, dict[str, Any]], comment: str = "") -> str:
         lines += [f"{key} = {value(v)}" for key, v in values.items() if v is not None]
         lines.append("")
     return "\n".join(lines)
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, dict[str, Any]]:
+    """``TABLE.KEY=VALUE`` strings (the CLI's ``--set``) as overrides; VALUE is read as a TOML value
+    (``16``, ``0.5``, ``"gather"``, ``[1, 2]``) or, failing that, as a plain string."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or ():
+        name, eq, raw = item.partition("=")
+        table, dot, key = name.strip().partition(".")
+        if not eq or not dot or not key:
+            raise NightbakeError(f"--set {item!r}: write TABLE.KEY=VALUE, e.g. --set photons.gather_samples=16")
+        if table not in TABLES:
+            raise NightbakeError(f"--set {item!r}: unknown table [{table}] (known: {', '.join(TABLES)})")
+        keys = [f.name for f in dataclasses.fields(TABLES[table])]
+        if key not in keys:
+            raise NightbakeError(f"--set {item!r}: unknown key [{table}] {key} (known: {', '.join(keys)})")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        out.setdefault(table, {})[key] = value
+    return out
 
 
 def documented_keys() -> list[str]:

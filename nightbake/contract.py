@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from nightbake import shadows
 
+EDGE_NEAR = 30.0  # a texel closer to its lamp than this many texels takes the finer pattern (see gather.cl)
+
 
 def defines() -> dict[str, int | float]:
     """The ``-D`` defines of every program build."""
-    return {"MAX_EDGES": shadows.MAX_EDGES, "SHADOW_TILE": shadows.TILE}
+    return {"MAX_EDGES": shadows.MAX_EDGES, "SHADOW_TILE": shadows.TILE, "EDGE_NEAR": f"{EDGE_NEAR}f"}

@@ -179,10 +179,11 @@ class Workspace:
         regions, new_ids = [], []
         if misses:
             lamps = self.lamps.subset([self.lamps.index_of(i) for i in misses])
-            n_ph = self.trace_settings.photons
+            n_ph = self.trace_settings.photons if self.tracer.traces_photons else 0
             improved, in_improved = self.improved, set(self.manifest.data["improved"]["lamps"])
             done = 0
-            with self.report.bar(f"tracing {len(misses)} lamps × {n_ph:,} photons", len(misses)) as up:
+            what = self.tracer.describe()
+            with self.report.bar(f"{len(misses)} lamps: {what}", len(misses)) as up:
                 t0 = time.perf_counter()
                 for result in self.tracer.trace(lamps):
                     self.cache.insert(result)
@@ -197,8 +198,8 @@ class Workspace:
                     done += 1
                     up(done)
                 seconds = time.perf_counter() - t0
-            self.report.info(f"  traced {len(misses)} lamps in {seconds:.2f} s "
-                             f"({len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s)")
+            rate = f", {len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s" if n_ph else ""
+            self.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({what}{rate})")
         self.cache.flush()
         wrote = self._save_improved(regions, new_ids)
         return {"requested": len(ids), "hits": len(hits), "traced": len(misses), "improved": wrote}

@@ -5,7 +5,7 @@ city sits at UTM-sized world coordinates (origin ~ (431000, 4582000), the
 paper's home, Barcelona) to exercise the local frame. Files written:
 
     scene.toml, buildings.glb, lamps.csv, orthophoto.png, night.png,
-    cameras/aerial.json, cameras/street.json, profiles/*.ies
+    cameras/aerial.json, cameras/street.json, cameras/crossing.json, profiles/*.ies
 """
 
 from __future__ import annotations
@@ -273,7 +273,7 @@ per_lamp = 75000
 
 [compose]
 close_height_m = 30.0
-cameras = ["cameras/aerial.json", "cameras/street.json"]
+cameras = ["cameras/aerial.json", "cameras/street.json", "cameras/crossing.json"]
 ambient_lux = 0.02
 """
 
@@ -328,6 +328,10 @@ def generate(folder: Path) -> Path:
         "street": dict(position=[22.0, STREET + PITCH - 8.0 - 2.5, 1.7],
                        look_at=[140.0, STREET + PITCH - 8.0 + 1.0, 4.0], up=[0, 0, 1], fov_deg=60,
                        width=1280, height=720, exposure=0.2),
+        # over a crossing: the building corners' shadows on the street
+        "crossing": dict(position=[STREET + PITCH - 8.0, STREET + PITCH - 24.0, 16.0],
+                         look_at=[STREET + PITCH - 6.0, STREET + PITCH + 2.0, 0.0], up=[0, 0, 1], fov_deg=70,
+                         width=1280, height=720, exposure=0.3),
     }
     for name, cam in cams.items():
         cam["position"] = [cam["position"][0] + ORIGIN[0], cam["position"][1] + ORIGIN[1], cam["position"][2]]

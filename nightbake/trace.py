@@ -61,11 +61,12 @@ class TraceSettings:
     improve_texel_m: float
     direct: str = "gather"     # "gather" (per texel) or "photons" (the paper's estimator)
     gather_samples: int = 4    # sub-texel points per texel of the gather (a square number)
+    gather_edge: int = 16      # points of the texels a shadow edge crosses (0: none)
 
     @classmethod
     def from_tables(cls, p: PhotonsTable, r_max: float, improve_texel: float) -> TraceSettings:
         return cls(p.per_lamp, p.floor_texel_m, p.facade_texel_m, p.splat_radius_m, p.diffuse_bounces,
-                   p.specular_depth, p.seed, r_max, improve_texel, p.direct, p.gather_samples)
+                   p.specular_depth, p.seed, r_max, improve_texel, p.direct, p.gather_samples, p.gather_edge_samples)
 
     @property
     def margin_m(self) -> float:
@@ -305,6 +306,7 @@ class PhotonTracer:
                            rt.to_device(a.tri_texel_area.astype(np.float32)), width, offset, chart,
                            self.texels.chart_rect, norm]
         self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
+        self.edge_pattern = rt.to_device(gather_pattern(max(settings.gather_edge, 1)))
         if albedo is not None:
             img, g = albedo
             self.albedo = (rt.to_device(img.astype(np.float32)), g.x0, g.y0, g.texel, g.texel_y, g.width, g.height)
@@ -320,7 +322,18 @@ class PhotonTracer:
         """Photons are traced only for what the scene needs: all light when they are the direct
         estimator, else glass reflections and diffuse bounces (none in a scene without either)."""
         s = self.s
-        return s.direct == "photons" or s.diffuse_bounces > 0 or self.has_glass
+        return s.direct == "photons" or s.diffuse_bounces > 0 or (self.has_glass and s.specular_depth > 0)
+
+    def describe(self) -> str:
+        """What computing a lamp means with these settings, in a few words."""
+        s = self.s
+        if s.direct == "photons":
+            return f"{s.photons:,} photons each"
+        extra = [w for w, on in (("glass", self.has_glass and s.specular_depth),
+                                 (f"{s.diffuse_bounces} bounces", s.diffuse_bounces)) if on]
+        photons = f", {s.photons:,} photons each for {' and '.join(extra)}" if extra else ""
+        edge = f" ({s.gather_edge} where shadow edges cross)" if s.gather_edge else ""
+        return f"direct light gathered, {s.gather_samples} points a texel{edge}{photons}"
 
     # ------------------------------------------------------------------ per-lamp setup
     @staticmethod
@@ -435,13 +448,19 @@ class PhotonTracer:
         shadows = self.floor_shadows(lamps, slot_idx) if raster else None
         poly = [np.zeros((1, MAX_EDGES, 4), np.float32), np.zeros(2, np.int32), np.zeros(1, np.int32)] \
             if shadows is None else [shadows.edges, shadows.tile_start, shadows.tile_poly]
-        out = rt.empty((nl, side, side), np.float32)
+        out, edge = rt.empty((nl, side, side), np.float32), rt.empty((nl, side, side), np.uint8)
+        floor_args = [np.int32(nl), np.int32(side), np.float32(s.floor_texel_m), np.float32(s.r_max_m),
+                      rt.to_device(slot_idx.astype(np.int32)), self.tri_normal, np.float32(self.z_top),
+                      rt.to_device(state), np.int32(raster), *(rt.to_device(a) for a in poly),
+                      np.int32(-(-side // SHADOW_TILE))]
+        lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
+        bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
         blocks = -(-side // 4)
-        rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), np.int32(nl), np.int32(side), np.float32(s.floor_texel_m),
-            np.float32(s.r_max_m), rt.to_device(slot_idx.astype(np.int32)), *self._lamp_args(lamps)[:3],
-            *self._profile_args(lamps), np.int32(s.gather_samples), self.pattern, self.dev.nodes, self.dev.tris,
-            np.int32(self.dev.n_nodes), self.tri_normal, np.float32(self.z_top), rt.to_device(state),
-            np.int32(raster), *(rt.to_device(a) for a in poly), np.int32(-(-side // SHADOW_TILE)), out)
+        rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), *floor_args, *lamp_args,
+                  np.int32(s.gather_samples), self.pattern, np.int32(s.gather_edge), *bvh, out, edge)
+        if s.gather_edge:
+            rt.launch(rt.kernel("gather", "gather_floor_edges"), (side, side, nl), *floor_args, *lamp_args,
+                      np.int32(s.gather_edge), self.edge_pattern, *bvh, out, edge)
         return rt.fetch(out, (nl, side, side), np.float32)
 
     def _gather_facade(self, lamps: Lamps) -> Deferred:
@@ -452,13 +471,18 @@ class PhotonTracer:
         lamp = np.repeat(np.arange(len(lamps)), [len(r) for r in rows])
         blk = tx.blocks[0][np.concatenate(rows + [np.zeros(0, np.int64)])]
         n = len(blk)
-        out = rt.empty((max(16 * n, 1),), np.float32)
+        out, edge = rt.empty((max(16 * n, 1),), np.float32), rt.empty((max(16 * n, 1),), np.uint8)
         if n:
-            rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n),
-                      rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32)), np.float32(s.r_max_m),
-                      *self._lamp_args(lamps)[:3], *self._profile_args(lamps), np.int32(s.gather_samples),
-                      self.pattern, self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes), self.tri_normal,
-                      *tx.bufs, out)
+            blocks = rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32))
+            lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
+            bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
+            rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n), blocks, np.float32(s.r_max_m),
+                      np.float32(s.facade_texel_m), *lamp_args, np.int32(s.gather_samples), self.pattern,
+                      np.int32(s.gather_edge), *bvh, self.tri_normal, *tx.bufs, out, edge)
+            if s.gather_edge:
+                rt.launch(rt.kernel("gather", "gather_facade_edges"), (16 * n,), np.int32(n), blocks,
+                          np.float32(s.r_max_m), *lamp_args, np.int32(s.gather_edge), self.edge_pattern, *bvh,
+                          self.tri_normal, *tx.bufs, out, edge)
         idx = tx.block_texels(blk).ravel()
 
         def per_lamp(val: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

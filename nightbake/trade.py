@@ -1,12 +1,14 @@
 """The speed–accuracy trade, measured on the user's own scene (`nightbake bench SCENE`).
 
-A converged photon reference is traced for a few lamps at the heart of the scene
-(many photons, two seeds: their difference estimates the reference's own noise).
-Then each knob is swept on its own from the scene's settings, and every setting is
-timed and compared with the reference on the street area: the free floor within
-the reference lamps' reach. Results: ``trade.csv``, ``trade.md``, ``trade.png``
-(error against time, log–log, one curve per knob, the Pareto front marked) and
-``aerial_error.png`` (where and by how much the aerial approximation L is wrong).
+Two references are computed for a few lamps at the heart of the scene: the direct light
+(gathered with 16 sub-texel points: noise-free) plus the glass reflections (many photons, two
+seeds: their difference estimates the reference's own noise), and the same with two diffuse
+bounces. Then each knob is swept on its own from the scene's settings; every setting is timed
+and compared with the reference of the same physics (with bounces or without) on the street
+area — the free floor within the lamps' reach, per floor texel and on 1 m cells as a
+lighting-design grid would — and on the facades the lamps light. Results: ``trade.csv``,
+``trade.md``, ``trade.png`` (error against time, log–log, one curve per knob, the Pareto front
+marked) and ``aerial_error.png`` (where and by how much the aerial approximation L is wrong).
 """
 
 from __future__ import annotations
@@ -26,28 +28,46 @@ from nightbake.config import Scene, load_scene, scene_toml
 from nightbake.imageio import atomic_path, pyplot, save_figure, write_text
 from nightbake.progress import Reporter
 
-KNOBS_FULL = {
-    "photons": ("photons", "per_lamp", [1000, 3000, 10000, 30000, 75000, 300000, 1000000]),
-    "floor texel (m)": ("photons", "floor_texel_m", [0.125, 0.25, 0.5, 1.0]),
-    "splat radius (m)": ("photons", "splat_radius_m", [0.25, 0.5, 1.0, 2.0]),
-    "diffuse bounces": ("photons", "diffuse_bounces", [0, 1, 2]),
-    "improved texel (m)": ("improve", "texel_m", [0.5, 1.0, 2.0, 4.0]),
-    "cache capacity": ("cache", "capacity_lamps", [1, 2, 4]),
-}
-# settings for the uses the README recommends, measured like any other
+Knob = tuple[str, object, dict]  # (knob, value, overrides)
+
+
+def _sweep(knob: str, table: str, key: str, values: list) -> list[Knob]:
+    return [(knob, v, {table: {key: v}}) for v in values]
+
+
+DIRECT = {"specular_depth": 0}  # direct light alone: no glass paths, no bounces (against the direct reference)
+KNOBS_FULL: list[Knob] = (
+    [("direct light", f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 9, 16)]
+    + [("direct light", "gather 4, no edge points", {"photons": {"gather_edge_samples": 0, **DIRECT}})]
+    + [("direct light", f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
+       for n in (10_000, 75_000, 1_000_000)]
+    + _sweep("photons for glass and bounces", "photons", "per_lamp", [10_000, 75_000, 300_000, 1_000_000])
+    + _sweep("splat radius (m)", "photons", "splat_radius_m", [0.25, 0.5, 1.0, 2.0])
+    + _sweep("floor texel (m)", "photons", "floor_texel_m", [0.125, 0.25, 0.5, 1.0])
+    + _sweep("diffuse bounces", "photons", "diffuse_bounces", [0, 1, 2])
+    + _sweep("improved texel (m)", "improve", "texel_m", [0.5, 1.0, 2.0, 4.0])
+    + _sweep("cache capacity", "cache", "capacity_lamps", [1, 2, 4]))
+KNOBS_QUICK: list[Knob] = (
+    [("direct light", f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 16)]
+    + [("direct light", f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
+       for n in (2000, 20_000)]
+    + _sweep("diffuse bounces", "photons", "diffuse_bounces", [0, 1])
+    + _sweep("improved texel (m)", "improve", "texel_m", [1.0, 2.0])
+    + _sweep("cache capacity", "cache", "capacity_lamps", [1]))
+# settings for the uses the README recommends, measured like any other (lighting analysis: its direct light too)
+ANALYSIS = {"gather_samples": 16, "gather_edge_samples": 64, "per_lamp": 1_000_000, "splat_radius_m": 0.5,
+            "diffuse_bounces": 2}
 PRESETS = {
-    "preview": {"photons": {"per_lamp": 10000}},
-    "close views": {"photons": {"per_lamp": 75000}},
-    "lighting analysis": {"photons": {"per_lamp": 1000000, "splat_radius_m": 0.5, "diffuse_bounces": 2}},
+    "preview": {"photons": {"gather_samples": 1, "per_lamp": 10_000}},
+    "close views": {},
+    "lighting analysis": {"photons": ANALYSIS},
+    "lighting analysis, direct light": {"photons": {**ANALYSIS, "diffuse_bounces": 0, **DIRECT}},
 }
-TARGET_NRMSE = {"preview": 0.30, "close views": 0.15, "lighting analysis": 0.05}
-KNOBS_QUICK = {
-    "photons": ("photons", "per_lamp", [2000, 20000]),
-    "splat radius (m)": ("photons", "splat_radius_m", [0.5, 1.0]),
-    "diffuse bounces": ("photons", "diffuse_bounces", [0, 1]),
-    "improved texel (m)": ("improve", "texel_m", [1.0, 2.0]),
-    "cache capacity": ("cache", "capacity_lamps", [1]),
-}
+# per use: the error measure, its bound and the reference the setting must model (None: the scene's)
+USES = {"preview": ("nrmse", 0.05, None), "close views": ("nrmse", 0.02, None),
+        "lighting analysis": ("nrmse_cell", 0.01, "glass + 2 bounces")}
+REF_SAMPLES = 64  # sub-texel points of the references' gather (no finer points at edges: all are fine)
+REF_PHOTONS = {"direct": None, "glass": 0, "glass + 2 bounces": 2}  # reference → diffuse bounces (None: no photons)
 
 
 @dataclass
@@ -55,23 +75,25 @@ class Row:
     knob: str
     value: object
     seconds: float
-    photons_per_s: float
     peak_mb: float
-    rmse_lux: float
-    nrmse: float
+    against: str          # the reference compared with: "direct", "glass" or "glass + 2 bounces"
+    rmse_lux: float       # per floor texel
+    nrmse: float          # per floor texel, / the reference's mean
+    nrmse_cell: float     # on 1 m cells
     mean_rel_error: float
     e_avg: float
     e_min: float
     u0: float
+    facade_nrmse: float   # per facade texel (NaN: not measured)
 
     def fields(self) -> list:
-        return [self.knob, self.value, f"{self.seconds:.4f}", f"{self.photons_per_s:.0f}", f"{self.peak_mb:.0f}",
-                f"{self.rmse_lux:.5g}", f"{self.nrmse:.5g}", f"{self.mean_rel_error:.5g}", f"{self.e_avg:.5g}", f"{self.e_min:.5g}",
-                f"{self.u0:.4f}"]
+        return [self.knob, self.value, f"{self.seconds:.4f}", f"{self.peak_mb:.0f}", self.against,
+                f"{self.rmse_lux:.5g}", f"{self.nrmse:.5g}", f"{self.nrmse_cell:.5g}", f"{self.mean_rel_error:.5g}",
+                f"{self.e_avg:.5g}", f"{self.e_min:.5g}", f"{self.u0:.4f}", f"{self.facade_nrmse:.5g}"]
 
 
-HEADER = ["knob", "value", "seconds", "photons_per_s", "peak_mb", "rmse_lux", "nrmse", "mean_rel_error", "e_avg",
-          "e_min", "u0"]
+HEADER = ["knob", "value", "seconds", "peak_mb", "against", "rmse_lux", "nrmse", "nrmse_cell", "mean_rel_error",
+          "e_avg", "e_min", "u0", "facade_nrmse"]
 
 
 def reference_lamps(scene: Scene, ws: pipeline.Workspace, n: int) -> list[str]:
@@ -91,8 +113,7 @@ def street_window(ws: pipeline.Workspace, ids: list[str], margin: float) -> tupl
             float(p[:, 1].max() + margin))
 
 
-EVAL_CELL = 4  # errors are taken on cells of 4 × 4 floor texels (1 m at the default 0.25 m), as a
-               # lighting-design calculation grid would, which also averages the reference's noise down
+EVAL_CELL = 4  # the 1 m cells: 4 × 4 floor texels at the default 0.25 m, as a lighting-design grid would
 
 
 def cells(lux: np.ndarray, f: int = EVAL_CELL) -> np.ndarray:
@@ -104,17 +125,28 @@ def cells(lux: np.ndarray, f: int = EVAL_CELL) -> np.ndarray:
         return np.nanmean(a, axis=(1, 3))
 
 
-def _metrics(lux: np.ndarray, ref: np.ndarray) -> tuple[float, float, float, float, float, float]:
-    """RMSE (lux), RMSE / reference mean, mean relative error, E_avg, E_min, U0 on the street cells."""
-    lux, ref = cells(lux), cells(ref)
+def floor_metrics(lux: np.ndarray, ref: np.ndarray) -> tuple[float, ...]:
+    """Per texel: RMSE (lux) and RMSE / the reference's mean; on 1 m cells: RMSE / mean, the mean relative
+    error, E_avg, E_min and U0 = E_min / E_avg. Texels the reference leaves dark (< 1 % of its peak)
+    count in the RMSE, not in the relative figures."""
     ok = np.isfinite(ref) & np.isfinite(lux)
     e, r = lux[ok].astype(np.float64), ref[ok].astype(np.float64)
     rmse = float(np.sqrt(np.mean((e - r) ** 2)))
-    lit = r > 0.01 * r.max()
-    rel = float(np.mean(np.abs(e[lit] - r[lit]) / r[lit]))
-    avg = float(e[lit].mean())
-    return (rmse, rmse / float(r[lit].mean()), rel, avg, float(e[lit].min()),
-            float(e[lit].min() / avg) if avg > 0 else 0.0)
+    mean = float(r[r > 0.01 * r.max()].mean())
+    ce, cr = cells(lux), cells(ref)
+    okc = np.isfinite(ce) & np.isfinite(cr)
+    ce, cr = ce[okc], cr[okc]
+    lit = cr > 0.01 * cr.max()
+    avg = float(ce[lit].mean())
+    return (rmse, rmse / mean, float(np.sqrt(np.mean((ce - cr) ** 2)) / cr[lit].mean()),
+            float(np.mean(np.abs(ce[lit] - cr[lit]) / cr[lit])), avg, float(ce[lit].min()),
+            float(ce[lit].min() / avg) if avg > 0 else 0.0)
+
+
+def facade_nrmse(values: np.ndarray, ref: np.ndarray, visible: np.ndarray) -> float:
+    """RMSE / mean over the facade texels the reference lights that one can see."""
+    r, e = ref[visible].astype(np.float64), values[visible].astype(np.float64)
+    return float(np.sqrt(np.mean((e - r) ** 2)) / r.mean()) if len(r) and r.mean() > 0 else float("nan")
 
 
 def study_scene(scene: Scene, lamp_ids: list[str], folder: Path) -> Path:
@@ -148,108 +180,203 @@ def study_scene(scene: Scene, lamp_ids: list[str], folder: Path) -> Path:
     return folder / "scene.toml"
 
 
+class Study:
+    """The studied lamps, their street window and the facade texels they light."""
+
+    def __init__(self, scene_path: Path, out: Path, quick: bool, say):
+        self.out, self.quick, self.say = out, quick, say
+        self.quiet = Reporter(quiet=True)
+        self.quiet.warn = lambda message: None  # small caches are the point here, not a problem
+        user = load_scene(scene_path)
+        probe = pipeline.Workspace(user, out / "work" / "probe", self.quiet)
+        pipeline.run_preprocess(probe)
+        self.ids = reference_lamps(user, probe, 1 if quick else 4)
+        self.scene = study_scene(user, self.ids, out / "work" / "scene")
+        base = load_scene(self.scene)
+        self.texel = base.photons.floor_texel_m
+        self.first = self.workspace("first", {})
+        self.window = street_window(self.first, self.ids, base.aerial.r_max_m / 2)
+
+    def workspace(self, name: str, overrides: dict) -> pipeline.Workspace:
+        ws = pipeline.Workspace(load_scene(self.scene, overrides), self.out / "work" / name.replace(" ", "_"),
+                                self.quiet)
+        pipeline.run_preprocess(ws)
+        pipeline.run_bake(ws)
+        return ws
+
+    def facades(self, ws: pipeline.Workspace) -> np.ndarray | None:
+        """(T,) the studied lamps' facade maps summed, when all are in the cache (else None)."""
+        if not all(i in ws.cache for i in self.ids):
+            return None
+        out = np.zeros(ws.prepared.atlases.n_texels)
+        for i in self.ids:
+            idx, val = ws.cache.facade(i)
+            np.add.at(out, idx, val)
+        return out
+
+    def visible(self, ws: pipeline.Workspace, lit: np.ndarray) -> np.ndarray:
+        """(T,) bool: the lit texels one can see — not the wall behind a window pane."""
+        from nightbake.geometry import GLASS
+
+        idx = np.flatnonzero(lit & (ws.prepared.atlases.owner >= 0))
+        o, _, p = ws.prepared.atlases.texel_points(idx, ws.prepared.buildings.triangles)
+        n = ws.prepared.buildings.normals[o].astype(np.float64)
+        _, prim, _, _ = ws.device.closest_hits(p + 1e-3 * n, n, np.float32(0.2))
+        hidden = (prim >= 0) & (ws.prepared.buildings.material[np.maximum(prim, 0)] == GLASS)
+        out = np.zeros(len(lit), bool)
+        out[idx[~hidden]] = True
+        return out
+
+
 def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> list[Row]:
     """Measure every knob on the scene; write the CSV, Markdown table and plots to ``out``."""
     from nightbake.bench import rss_mb
 
     out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(out / "work", ignore_errors=True)  # scratch: every setting starts from nothing
-    user = load_scene(scene_path)
-    quiet = Reporter(quiet=True)
-    quiet.warn = lambda message: None  # small caches are the point here, not a problem
-    probe = pipeline.Workspace(user, out / "work" / "probe", quiet)
-    pipeline.run_preprocess(probe)
-    ids = reference_lamps(user, probe, 1 if quick else 4)
-    study = study_scene(user, ids, out / "work" / "scene")
-    base = load_scene(study)
-    texel = base.photons.floor_texel_m
-    first = pipeline.Workspace(base, out / "work" / "first", quiet)
-    pipeline.run_preprocess(first)
-    window = street_window(first, ids, base.aerial.r_max_m / 2)
+    st = Study(scene_path, out, quick, say)
 
-    # the reference: many photons, fine splat, two bounces, two seeds (their difference is its noise)
+    # the references: direct light gathered with many points; glass and bounces by many photons, two seeds
     ref_photons = 200_000 if quick else 5_000_000
-    halves, refs = [], []
     t0 = time.perf_counter()
-    for seed in (101, 202):
-        over = {"photons": {"per_lamp": ref_photons, "splat_radius_m": 0.5, "diffuse_bounces": 2, "seed": seed}}
-        ws = pipeline.Workspace(load_scene(study, over), out / "work" / f"ref{seed}", quiet)
-        pipeline.run_preprocess(ws)
-        halves.append(pipeline.run_measure(ws, window, texel, "photons").lux.astype(np.float64))
-        refs.append(ws)
-    ref = 0.5 * (halves[0] + halves[1])
-    noise = float(np.sqrt(np.nanmean((cells(halves[0]) - cells(halves[1])) ** 2)) / 2)
-    say(f"reference: {len(ids)} lamps × {2 * ref_photons:,} photons, 2 bounces, 0.5 m splat, "
-        f"{time.perf_counter() - t0:.1f} s; its own noise {noise:.3g} lux RMS on {EVAL_CELL * texel:g} m cells "
-        f"({noise / np.nanmean(ref):.2%} of the mean)")
-
+    refs = {}
+    for against, bounces in REF_PHOTONS.items():
+        halves, fac = [], []
+        for seed in ((101,) if bounces is None else (101, 202)):
+            over = {"photons": {"gather_samples": REF_SAMPLES, "gather_edge_samples": 0, "seed": seed,
+                                **(DIRECT if bounces is None else {"per_lamp": ref_photons, "splat_radius_m": 0.5,
+                                                                    "diffuse_bounces": bounces})}}
+            ws = st.workspace(f"ref-{against}-{seed}", over)
+            halves.append(pipeline.run_measure(ws, st.window, st.texel, "photons").lux.astype(np.float64))
+            fac.append(st.facades(ws))
+        noise = float(np.sqrt(np.nanmean((halves[0] - halves[-1]) ** 2)) / 2)
+        refs[against] = (sum(halves) / len(halves), sum(fac) / len(fac), noise)
+        if bounces is None:
+            ref_ws = ws
     t_ref = time.perf_counter() - t0
-    rows: list[Row] = [Row("reference", f"{2 * ref_photons:,} photons", t_ref, 2 * ref_photons * len(ids) / t_ref,
-                           rss_mb(), *_metrics(ref, ref))]
-    plan = [(knob, v, {table: {key: v}}) for knob, (table, key, values) in
-            (KNOBS_QUICK if quick else KNOBS_FULL).items() for v in values]
+    visible = st.visible(ref_ws, refs["direct"][1] > 0)
+    for against, (floor, _, noise) in refs.items():
+        photons = "" if REF_PHOTONS[against] is None else f"; {against.replace('glass', 'glass paths')} by " \
+                  f"{2 * ref_photons:,} photons a lamp, its own noise {noise:.3g} lux RMS per texel " \
+                  f"({noise / np.nanmean(floor):.2%} of the mean)"
+        say(f"reference ({against}): {len(st.ids)} lamps, direct light gathered with {REF_SAMPLES} points a texel"
+            f"{photons}")
+
+    def row(knob, value, seconds, against, lux, facades) -> Row:
+        ref_floor, ref_fac, _ = refs[against]
+        fn = facade_nrmse(facades, ref_fac, visible) if facades is not None else float("nan")
+        return Row(knob, value, seconds, rss_mb(), against, *floor_metrics(lux, ref_floor), fn)
+
+    rows = [row("reference", f"gather {REF_SAMPLES} + {2 * ref_photons:,} photons", t_ref, "glass + 2 bounces",
+                refs["glass + 2 bounces"][0], refs["glass + 2 bounces"][1])]
+    maps = {}  # the direct-light rows' maps: the default against a 16-point gather, as the targets are set
+    plan = list(KNOBS_QUICK if quick else KNOBS_FULL)
     if not quick:
         plan += [("preset", use, over) for use, over in PRESETS.items()]
     for knob, v, over in plan:
-        ws = pipeline.Workspace(load_scene(study, over), out / "work" / f"{knob}-{v}".replace(" ", "_"), quiet)
-        pipeline.run_preprocess(ws)
-        pipeline.run_bake(ws)
-        ws.ensure_traced(ids)  # once to warm the kernels and floor masks
+        ws = st.workspace(f"{knob}-{v}", over)
+        ws.ensure_traced(st.ids)  # once to warm the kernels and floor masks
         seconds = math.inf
-        for _ in range(1 if quick else 3):  # then from an empty cache and I: the best of the runs
-            for i in [i for i in ids if i in ws.cache]:
+        for _ in range(1 if quick else 2):  # then from an empty cache and I: the best of the runs
+            for i in [i for i in st.ids if i in ws.cache]:
                 ws.cache.evict(i)
             ws.manifest.data.pop("improved", None)
             ws.__dict__.pop("improved", None)
             t0 = time.perf_counter()  # the cost of the solution: tracing, splatting, folding into I
-            ws.ensure_traced(ids)  # with a small cache, the lamps pass through it into I
+            ws.ensure_traced(st.ids)  # with a small cache, the lamps pass through it into I
             seconds = min(seconds, time.perf_counter() - t0)
         if knob == "improved texel (m)":  # every lamp from I alone
-            for i in ids:
+            for i in st.ids:
                 ws.cache.evict(i)
-        m = pipeline.run_measure(ws, window, texel, "total", ids)
-        photons = len(ids) * ws.trace_settings.photons
-        rows.append(Row(knob, v, seconds, photons / seconds, rss_mb(), *_metrics(m.lux, ref)))
-        say(f"  {knob:<20} {v!s:>17}  {seconds:7.2f} s  rmse {rows[-1].rmse_lux:8.4f} lx "
-            f"({rows[-1].nrmse:6.1%} of the mean)")
+        m = pipeline.run_measure(ws, st.window, st.texel, "total", st.ids)
+        p = ws.scene.photons
+        against = "glass + 2 bounces" if p.diffuse_bounces else "glass" if p.specular_depth else "direct"
+        facades = st.facades(ws)
+        rows.append(row(knob, v, seconds, against, m.lux, facades))
+        if knob == "direct light":
+            maps[v] = (m.lux, facades)
+        r = rows[-1]
+        say(f"  {knob:<30} {v!s:>17}  {seconds:7.2f} s  floor {r.nrmse:7.2%} per texel, {r.nrmse_cell:7.2%} on "
+            f"1 m cells, facades {r.facade_nrmse:7.2%} (against {against})")
+    # L alone: the cost of L over the street (the aerial kernel on its window), its facade light both ways
     seconds = math.inf
-    for _ in range(1 if quick else 3):  # the cost of L over the street: the aerial kernel on its window
+    for _ in range(1 if quick else 3):
         t0 = time.perf_counter()
-        m = pipeline.run_measure(first, window, texel, "aerial")
+        m = pipeline.run_measure(st.first, st.window, st.texel, "aerial")
         seconds = min(seconds, time.perf_counter() - t0)
-    rows.append(Row("aerial only", "L", seconds, 0.0, rss_mb(), *_metrics(m.lux, ref)))
-    say(f"  {'aerial only':<20} {'L':>17}  {rows[-1].seconds:7.2f} s  rmse {rows[-1].rmse_lux:8.4f} lx "
-        f"({rows[-1].nrmse:6.1%} of the mean)")
-    why = aerial_error_map(m, ref, out / "aerial_error.png", say)
-    pipeline.run_bake(first)
-    why.update(facade_error(first, refs, say))
-    write_outputs(rows, out, noise, ids, why)
+    twin, paper = aerial_facades(st.first, ref_ws)
+    for value, fac in (("L, facades unoccluded", twin), ("L, facades paper", paper)):
+        rows.append(row("aerial only", value, seconds, "direct", m.lux, fac))
+        r = rows[-1]
+        say(f"  {'aerial only':<30} {value:>17}  {seconds:7.2f} s  floor {r.nrmse:7.2%} per texel, "
+            f"{r.nrmse_cell:7.2%} on 1 m cells, facades {r.facade_nrmse:7.2%}")
+    why = aerial_error_map(m, refs["direct"][0], out / "aerial_error.png", say)
+    why.update(facade_ratios(twin, paper, refs["direct"][1], visible))
+    if "gather 4" in maps and "gather 16" in maps:  # the default against a 16-point gather
+        (f4, c4), (f16, c16) = maps["gather 4"], maps["gather 16"]
+        why["vs16"] = (floor_metrics(f4, f16)[1], facade_nrmse(c4, c16, visible))
+    write_outputs(rows, out, refs, st.ids, why)
     return rows
 
 
-def write_outputs(rows: list[Row], out: Path, noise: float, ids: list[str], why: dict) -> None:
-    """trade.csv, trade.md (with the recommended settings) and trade.png."""
+def aerial_facades(ws: pipeline.Workspace, ref_ws: pipeline.Workspace) -> tuple[np.ndarray, np.ndarray]:
+    """The untraced lamps' facade light of the studied lamps, (T,) each: the facade twin of L and the
+    paper's approximation (L below the point, dimmed with height), at the texel centres."""
+    from dataclasses import replace
+
+    a, b = ws.prepared.atlases, ws.prepared.buildings
+    twin = ws.load_facades("L_facade") if ws.unoccluded_facades else np.zeros(a.n_texels, np.float32)
+    idx = np.flatnonzero(a.owner >= 0)
+    tri, uv, p = a.texel_points(idx, b.triangles)
+    light = replace(ws.aerial_lighting(remaining=False), facades=None)
+    paper = np.zeros(a.n_texels)
+    paper[idx] = light.surface(tri, uv[:, 0], uv[:, 1], p)
+    return twin.astype(np.float64), paper
+
+
+def write_outputs(rows: list[Row], out: Path, refs: dict, ids: list[str], why: dict) -> None:
+    """trade.csv, trade.md (with the targets and the recommended settings) and trade.png."""
     with atomic_path(out / "trade.csv") as tmp:
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(HEADER)
             w.writerows(r.fields() for r in rows)
     front = pareto(rows)
-    lines = [f"Reference: {len(ids)} lamps; its own noise {noise:.3g} lux RMS on the {EVAL_CELL}×{EVAL_CELL}-texel "
-             "cells the errors are taken on.", "",
-             "| knob | value | seconds | M photons/s | RMSE (lux) | RMSE / mean | mean rel. error | E_avg | E_min | "
-             "U0 | front |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    noise = ", ".join(f"{k}: {v[2]:.3g} lux" for k, v in refs.items())
+    lines = [f"References: {len(ids)} lamps; direct light gathered with {REF_SAMPLES} points a texel (noise-free), "
+             f"glass reflections and bounces by photons (their own noise per texel: {noise}). Each setting is "
+             "compared with the reference of the light it models (`against`: direct light alone, with glass "
+             "reflections, with two diffuse bounces too).", "",
+             "| knob | value | seconds | against | RMSE (lux) | floor / mean (texel) | floor / mean (1 m cells) | "
+             "mean rel. error | E_avg | E_min | U0 | facades / mean | front |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.knob} | {r.value} | {r.seconds:.2f} | {r.photons_per_s / 1e6:.2f} | {r.rmse_lux:.3f} | "
-                     f"{r.nrmse:.1%} | {r.mean_rel_error:.1%} | {r.e_avg:.2f} | {r.e_min:.2f} | {r.u0:.3f} | "
-                     f"{'★' if r in front else ''} |")
-    lines += ["", "Where the aerial approximation L goes wrong (against the photon reference):", "",
+        fac = "—" if not np.isfinite(r.facade_nrmse) else f"{r.facade_nrmse:.2%}"
+        lines.append(f"| {r.knob} | {r.value} | {r.seconds:.2f} | {r.against} | {r.rmse_lux:.3g} | {r.nrmse:.2%} | "
+                     f"{r.nrmse_cell:.2%} | {r.mean_rel_error:.2%} | {r.e_avg:.2f} | {r.e_min:.2f} | {r.u0:.3f} | "
+                     f"{fac} | {'★' if r in front else ''} |")
+    by = {(r.knob, str(r.value)): r for r in rows}
+    default = by.get(("direct light", "gather 4"))
+    analysis = by.get(("preset", "lighting analysis, direct light"))
+    lines += ["", "Targets (direct light, among the buildings):", ""]
+    if default is not None:
+        vs16 = why.get("vs16")
+        lines += [f"- default settings (gather, 4 points a texel, 16 where a shadow edge crosses or the lamp is "
+                  f"near): floor {default.nrmse:.2%} of the mean per 0.25 m texel, facades {default.facade_nrmse:.2%} "
+                  f"against the {REF_SAMPLES}-point reference"
+                  + (f"; against a 16-point gather (the targets' reference) floor {vs16[0]:.2%} (target < 0.5 %), "
+                     f"facades {vs16[1]:.2%} (target < 1 %)" if vs16 else "")]
+    if analysis is not None:
+        lines += [f"- preset *lighting analysis*, its direct light: floor {analysis.nrmse:.2%} per texel, facades "
+                  f"{analysis.facade_nrmse:.2%} (target < 0.2 %)"]
+    lines += ["", "Where the aerial approximation L goes wrong (against the direct reference):", "",
               f"- floor: RMSE {why['rmse_lux']:.3g} lux per texel; {why['shadow_texels']:.0%} of the street texels "
               f"lie in shadows L does not see and hold {why['shadow_share_of_error']:.0%} of its squared error "
               "(`aerial_error.png`);",
-              f"- facades: the paper's approximation (L below the point, dimmed with height) gives "
-              f"{why['facade_ratio']:.2f}× the traced facade illuminance on average, mean relative error "
-              f"{why['facade_rel_error']:.0%} over {why['facade_texels']:,} lit facade texels.",
+              f"- facades: the facade twin of L (unoccluded) gives {why['twin_ratio']:.2f}× the gathered facade "
+              f"illuminance on average, mean relative error {why['twin_rel_error']:.0%}; the paper's approximation "
+              f"(L below the point, dimmed with height) {why['paper_ratio']:.2f}× and {why['paper_rel_error']:.0%}, "
+              f"over {why['facade_texels']:,} lit facade texels.",
               "", "Recommended (from the measured front):", ""]
     lines += [f"- **{use}**: {desc}" for use, desc in recommend(rows).items()]
     write_text(out / "trade.md", "\n".join(lines) + "\n")
@@ -264,22 +391,23 @@ def pareto(rows: list[Row]) -> list[Row]:
 
 
 def recommend(rows: list[Row]) -> dict[str, str]:
-    """Per use, the cheapest measured photon setting whose RMSE / mean meets the use's target;
-    far views read L and I, so theirs is the coarsest improved map within 20 %."""
-    photon_rows = [r for r in rows if r.knob not in ("aerial only", "reference")]
-
-    def cheapest(target):
-        ok = [r for r in photon_rows if r.nrmse <= target]
-        return min(ok, key=lambda r: r.seconds) if ok else None
-
-    def say(r, target):
-        if r is None:
-            return f"no measured setting reaches {target:.0%} RMSE / mean"
-        return (f"{r.knob} = {r.value} ({r.seconds:.2f} s for the street's lamps, RMSE {r.nrmse:.1%} of the mean, "
-                f"U0 {r.u0:.3f})")
-
-    out = {use: say(cheapest(t), t) for use, t in TARGET_NRMSE.items()}
-    far = [r for r in rows if r.knob == "improved texel (m)" and r.nrmse <= 0.20]
+    """Per use, the cheapest measured setting that models the light the use needs (the scene's settings'
+    reference, or with bounces for lighting analysis) and whose floor error meets the use's bound (per
+    texel; on 1 m cells for lighting analysis); far views read L and I, so theirs is the coarsest improved
+    map within 5 % on 1 m cells."""
+    scene = next((r.against for r in rows if r.knob == "preset" and r.value == "close views"), None)
+    measured = [r for r in rows if r.knob not in ("aerial only", "reference")]
+    out = {}
+    for use, (measure, bound, against) in USES.items():
+        ok = [r for r in measured if r.against == (against or scene) and getattr(r, measure) <= bound]
+        where = "per floor texel" if measure == "nrmse" else "on 1 m cells"
+        if not ok:
+            out[use] = f"no measured setting reaches {bound:.0%} {where} against the {against or scene} reference"
+            continue
+        r = min(ok, key=lambda r: r.seconds)
+        out[use] = (f"{r.knob} = {r.value} ({r.seconds:.2f} s for the street's lamps, floor "
+                    f"{getattr(r, measure):.2%} {where} against the {r.against} reference, U0 {r.u0:.3f})")
+    far = [r for r in rows if r.knob == "improved texel (m)" and r.nrmse_cell <= 0.05]
     out["far views"] = (f"L for untraced lamps, I at {max(r.value for r in far)} m for traced ones"
                         if far else "L alone")
     return {k: out[k] for k in ("preview", "far views", "close views", "lighting analysis")}
@@ -291,17 +419,16 @@ def plot(rows: list[Row], front: list[Row], path: Path) -> None:
     rows = [r for r in rows if r.knob != "reference"]
     for knob in dict.fromkeys(r.knob for r in rows):
         pts = sorted((r for r in rows if r.knob == knob), key=lambda r: r.seconds)
-        ax.plot([r.seconds for r in pts], [max(r.rmse_lux, 1e-6) for r in pts], "o-", ms=4, lw=1.2, label=knob)
+        ax.plot([r.seconds for r in pts], [max(r.nrmse, 1e-6) for r in pts], "o-", ms=4, lw=1.2, label=knob)
     f = sorted(front, key=lambda r: r.seconds)
-    ax.plot([r.seconds for r in f], [max(r.rmse_lux, 1e-6) for r in f], "k--", lw=1, label="Pareto front")
-    ax.scatter([r.seconds for r in f], [max(r.rmse_lux, 1e-6) for r in f], s=60, facecolors="none",
-               edgecolors="k")
+    ax.plot([r.seconds for r in f], [max(r.nrmse, 1e-6) for r in f], "k--", lw=1, label="Pareto front")
+    ax.scatter([r.seconds for r in f], [max(r.nrmse, 1e-6) for r in f], s=60, facecolors="none", edgecolors="k")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("wall time (s)")
-    ax.set_ylabel("RMSE against the reference (lux)")
+    ax.set_ylabel("floor RMSE per texel / mean, against the reference")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     ax.set_title("Speed against accuracy on the street area", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
@@ -323,7 +450,7 @@ def aerial_error_map(aerial_m, ref: np.ndarray, path: Path, say) -> dict:
     lim = float(np.nanmax(np.abs(diff))) or 1.0
     im = ax.imshow(np.ma.masked_invalid(diff), origin="lower", extent=[g.x0, g.x1, g.y0, g.y1], cmap="RdBu_r",
                    vmin=-lim, vmax=lim)
-    ax.set_title(f"L − photon reference (lux): shadows hold {out['shadow_share_of_error']:.0%} of the squared "
+    ax.set_title(f"L − reference (lux): shadows hold {out['shadow_share_of_error']:.0%} of the squared "
                  "error; white: buildings", fontsize=9)
     ax.set_xlabel("x (m, local)")
     ax.set_ylabel("y (m, local)")
@@ -331,45 +458,18 @@ def aerial_error_map(aerial_m, ref: np.ndarray, path: Path, say) -> dict:
     fig.tight_layout()
     save_figure(fig, path)
     say(f"aerial L against the reference, per floor texel: RMSE {out['rmse_lux']:.3g} lux, mean bias "
-        f"{out['mean_bias_lux']:+.3g} "
-        f"lux; {out['shadow_texels']:.0%} of the street texels are in shadow (photons below half of L) and hold "
-        f"{out['shadow_share_of_error']:.0%} of the squared error (the rest: light reflected by glass and "
-        f"diffuse bounces, which L leaves out); see {path}")
+        f"{out['mean_bias_lux']:+.3g} lux; {out['shadow_texels']:.0%} of the street texels are in shadow (below "
+        f"half of L) and hold {out['shadow_share_of_error']:.0%} of the squared error; see {path}")
     return out
 
 
-def facade_error(ws: pipeline.Workspace, refs: list, say) -> dict:
-    """The facade approximation from L against the traced facades (reference, mean of the seeds)."""
-    from nightbake.lighting import AerialLighting
-
-    a, b = ws.prepared.atlases, ws.prepared.buildings
-    ref = np.zeros(a.n_texels)
-    for r in refs:
-        for i in r.cache.cached:
-            idx, val = r.cache.facade(i)
-            ref[idx] += val / len(refs)
-    texels = np.flatnonzero((a.owner >= 0) & (ref > 0))
-    if not len(texels):
-        return {"facade_ratio": float("nan"), "facade_rel_error": float("nan"), "facade_texels": 0}
-    tri = a.owner[texels]
-    # texel centres back in 3-D: barycentrics of the centre within the owner's UV triangle
-    uv = a.tri_uv[tri].astype(np.float64)
-    at = a.tri_atlas[tri]
-    local = texels - a.offset[at]
-    c = np.stack([local % a.width[at] + 0.5, local // a.width[at] + 0.5], 1)
-    e1, e2, q = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], c - uv[:, 0]
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    u = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
-    v = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
-    t = b.triangles[tri].astype(np.float64)
-    p = (1 - u - v)[:, None] * t[:, 0] + u[:, None] * t[:, 1] + v[:, None] * t[:, 2]
-    light = AerialLighting(ws.load_L(), ws.aerial_grid(), ws.typical_lamp_height(), b.triangles, b.normals)
-    approx = light.surface(tri, u, v, p)
-    r = ref[texels]
-    lit = r > 0.01 * r.max()
-    out = {"facade_ratio": float(approx[lit].mean() / r[lit].mean()),
-           "facade_rel_error": float(np.mean(np.abs(approx[lit] - r[lit]) / r[lit])),
-           "facade_texels": int(lit.sum())}
-    say(f"facades: the approximation from L gives {out['facade_ratio']:.2f}× the traced illuminance on average, "
-        f"mean relative error {out['facade_rel_error']:.0%} over {out['facade_texels']:,} lit texels")
+def facade_ratios(twin: np.ndarray, paper: np.ndarray, ref: np.ndarray, visible: np.ndarray) -> dict:
+    """Both facade models of untraced lamps against the gathered facades: mean ratio, mean relative error."""
+    r = ref[visible]
+    lit = r > 0.05 * r.mean() if len(r) else np.zeros(0, bool)
+    out = {"facade_texels": int(lit.sum())}
+    for name, v in (("twin", twin), ("paper", paper)):
+        e = v[visible][lit]
+        out[f"{name}_ratio"] = float(e.mean() / r[lit].mean()) if lit.any() else float("nan")
+        out[f"{name}_rel_error"] = float(np.mean(np.abs(e - r[lit]) / r[lit])) if lit.any() else float("nan")
     return out

@@ -38,3 +38,15 @@ def test_quiet_run_prints_nothing(tmp_path):
     r = nightbake("run", scene, "--out", tmp_path / "out", "--quiet")
     assert r.returncode == 0 and r.stdout == "" and r.stderr == ""
     assert (tmp_path / "out" / "aerial_L.exr").is_file()
+
+
+def test_set_overrides_a_scene_key_for_one_run(tmp_path):
+    scene = write_scene(tmp_path, [dict(id="a", x=0, y=0, z=8, flux_lm=100)])
+    r = nightbake("bake", scene, "--out", tmp_path / "out", "--set", "aerial.texel_m=2.0", "--quiet")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["parameters"]["aerial"]["texel_m"] == 2.0
+    r = nightbake("bake", scene, "--out", tmp_path / "out", "--set", "aerial.texel=2")
+    assert r.returncode == 2 and "unknown key [aerial] texel" in r.stderr and "Traceback" not in r.stderr

@@ -34,6 +34,9 @@ def test_defaults_and_overrides(tmp_path):
     ("[floor]\northophoto = \"missing.png\"\nbounds = [0, 0, 1, 1]\n", "no such file", 9),
     ("[improve]\ntexel_m = 0.3\n", "power-of-two multiple", 9),
     ("[photons]\nper_lamp = \n", "not valid TOML", None),
+    ("[photons]\ndirect = \"rays\"\n", "choose one of 'gather', 'photons'", 9),
+    ("[photons]\ngather_samples = 5\n", "must be a square number", 9),
+    ("[aerial]\nfacade_model = \"guess\"\n", "choose one of 'unoccluded', 'paper'", 9),
 ])
 def test_bad_scene_names_key_and_line(tmp_path, extra, message, line):
     path = scene_with(tmp_path, extra)
@@ -76,3 +79,20 @@ def test_readme_documents_every_scene_key():
     readme = (REPO / "README.md").read_text()
     missing = [k for k in documented_keys() if f"`{k.split('] ')[1]}`" not in readme]
     assert not missing, f"README lacks: {missing}"
+
+
+def test_set_overrides_parse_values_and_name_bad_keys(tmp_path):
+    from nightbake.config import parse_overrides
+
+    over = parse_overrides(["photons.gather_samples=16", "photons.direct=photons", "aerial.r_max_m=12.5",
+                            'scene.name="x y"'])
+    assert over == {"photons": {"gather_samples": 16, "direct": "photons"}, "aerial": {"r_max_m": 12.5},
+                    "scene": {"name": "x y"}}
+    s = load_scene(scene_with(tmp_path, ""), over)
+    assert s.photons.gather_samples == 16 and s.photons.direct == "photons" and s.aerial.r_max_m == 12.5
+    for bad, message in (("photons.gather_sample=4", "unknown key [photons] gather_sample"),
+                         ("light.x=1", "unknown table [light]"), ("photons=4", "TABLE.KEY=VALUE")):
+        with pytest.raises(NightbakeError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            parse_overrides([bad])
+    with pytest.raises(NightbakeError, match="choose one of"):
+        load_scene(tmp_path, parse_overrides(["photons.direct=rays"]))

@@ -134,19 +134,8 @@ def test_box_shadow_is_exact(tmp_path):
 
 def texel_points(ws, idx):
     """3-D centres and normals of facade texels (flat atlas indices)."""
-    a, b = ws.prepared.atlases, ws.prepared.buildings
-    o = a.owner[idx]
-    at = a.tri_atlas[o]
-    local = idx - a.offset[at]
-    c = np.stack([local % a.width[at] + 0.5, local // a.width[at] + 0.5], 1)
-    uv = a.tri_uv[o].astype(np.float64)
-    e1, e2, q = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], c - uv[:, 0]
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    u = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
-    v = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
-    tri = b.triangles[o].astype(np.float64)
-    p = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    return p, b.normals[o].astype(np.float64)
+    o, _, p = ws.prepared.atlases.texel_points(idx, ws.prepared.buildings.triangles)
+    return p, ws.prepared.buildings.normals[o].astype(np.float64)
 
 
 def test_wall_facing_a_lamp_gets_the_closed_form(tmp_path):

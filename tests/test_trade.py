@@ -16,18 +16,26 @@ def test_quick_trade_study(tmp_path):
         assert (tmp_path / "bench" / name).stat().st_size > 100
     with open(tmp_path / "bench" / "trade.csv") as f:
         table = list(csv.DictReader(f))
-    assert len(table) == len(rows) and {"seconds", "rmse_lux", "e_avg", "e_min", "u0", "peak_mb"} <= set(table[0])
+    assert len(table) == len(rows) and {"seconds", "rmse_lux", "nrmse", "nrmse_cell", "e_avg", "e_min", "u0",
+                                        "facade_nrmse", "peak_mb"} <= set(table[0])
     by = {(r.knob, r.value): r for r in rows}
-    # more photons, less error; every number finite; the front is non-empty and non-dominated
-    assert by[("photons", 20000)].rmse_lux < by[("photons", 2000)].rmse_lux
+    # more photons, less error; the gather far better than both; every number finite
+    photons = [by[("direct light", "photons 2,000")], by[("direct light", "photons 20,000")]]
+    gather = [by[("direct light", "gather 1")], by[("direct light", "gather 4")]]
+    assert photons[1].rmse_lux < photons[0].rmse_lux
+    assert gather[1].nrmse < 0.01 and gather[1].nrmse < 0.2 * photons[1].nrmse
+    assert gather[1].facade_nrmse < 0.2 * photons[1].facade_nrmse
     assert all(np.isfinite([r.seconds, r.rmse_lux, r.e_avg, r.u0]).all() for r in rows)
+    # the facade twin of L is closer to the gathered facades than the paper's dimming of L
+    twin, paper = by[("aerial only", "L, facades unoccluded")], by[("aerial only", "L, facades paper")]
+    assert twin.facade_nrmse < paper.facade_nrmse
     front = pareto(rows)
     others = [r for r in rows if r.knob != "reference"]
     assert front and all(not (o.seconds < f.seconds and o.rmse_lux < f.rmse_lux) for f in front for o in others)
     assert rows[0].knob == "reference" and rows[0].rmse_lux == 0.0
     md = (tmp_path / "bench" / "trade.md").read_text()
     assert "Recommended" in md and "preview" in md and "facades" in md
-    assert any(line.startswith("reference:") for line in lines)
+    assert any(line.startswith("reference (direct)") for line in lines)
 
 
 def test_cells_ignore_buildings():
