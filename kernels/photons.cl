@@ -298,31 +298,41 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
  * free floor (nothing leaks under the buildings); where no free texel is in reach (S = 0) the
  * texel keeps its own deposit. */
 
-/* 1 where the texel centre lies inside a building: a ray up from just above the floor
- * meets the building's surface from behind (its roof seen from inside). One work-item: a
- * 4 × 4 block of texels of a region, sixteen vertical rays in one packet. */
+/* 1 where the texel centre lies inside a building: the first surface straight above the floor is a
+ * building's roof seen from below (a vertical ray would meet it from behind). Walls have no extent seen
+ * from above; the other triangles over the region (region_tri[region_start[s] ..]) are tested in xy, the
+ * lowest one above z = 1e-3 decides. One work-item: a 4 × 4 block of texels of a region. */
 __kernel void floor_mask(int n_regions, int side, __global const int2 *region, float texel,
-                         __global const float4 *nodes, __global const float4 *tris, int n_nodes,
-                         __global const float4 *tri_normal, float z_top, __global uchar *mask)
+                         __global const int *region_start, __global const int *region_tri,
+                         __global const float4 *tri_vert, __global const float4 *tri_normal, __global uchar *mask)
 {
     int bx = get_global_id(0), by = get_global_id(1), s = get_global_id(2);
-    if (4 * bx >= side || 4 * by >= side || s >= n_regions) return;
-    Packet16 r;
-    int16 active;
+    if (4 * bx >= side || 4 * by >= side || n_regions <= s) return;
+    float x[16], y[16], zbest[16];
+    int up[16];
     for (int k = 0; k < 16; ++k) {
-        int gx = 4 * bx + (k & 3), gy = 4 * by + (k >> 2);
-        r.ox[k] = (region[s].x + gx + 0.5f) * texel;
-        r.oy[k] = (region[s].y + gy + 0.5f) * texel;
-        active[k] = gx < side && gy < side ? -1 : 0;
+        x[k] = (region[s].x + 4 * bx + (k & 3) + 0.5f) * texel;
+        y[k] = (region[s].y + 4 * by + (k >> 2) + 0.5f) * texel;
+        zbest[k] = INFINITY;
+        up[k] = 0;
     }
-    r.oz = (float16)(1e-3f);
-    r.dx = (float16)(0.0f); r.dy = (float16)(0.0f); r.dz = (float16)(1.0f);
-    r.tmax = (float16)(z_top + 1.0f);
-    Hits16 h = closest16(nodes, tris, n_nodes, r, active);
+    for (int i = region_start[s]; i < region_start[s + 1]; ++i) {
+        int t = region_tri[i];
+        float3 v0 = tri_vert[3 * t].xyz, e1 = tri_vert[3 * t + 1].xyz, e2 = tri_vert[3 * t + 2].xyz;
+        float det = e1.x * e2.y - e1.y * e2.x;
+        if (fabs(det) < 1e-12f) continue; /* vertical: no extent seen from above */
+        float inv = 1.0f / det, nz = tri_normal[t].z;
+        for (int k = 0; k < 16; ++k) {
+            float px = x[k] - v0.x, py = y[k] - v0.y;
+            float u = (px * e2.y - py * e2.x) * inv, v = (e1.x * py - e1.y * px) * inv;
+            if (u < -1e-7f || v < -1e-7f || u + v > 1.0f + 1e-7f) continue;
+            float z = v0.z + u * e1.z + v * e2.z;
+            if (z > 1e-3f && z < zbest[k]) { zbest[k] = z; up[k] = nz > 0.0f; }
+        }
+    }
     for (int k = 0; k < 16; ++k) {
         int gx = 4 * bx + (k & 3), gy = 4 * by + (k >> 2);
-        if (gx < side && gy < side)
-            mask[((long)s * side + gy) * side + gx] = h.prim[k] >= 0 && tri_normal[h.prim[k]].z > 0.0f;
+        if (gx < side && gy < side) mask[((long)s * side + gy) * side + gx] = up[k];
     }
 }
 

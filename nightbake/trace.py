@@ -221,11 +221,17 @@ class FloorMasks:
             return
         regions = np.array([(i * T - R, j * T - R) for i, j in keys], np.int32)
         n = len(keys)
+        # the triangles over each region (their xy boxes overlap it)
+        half = side * self.texel / 2
+        near = [self.tr.tri_grid.near((x + side / 2) * self.texel, (y + side / 2) * self.texel, half)
+                for x, y in regions]
+        start = np.concatenate([[0], np.cumsum([len(k) for k in near])]).astype(np.int32)
+        tri = np.concatenate(near + [np.zeros(1, np.int64)]).astype(np.int32)
         mask = rt.empty((n, side, side), np.uint8)
         blocks = -(-side // 4)
         rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
-                  rt.to_device(regions), np.float32(self.texel), self.tr.dev.nodes, self.tr.dev.tris,
-                  np.int32(self.tr.dev.n_nodes), self.tr.tri_normal, np.float32(self.tr.z_top), mask)
+                  rt.to_device(regions), np.float32(self.texel), rt.to_device(start), rt.to_device(tri),
+                  self.tr.texels.bufs[0], self.tr.tri_normal, mask)
         m = rt.from_device(mask, (n, side, side), np.uint8)
         for k, key in enumerate(keys):
             self.tiles[key] = m[k]
@@ -243,11 +249,25 @@ class FloorMasks:
         for k, key in enumerate(keys):
             self.norms[key] = nm[k]
 
+    def _keys(self, ix: int, iy: int, side: int) -> tuple[range, range]:
+        T = self.TILE
+        return range(ix // T, (ix + side - 1) // T + 1), range(iy // T, (iy + side - 1) // T + 1)
+
+    def prefetch(self, corners: np.ndarray, side: int) -> None:
+        """Make the masks of the slots at ``corners`` (n, 2) in one go, as far as the cache holds them (so that
+        no slot waits for a mask behind the work the device has queued)."""
+        keys = []
+        for ix, iy in corners:
+            tx, ty = self._keys(int(ix) - 1, int(iy) - 1, side + 2)
+            keys += [(i, j) for j in ty for i in tx]
+        missing = [k for k in dict.fromkeys(keys) if k not in self.tiles][:self.capacity // 2]
+        for a in range(0, len(missing), 64):
+            self._compute(missing[a:a + 64])
+
     def slot(self, ix: int, iy: int, side: int, normaliser: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Mask (1 = inside a building) and (if asked) normaliser of texels [ix, ix+side) × [iy, iy+side)."""
         T, R = self.TILE, self.R
-        tx = range(ix // T, (ix + side - 1) // T + 1)
-        ty = range(iy // T, (iy + side - 1) // T + 1)
+        tx, ty = self._keys(ix, iy, side)
         keys = [(i, j) for j in ty for i in tx]
         self._compute([k for k in keys if k not in self.tiles])
         if normaliser:
@@ -366,6 +386,9 @@ class PhotonTracer:
         Lamps go in groups; the host prepares a group (shadow polygons, blocks) while the device
         computes the one before."""
         per_group = self.lamps_per_group()
+        s = self.s
+        self.masks.prefetch(np.rint(s.slot_origin(lamps.position[:, :2]) / s.floor_texel_m).astype(np.int64),
+                            s.slot_side)
         pending = None
         for start in range(0, len(lamps) + per_group, per_group):
             idx = np.arange(start, min(len(lamps), start + per_group))

@@ -36,10 +36,11 @@ def _sweep(knob: str, table: str, key: str, values: list) -> list[Knob]:
 
 
 DIRECT = {"specular_depth": 0}  # direct light alone: no glass paths, no bounces (against the direct reference)
+GATHER, PHOTONS = "direct light, gathered", "direct light, photons"
 KNOBS_FULL: list[Knob] = (
-    [("direct light", f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 9, 16)]
-    + [("direct light", "gather 4, no edge points", {"photons": {"gather_edge_samples": 0, **DIRECT}})]
-    + [("direct light", f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
+    [(GATHER, f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 9, 16)]
+    + [(GATHER, "gather 4, no edge points", {"photons": {"gather_edge_samples": 0, **DIRECT}})]
+    + [(PHOTONS, f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
        for n in (10_000, 75_000, 1_000_000)]
     + _sweep("photons for glass and bounces", "photons", "per_lamp", [10_000, 75_000, 300_000, 1_000_000])
     + _sweep("splat radius (m)", "photons", "splat_radius_m", [0.25, 0.5, 1.0, 2.0])
@@ -48,8 +49,8 @@ KNOBS_FULL: list[Knob] = (
     + _sweep("improved texel (m)", "improve", "texel_m", [0.5, 1.0, 2.0, 4.0])
     + _sweep("cache capacity", "cache", "capacity_lamps", [1, 2, 4]))
 KNOBS_QUICK: list[Knob] = (
-    [("direct light", f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 16)]
-    + [("direct light", f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
+    [(GATHER, f"gather {n}", {"photons": {"gather_samples": n, **DIRECT}}) for n in (1, 4, 16)]
+    + [(PHOTONS, f"photons {n:,}", {"photons": {"direct": "photons", "per_lamp": n, **DIRECT}})
        for n in (2000, 20_000)]
     + _sweep("diffuse bounces", "photons", "diffuse_bounces", [0, 1])
     + _sweep("improved texel (m)", "improve", "texel_m", [1.0, 2.0])
@@ -293,7 +294,7 @@ def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> li
         against = "glass + 2 bounces" if p.diffuse_bounces else "glass" if p.specular_depth else "direct"
         facades = st.facades(ws)
         rows.append(row(knob, v, seconds, against, m.lux, facades))
-        if knob == "direct light":
+        if knob == GATHER:
             maps[v] = (m.lux, facades)
         r = rows[-1]
         say(f"  {knob:<30} {v!s:>17}  {seconds:7.2f} s  floor {r.nrmse:7.2%} per texel, {r.nrmse_cell:7.2%} on "
@@ -356,7 +357,7 @@ def write_outputs(rows: list[Row], out: Path, refs: dict, ids: list[str], why: d
                      f"{r.nrmse_cell:.2%} | {r.mean_rel_error:.2%} | {r.e_avg:.2f} | {r.e_min:.2f} | {r.u0:.3f} | "
                      f"{fac} | {'★' if r in front else ''} |")
     by = {(r.knob, str(r.value)): r for r in rows}
-    default = by.get(("direct light", "gather 4"))
+    default = by.get((GATHER, "gather 4"))
     analysis = by.get(("preset", "lighting analysis, direct light"))
     lines += ["", "Targets (direct light, among the buildings):", ""]
     if default is not None:

@@ -255,3 +255,33 @@ def test_no_photons_without_glass_or_bounces(tmp_path):
     assert not ws.tracer.traces_photons
     bounce = workspace(tmp_path / "b", [dict(LAMP, profile="cosine:2")], diffuse_bounces=1)
     assert bounce.tracer.traces_photons
+
+
+def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
+    """Under a building: the first surface straight above is a roof seen from below — under a roof,
+    inside overlapping boxes; not under an overhang (a bridge between two buildings) nor in a courtyard."""
+    import trimesh
+
+    parts = [trimesh.creation.box(extents=(8, 6, 10)), trimesh.creation.box(extents=(6, 8, 14)),
+             trimesh.creation.box(extents=(4, 12, 3)),
+             trimesh.creation.annulus(r_min=3.0, r_max=7.0, height=9.0, sections=24)]
+    for m, at in zip(parts, [(4, 3, 5), (6, 4, 7), (20, 4, 7.5), (-14, 0, 4.5)]):  # the third floats: 6–9 m
+        m.apply_translation(at)
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    trimesh.util.concatenate(parts).export(str(folder / "b.ply"))
+    (folder / "lamps.csv").write_text("id,x,y,z,flux_lm\nL,0,-12,8,1000\n")
+    (folder / "scene.toml").write_text('[scene]\nname = "m"\n[lamps]\nfile = "lamps.csv"\n[buildings]\nmesh = "b.ply"\n')
+    ws = pipeline.Workspace(load_scene(folder), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    side = 200
+    mask, _ = ws.tracer.masks.slot(-100, -60, side, normaliser=False)
+    t = ws.trace_settings.floor_texel_m
+    ix, iy = np.meshgrid(np.arange(side) - 100, np.arange(side) - 60)
+    o = np.stack([(ix.ravel() + 0.5) * t, (iy.ravel() + 0.5) * t, np.full(ix.size, 1e-3)], axis=1)
+    _, prim, _, _ = ws.device.closest_hits(o, np.tile([0.0, 0.0, 1.0], (len(o), 1)), np.float32(50.0))
+    rays = ((prim >= 0) & (ws.prepared.buildings.normals[np.maximum(prim, 0), 2] > 0)).reshape(side, side)
+    assert rays.sum() > 1000 and np.mean(mask.astype(bool) != rays) < 1e-3
+    under_bridge = (np.abs((ix + 0.5) * t - 20) < 1.5) & (np.abs((iy + 0.5) * t - 4) < 5)
+    courtyard = np.hypot((ix + 0.5) * t + 14, (iy + 0.5) * t) < 2.5
+    assert not mask[under_bridge].any() and not mask[courtyard].any()

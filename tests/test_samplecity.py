@@ -33,4 +33,4 @@ def test_sample_city_is_deterministic_and_complete(tmp_path):
     assert heights.max() >= 27 and np.percentile(heights, 5) <= 12
     assert scene.floor.orthophoto is not None and scene.night.photo is not None
     cams = [load_camera(c, scene.origin) for c in scene.compose.cameras]
-    assert [c.position[2] > scene.compose.close_height_m for c in cams] == [True, False]  # aerial, street
+    assert [c.position[2] > scene.compose.close_height_m for c in cams] == [True, False, False]  # aerial, street, crossing

@@ -5,7 +5,7 @@ import csv
 import numpy as np
 
 from nightbake.samplecity import generate
-from nightbake.trade import cells, pareto, run_trade
+from nightbake.trade import GATHER, PHOTONS, cells, pareto, run_trade
 
 
 def test_quick_trade_study(tmp_path):
@@ -20,8 +20,8 @@ def test_quick_trade_study(tmp_path):
                                         "facade_nrmse", "peak_mb"} <= set(table[0])
     by = {(r.knob, r.value): r for r in rows}
     # more photons, less error; the gather far better than both; every number finite
-    photons = [by[("direct light", "photons 2,000")], by[("direct light", "photons 20,000")]]
-    gather = [by[("direct light", "gather 1")], by[("direct light", "gather 4")]]
+    photons = [by[(PHOTONS, "photons 2,000")], by[(PHOTONS, "photons 20,000")]]
+    gather = [by[(GATHER, "gather 1")], by[(GATHER, "gather 4")]]
     assert photons[1].rmse_lux < photons[0].rmse_lux
     assert gather[1].nrmse < 0.01 and gather[1].nrmse < 0.2 * photons[1].nrmse
     assert gather[1].facade_nrmse < 0.2 * photons[1].facade_nrmse
