@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-sample_city/scene.toml: nightbake/samplecity.py nightbake/photometry/write.py | $(STAMP)
+sample_city/scene.toml: nightbake/sources/samplecity.py nightbake/photometry/write.py | $(STAMP)
 	$(BIN)/nightbake sample-city sample_city
 
 demo: $(STAMP) sample_city/scene.toml

@@ -182,7 +182,7 @@ def measure(scene: SceneArg,
     import json
 
     from nightbake import pipeline
-    from nightbake.measure import save as save_grid
+    from nightbake.stages.measure import save as save_grid
 
     ws = _workspace(scene, out, quiet, sets=sets)
     pipeline.run_preprocess(ws)
@@ -245,14 +245,14 @@ def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compos
           quiet: QuietOpt = False) -> None:
     """Benchmarks that print their figures (seconds, throughput, ratios to a baseline), and the
     speed–accuracy trade of a scene (error against a converged reference for every knob)."""
-    from nightbake.bench import SUITES
+    from nightbake.studies.bench import SUITES
 
     say = (lambda s: None) if quiet else print
     if what in SUITES:
         SUITES[what](say=say, quick=quick)
         return
     from nightbake.config import find_scene_file, load_scene
-    from nightbake.trade import run_trade
+    from nightbake.studies.trade import run_trade
 
     scene_file = find_scene_file(what) if Path(what).exists() else None
     if scene_file is None:
@@ -271,7 +271,7 @@ def import_osm(file: Annotated[Path, typer.Argument(help="OpenStreetMap extract:
     """Turn an OSM extract (buildings, street lamps, roads, land use) into a scene folder."""
     import json
 
-    from nightbake.osm import import_osm as run_import
+    from nightbake.sources.osm import import_osm as run_import
     from nightbake.progress import Reporter
 
     report = Reporter(quiet)
@@ -287,7 +287,7 @@ def import_osm(file: Annotated[Path, typer.Argument(help="OpenStreetMap extract:
 def sample_city(folder: Annotated[Path, typer.Argument(help="Where to write the scene")] = Path("sample_city"),
                 quiet: QuietOpt = False) -> None:
     """Generate the procedural sample city (deterministic) into FOLDER."""
-    from nightbake.samplecity import generate
+    from nightbake.sources.samplecity import generate
 
     scene = generate(folder)
     if not quiet:

@@ -17,16 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake import bake, compose, preprocess
+from nightbake.stages import bake, compose, preprocess
 from nightbake.config import Camera, Scene, load_camera
 from nightbake.errors import NightbakeError
-from nightbake.imageio import atomic_path, read_exr, write_exr, write_png, write_text
-from nightbake.lamps import Lamps, load_lamps
-from nightbake.lighting import AerialLighting
-from nightbake.manifest import Manifest, sha256_file, sha256_json
+from nightbake.core.imageio import atomic_path, read_exr, write_exr, write_png, write_text
+from nightbake.core.lamps import Lamps, load_lamps
+from nightbake.light.lighting import AerialLighting
+from nightbake.store.manifest import Manifest, sha256_file, sha256_json
 from nightbake.photometry import TABLE
 from nightbake.progress import Reporter
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 
 class Workspace:
@@ -70,7 +70,7 @@ class Workspace:
 
     @cached_property
     def device(self):
-        from nightbake.rays import DeviceScene
+        from nightbake.device.rays import DeviceScene
 
         return DeviceScene(self.prepared.bvh, self.prepared.buildings.triangles)
 
@@ -104,7 +104,7 @@ class Workspace:
     # ------------------------------------------------------------------ photons
     @cached_property
     def facade_texels(self):
-        from nightbake.facades import FacadeTexels
+        from nightbake.device.facades import FacadeTexels
 
         return FacadeTexels(self.prepared.buildings, self.prepared.atlases)
 
@@ -144,15 +144,15 @@ class Workspace:
 
     @cached_property
     def trace_settings(self):
-        from nightbake.trace import TraceSettings
+        from nightbake.stages.trace import TraceSettings
 
         s = self.scene
         return TraceSettings.from_tables(s.photons, s.aerial.r_max_m, s.improve.texel_m)
 
     @cached_property
     def tracer(self):
-        from nightbake.preprocess import REC709
-        from nightbake.trace import PhotonTracer
+        from nightbake.stages.preprocess import REC709
+        from nightbake.stages.trace import PhotonTracer
 
         b, m = self.prepared.buildings, self.materials()
         albedo = None
@@ -163,7 +163,7 @@ class Workspace:
 
     @cached_property
     def cache(self):
-        from nightbake.cache import PhotonCache
+        from nightbake.light.cache import PhotonCache
 
         return PhotonCache(self.out, self.manifest.data, self.trace_settings, self.scene.cache.capacity_lamps,
                            self.prepared.atlases)
@@ -217,7 +217,7 @@ class Workspace:
     def _improved_key(self) -> str:
         from dataclasses import asdict
 
-        from nightbake.improve import FACADE_LEVEL
+        from nightbake.stages.improve import FACADE_LEVEL
 
         return sha256_json({"trace": asdict(self.trace_settings), "facade_level": FACADE_LEVEL,
                             "prepared": self.manifest.output_hashes(["prepared"])})
@@ -225,7 +225,7 @@ class Workspace:
     @cached_property
     def improved(self):
         """I: loaded when it belongs to these photon settings and this scene, else empty."""
-        from nightbake.improve import ImprovedMaps
+        from nightbake.stages.improve import ImprovedMaps
 
         grid = self.floor_grid(self.scene.improve.texel_m)
         atlases = self.prepared.atlases
@@ -247,7 +247,7 @@ class Workspace:
         """Write I and L of the remaining lamps (floor and facades) where they changed; record every
         lamp's state. ``regions``: the floor slots, ``new_ids``: the lamps newly computed. Returns
         whether anything was written."""
-        from nightbake.improve import remaining_aerial, remaining_facades
+        from nightbake.stages.improve import remaining_aerial, remaining_facades
 
         imp = self.improved  # (creates the manifest's record when I starts anew)
         rec = self.manifest.data["improved"]
@@ -304,7 +304,7 @@ class Workspace:
 
     def lighting(self, close: bool):
         """The lighting compose and measure use: E_total, with the cache for close views."""
-        from nightbake.lighting import TotalLighting
+        from nightbake.light.lighting import TotalLighting
 
         aerial = self.aerial_lighting()
         if not close:  # far views: L and I, as the paper's aerial approach
@@ -519,8 +519,8 @@ def lamps_reaching(ws: Workspace, grid: Grid) -> list[str]:
 
 def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel: float, source: str,
                 lamp_ids: list[str] | None = None):
-    """Floor illuminance over a world window from one source (see nightbake.measure)."""
-    from nightbake.measure import SOURCES, Measurement, sample_floor_map, window_grid
+    """Floor illuminance over a world window from one source (see nightbake.stages.measure)."""
+    from nightbake.stages.measure import SOURCES, Measurement, sample_floor_map, window_grid
 
     if source not in SOURCES:
         raise NightbakeError(f"--source {source!r}: choose one of {', '.join(SOURCES)}")

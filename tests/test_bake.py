@@ -5,10 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from nightbake.bake import aerial_map, aerial_reference, facade_factor
-from nightbake.lamps import Lamps
+from nightbake.oracles.bakes import aerial_reference
+from nightbake.stages.bake import aerial_map, facade_factor
+from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import cosine, isotropic
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 RTOL = 1e-4
 
@@ -118,7 +119,7 @@ def test_facade_map_is_the_unoccluded_closed_form(tmp_path):
 
 def test_facade_twin_is_pushed_and_pulled(tmp_path):
     """A traced lamp leaves the facade twin of L exactly: the remaining map is the bake of the others."""
-    from nightbake.bake import facade_map
+    from nightbake.stages.bake import facade_map
 
     ws = facade_workspace(tmp_path, LAMPS)
     ws.ensure_traced(["A"])

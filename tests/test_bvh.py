@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from nightbake import bvh
-from nightbake.rays import FLOOR_EPS, PRIM_FLOOR, PRIM_SKY, DeviceScene
+from nightbake.core import bvh
+from nightbake.oracles import rays as oracle
+from nightbake.device.rays import FLOOR_EPS, PRIM_FLOOR, PRIM_SKY, DeviceScene
 
 from conftest import box_mesh
 
@@ -43,9 +44,9 @@ def test_reference_traversal_equals_brute_force():
     tri = random_soup(1500)
     tree = bvh.build(tri)
     o, d = random_rays(300)
-    t_bf, i_bf = bvh.brute_force_hits(tri, o, d)
+    t_bf, i_bf = oracle.brute_force_hits(tri, o, d)
     for k in range(len(o)):
-        t, i = bvh.closest_hit_reference(tree, tri, o[k], d[k])
+        t, i = oracle.closest_hit_reference(tree, tri, o[k], d[k])
         assert i == i_bf[k]
         if i >= 0:
             assert abs(t - t_bf[k]) < 1e-9 * max(1.0, t)
@@ -56,7 +57,7 @@ def test_kernel_equals_brute_force_with_floor():
     dev = DeviceScene(bvh.build(tri), tri)
     o, d = random_rays(4000, seed=3)
     t, prim, u, v = dev.closest_hits(o, d)
-    t_bf, i_bf = bvh.brute_force_hits(tri, o, d)
+    t_bf, i_bf = oracle.brute_force_hits(tri, o, d)
     t_floor = np.where(d[:, 2] < 0, -(o[:, 2] + FLOOR_EPS) / np.where(d[:, 2] < 0, d[:, 2], -1), np.inf)
     expect = np.where(t_floor < t_bf, PRIM_FLOOR, np.where(np.isfinite(t_bf), i_bf, PRIM_SKY))
     t_exp = np.minimum(t_floor, t_bf)
@@ -117,7 +118,7 @@ def test_packets_equal_single_rays_and_brute_force():
     length = np.linalg.norm(w, axis=1)
     w /= length[:, None]
     blocked = dev.occluded(pts, w, length)
-    t_bf, _ = bvh.brute_force_hits(tri, pts, w)
+    t_bf, _ = oracle.brute_force_hits(tri, pts, w)
     expect = t_bf < length
     close = np.abs(t_bf - length) < 1e-4 * length  # a triangle touching the lamp: either answer
     assert np.all((blocked == expect) | close) and 0.1 < expect.mean() < 0.9

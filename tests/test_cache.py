@@ -6,7 +6,7 @@ import numpy as np
 
 from nightbake import pipeline
 from nightbake.config import load_scene
-from nightbake.imageio import read_exr
+from nightbake.core.imageio import read_exr
 
 from conftest import write_scene
 

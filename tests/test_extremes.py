@@ -8,13 +8,13 @@ import pytest
 import trimesh
 
 from nightbake import pipeline
-from nightbake.bake import aerial_map, lamp_illuminance
+from nightbake.stages.bake import aerial_map, lamp_illuminance
 from nightbake.config import load_scene
 from nightbake.errors import NightbakeError
-from nightbake.imageio import write_exr
-from nightbake.lamps import Lamps
+from nightbake.core.imageio import write_exr
+from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import cosine, isotropic
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 from conftest import write_camera, write_scene
 
@@ -130,7 +130,7 @@ def test_awkward_lamp_positions(tmp_path, where, direct):
 
 
 def compose_once(ws, tmp_path):
-    from nightbake.imageio import read_exr
+    from nightbake.core.imageio import read_exr
 
     cam = write_camera(tmp_path / "cam.json", position=[-80.0, -30.0, 20.0], look_at=[-80.0, 0.0, 0.0])
     pipeline.run_compose(ws, cam)
@@ -204,7 +204,7 @@ def test_reach_smaller_than_a_texel(tmp_path, direct):
     if direct == "photons":
         assert res[0].stats["outside"] > 0.99 * res[0].stats["emitted"] - res[0].stats["escaped"]
     else:  # exactly the texel points within 0.1 m of the lamp, each the closed form × its share of a texel
-        from nightbake.trace import gather_pattern
+        from nightbake.stages.trace import gather_pattern
 
         t = 0.25
         a = np.arange(-2, 2)

@@ -8,9 +8,9 @@ import pytest
 import trimesh
 
 from nightbake import pipeline
-from nightbake.bake import aerial_map, lamp_illuminance
+from nightbake.stages.bake import aerial_map, lamp_illuminance
 from nightbake.config import load_scene
-from nightbake.trace import gather_pattern
+from nightbake.stages.trace import gather_pattern
 
 from conftest import shared, write_scene
 
@@ -229,7 +229,7 @@ def interior_texels(a):
 
 
 def test_maps_are_bit_identical_however_the_lamps_are_grouped(tmp_path, monkeypatch):
-    from nightbake import trace
+    from nightbake.stages import trace
 
     lamps = [dict(id=f"L{i}", x=float(i * 7 - 10), y=float(i % 3), z=8.0, flux_lm=9000.0, profile="cosine:2")
              for i in range(5)]

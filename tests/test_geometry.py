@@ -3,8 +3,8 @@
 import numpy as np
 import trimesh
 
-from nightbake.atlas import build_atlases
-from nightbake.geometry import EXTERIOR, INTERIOR, ROOF, UNDERSIDE, WALL, load_buildings
+from nightbake.core.atlas import build_atlases
+from nightbake.core.geometry import EXTERIOR, INTERIOR, ROOF, UNDERSIDE, WALL, load_buildings
 
 from conftest import box_mesh, write_boxes
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from nightbake import pipeline
-from nightbake.bake import aerial_map
-from nightbake.compose import tone_map
+from nightbake.stages.bake import aerial_map
+from nightbake.stages.compose import tone_map
 from nightbake.config import load_camera, load_scene
-from nightbake.imageio import read_exr, write_exr, write_png
+from nightbake.core.imageio import read_exr, write_exr, write_png
 
 from conftest import write_camera, write_scene
 

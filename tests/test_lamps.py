@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nightbake.errors import NightbakeError
-from nightbake.lamps import load_lamps
+from nightbake.core.lamps import load_lamps
 
 
 def load(tmp_path, text, origin=(0.0, 0.0), default="isotropic"):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nightbake import pipeline
-from nightbake.bake import lamp_illuminance
+from nightbake.stages.bake import lamp_illuminance
 from nightbake.config import load_scene
 from nightbake.errors import NightbakeError
 

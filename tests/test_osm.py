@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from nightbake import osm, pipeline
+from nightbake.sources import osm
+
+from nightbake import pipeline
 from nightbake.config import load_scene
 from nightbake.errors import NightbakeError
-from nightbake.geometry import INTERIOR, load_buildings
-from nightbake.lamps import load_lamps
+from nightbake.core.geometry import INTERIOR, load_buildings
+from nightbake.core.lamps import load_lamps
 
 from conftest import shared
 

@@ -19,5 +19,5 @@ def test_wheel_contains_the_kernels(tmp_path):
     (wheel,) = tmp_path.glob("nightbake-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     kernels = sorted(p.name for p in (REPO / "kernels").iterdir() if p.suffix in (".cl", ".h"))
-    assert kernels and all(f"nightbake/kernels/{k}" in names for k in kernels)
+    assert kernels and all(f"nightbake/device/kernels/{k}" in names for k in kernels)
     assert "nightbake/cli.py" in names

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from nightbake.bake import aerial_map
+from nightbake.stages.bake import aerial_map
 from nightbake.errors import NightbakeError
-from nightbake.lamps import Lamps, load_lamps
+from nightbake.core.lamps import Lamps, load_lamps
 from nightbake.photometry import resolve_profile, summary
 from nightbake.photometry.ies import read_ies
 from nightbake.photometry.ldt import read_ldt
 from nightbake.photometry.profile import DEFENSIVE, cosine, isotropic
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 from conftest import SHARED_DATA, ies_text, ldt_text, shared
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from nightbake import pipeline
-from nightbake.bake import aerial_map
+from nightbake.stages.bake import aerial_map
 from nightbake.config import load_scene
-from nightbake.imageio import read_exr, write_png
-from nightbake.manifest import SCHEMA, sha256_file
-from nightbake.raster import Grid
+from nightbake.core.imageio import read_exr, write_png
+from nightbake.store.manifest import SCHEMA, sha256_file
+from nightbake.core.raster import Grid
 
 from conftest import write_camera, write_scene
 
@@ -91,7 +91,7 @@ def test_interrupted_write_leaves_previous_file(scene, tmp_path, monkeypatch):
 
 
 def _partial_then(path, fail):
-    from nightbake.imageio import atomic_path
+    from nightbake.core.imageio import atomic_path
 
     with atomic_path(path) as tmp:
         tmp.write_bytes(b"half an EXR")

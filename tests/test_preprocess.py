@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from nightbake.errors import NightbakeError
-from nightbake.imageio import read_image, srgb_to_linear
-from nightbake.preprocess import REC709, match_histograms, rgb3
+from nightbake.core.imageio import read_image, srgb_to_linear
+from nightbake.stages.preprocess import REC709, match_histograms, rgb3
 
 from conftest import shared
 

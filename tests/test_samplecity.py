@@ -5,10 +5,10 @@ import hashlib
 import numpy as np
 
 from nightbake.config import load_camera, load_scene
-from nightbake.geometry import GLASS, INTERIOR, load_buildings
-from nightbake.lamps import load_lamps
+from nightbake.core.geometry import GLASS, INTERIOR, load_buildings
+from nightbake.core.lamps import load_lamps
 from nightbake.photometry import TABLE
-from nightbake.samplecity import generate
+from nightbake.sources.samplecity import generate
 
 
 def digest(folder):

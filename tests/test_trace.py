@@ -7,10 +7,14 @@ import numpy as np
 import pytest
 from scipy.signal import convolve2d
 
-from nightbake import bvh, pipeline, trace
-from nightbake.bake import lamp_illuminance
+from nightbake.oracles import rays as oracle
+
+from nightbake import pipeline
+
+from nightbake.stages import trace
+from nightbake.stages.bake import lamp_illuminance
 from nightbake.config import load_scene
-from nightbake.geometry import GLASS
+from nightbake.core.geometry import GLASS
 
 from conftest import write_scene
 
@@ -89,7 +93,7 @@ def test_energy_bookkeeping(tmp_path):
 
 def reference_first_hits(tri, o, d, r_max, centre):
     """numpy: first hit of each photon on the triangles or the floor, within the lamp's reach."""
-    t_bf, idx = bvh.brute_force_hits(tri, o, d)
+    t_bf, idx = oracle.brute_force_hits(tri, o, d)
     t_floor = np.where(d[:, 2] < 0, -o[:, 2] / np.where(d[:, 2] < 0, d[:, 2], -1), np.inf)
     p = o - centre
     a = (d[:, :2] ** 2).sum(1)

@@ -4,8 +4,8 @@ import csv
 
 import numpy as np
 
-from nightbake.samplecity import generate
-from nightbake.trade import GATHER, PHOTONS, cells, pareto, run_trade
+from nightbake.sources.samplecity import generate
+from nightbake.studies.trade import GATHER, PHOTONS, cells, pareto, run_trade
 
 
 def test_quick_trade_study(tmp_path):

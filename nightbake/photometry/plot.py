@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.imageio import pyplot, save_figure
+from nightbake.core.imageio import pyplot, save_figure
 from nightbake.photometry.profile import TABLE, Profile
 
 

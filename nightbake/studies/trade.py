@@ -25,7 +25,7 @@ import numpy as np
 
 from nightbake import pipeline
 from nightbake.config import Scene, load_scene, scene_toml
-from nightbake.imageio import atomic_path, pyplot, save_figure, write_text
+from nightbake.core.imageio import atomic_path, pyplot, save_figure, write_text
 from nightbake.progress import Reporter
 
 Knob = tuple[str, object, dict]  # (knob, value, overrides)
@@ -152,7 +152,7 @@ def facade_nrmse(values: np.ndarray, ref: np.ndarray, visible: np.ndarray) -> fl
 
 def study_scene(scene: Scene, lamp_ids: list[str], folder: Path) -> Path:
     """The scene with only the studied lamps (absolute paths), so E_total is theirs alone."""
-    from nightbake.lamps import load_lamps
+    from nightbake.core.lamps import load_lamps
 
     folder = folder.resolve()
     folder.mkdir(parents=True, exist_ok=True)
@@ -217,7 +217,7 @@ class Study:
 
     def visible(self, ws: pipeline.Workspace, lit: np.ndarray) -> np.ndarray:
         """(T,) bool: the lit texels one can see — not the wall behind a window pane."""
-        from nightbake.geometry import GLASS
+        from nightbake.core.geometry import GLASS
 
         idx = np.flatnonzero(lit & (ws.prepared.atlases.owner >= 0))
         o, _, p = ws.prepared.atlases.texel_points(idx, ws.prepared.buildings.triangles)
@@ -231,7 +231,7 @@ class Study:
 
 def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> list[Row]:
     """Measure every knob on the scene; write the CSV, Markdown table and plots to ``out``."""
-    from nightbake.bench import rss_mb
+    from nightbake.studies.bench import rss_mb
 
     out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(out / "work", ignore_errors=True)  # scratch: every setting starts from nothing

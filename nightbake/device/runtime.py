@@ -21,9 +21,10 @@ from nightbake.errors import NightbakeError
 
 @cache
 def kernel_dir() -> Path:
-    """Folder of the ``.cl`` sources: inside the installed package, else the repository's ``kernels/``."""
+    """Folder of the ``.cl`` sources: ``nightbake/device/kernels`` of the installed package, else the
+    repository's top-level ``kernels/`` (an editable install)."""
     here = Path(__file__).resolve().parent
-    for candidate in (here / "kernels", here.parent / "kernels"):
+    for candidate in (here / "kernels", here.parent.parent / "kernels"):
         if (candidate / "nightbake.h").is_file():
             return candidate
     raise NightbakeError("OpenCL kernels not found (broken installation?)", here)
@@ -57,7 +58,7 @@ class CLRuntime:
         """Build ``kernels/<name>.cl`` once per set of defines and keep the program."""
         import pyopencl as cl
 
-        from nightbake.contract import defines as shared
+        from nightbake.device.contract import defines as shared
 
         defines = dict(sorted({**shared(), **(defines or {})}.items()))
         key = (name, tuple(defines.items()))

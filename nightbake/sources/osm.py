@@ -24,7 +24,7 @@ import numpy as np
 
 from nightbake.config import scene_toml
 from nightbake.errors import NightbakeError
-from nightbake.imageio import atomic_path, write_png, write_text
+from nightbake.core.imageio import atomic_path, write_png, write_text
 
 STOREY_M = 3.0
 DEFAULT_HEIGHT_M = 9.0     # a building with no height and no levels: three storeys
@@ -359,7 +359,7 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
     import shapely
 
     from nightbake.photometry.write import street_luminaire_ies
-    from nightbake.samplecity import night_photo
+    from nightbake.sources.samplecity import night_photo
 
     data = read_osm(Path(path), bbox)
     solids, replaced = building_solids(data)

@@ -25,10 +25,10 @@ import math
 
 import numpy as np
 
-from nightbake.atlas import AtlasSet
-from nightbake.bake import TILE, aerial_map
-from nightbake.lamps import Lamps
-from nightbake.raster import Grid
+from nightbake.core.atlas import AtlasSet
+from nightbake.stages.bake import TILE, aerial_map
+from nightbake.core.lamps import Lamps
+from nightbake.core.raster import Grid
 
 FACADE_LEVEL = 1  # the improved facade atlas is this many mip levels below the cache's
 
@@ -171,7 +171,7 @@ def remaining_facades(base: np.ndarray | None, texels, lamps: Lamps, aerial_ids:
     """The facade twin of L for the lamps in ``aerial_ids`` only: all of it (``new_ids`` None), or
     ``base`` re-baked on the blocks the newly computed lamps ``new_ids`` light (the same texels a
     whole bake gives, bit for bit)."""
-    from nightbake.bake import facade_map
+    from nightbake.stages.bake import facade_map
 
     keep = np.array([i in aerial_ids for i in lamps.ids], bool)
     remaining = lamps.subset(np.flatnonzero(keep))

@@ -16,10 +16,10 @@ from typing import Protocol
 import numpy as np
 
 from nightbake.config import Camera
-from nightbake.geometry import GLASS, ROOF
-from nightbake.imageio import linear_to_srgb
-from nightbake.raster import Grid
-from nightbake.rays import PRIM_FLOOR, PRIM_SKY, DeviceScene
+from nightbake.core.geometry import GLASS, ROOF
+from nightbake.core.imageio import linear_to_srgb
+from nightbake.core.raster import Grid
+from nightbake.device.rays import PRIM_FLOOR, PRIM_SKY, DeviceScene
 
 GLASS_DEPTH = 2          # reflections followed from a window
 LAMP_HEAD_RADIUS_M = 0.3

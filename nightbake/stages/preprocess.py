@@ -16,14 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake import bvh as bvh_mod
-from nightbake.atlas import AtlasSet, build_atlases
+from nightbake.core import bvh as bvh_mod
+from nightbake.core.atlas import AtlasSet, build_atlases
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError
-from nightbake.geometry import Buildings, load_buildings
-from nightbake.imageio import read_image, srgb_to_linear
-from nightbake.lamps import Lamps
-from nightbake.raster import Grid
+from nightbake.core.geometry import Buildings, load_buildings
+from nightbake.core.imageio import read_image, srgb_to_linear
+from nightbake.core.lamps import Lamps
+from nightbake.core.raster import Grid
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 PREPARED_VERSION = 2  # bump when prepared.npz changes shape: older folders are preprocessed again

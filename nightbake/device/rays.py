@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nightbake.bvh import BVH
-from nightbake.cl import runtime
+from nightbake.core.bvh import BVH
+from nightbake.device.runtime import runtime
 
 PRIM_SKY, PRIM_FLOOR = -1, -2
 FLOOR_EPS = 1e-4  # the floor sits this far below z = 0 in the kernels: buildings' undersides win ties

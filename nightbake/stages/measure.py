@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.errors import NightbakeError
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 SOURCES = ("aerial", "photons", "total")
 
@@ -73,7 +73,7 @@ def sample_floor_map(image: np.ndarray, map_grid: Grid, grid: Grid) -> np.ndarra
 
 def save(path: Path, m: Measurement, origin: np.ndarray) -> None:
     """Write the grid as .npy (float32), .exr (one channel, row 0 at ymin) or .csv (x, y, lux)."""
-    from nightbake.imageio import atomic_path, write_exr
+    from nightbake.core.imageio import atomic_path, write_exr
 
     suffix = path.suffix.lower()
     if suffix == ".npy":

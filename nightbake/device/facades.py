@@ -14,10 +14,10 @@ from functools import cached_property
 
 import numpy as np
 
-from nightbake.atlas import AtlasSet
-from nightbake.cl import runtime
-from nightbake.geometry import Buildings
-from nightbake.lamps import Lamps
+from nightbake.core.atlas import AtlasSet
+from nightbake.device.runtime import runtime
+from nightbake.core.geometry import Buildings
+from nightbake.core.lamps import Lamps
 
 BLOCK = 4  # texels along a block side (the kernels' sixteen lanes)
 

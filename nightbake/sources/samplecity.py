@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.imageio import atomic_path, write_png, write_text
+from nightbake.core.imageio import atomic_path, write_png, write_text
 
 SEED = 2013
 ORIGIN = (431000.0, 4582000.0)

@@ -28,15 +28,15 @@ from functools import cached_property
 
 import numpy as np
 
-from nightbake.atlas import AtlasSet
-from nightbake.cl import Deferred, runtime
-from nightbake.facades import FacadeTexels
+from nightbake.core.atlas import AtlasSet
+from nightbake.device.runtime import Deferred, runtime
+from nightbake.device.facades import FacadeTexels
 from nightbake.config import PhotonsTable
-from nightbake.geometry import GLASS, Buildings
-from nightbake.lamps import Lamps
+from nightbake.core.geometry import GLASS, Buildings
+from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
-from nightbake.raster import Grid
-from nightbake.shadows import MAX_EDGES, TILE as SHADOW_TILE, Receivers, TriangleGrid, bin_tiles, shadow_polygons
+from nightbake.core.raster import Grid
+from nightbake.core.shadows import MAX_EDGES, TILE as SHADOW_TILE, Receivers, TriangleGrid, bin_tiles, shadow_polygons
 
 LEDGER = ("emitted", "absorbed", "escaped", "outside", "bounced", "stored", "direct")  # + 2 counts in the kernel
 LEDGER_GROUP = 4096      # photons per partial sum of the ledger on the device

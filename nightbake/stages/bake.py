@@ -6,8 +6,8 @@ illuminance of every lamp within ``r_max`` (horizontal distance):
     E(P) = Φ i(θ, φ) cos θ / d²      (lux; i in cd/lm, d = |P - lamp|)
 
 summed over lamps. It is computed in ``kernels/aerial.cl`` (one work-item per
-texel gathering nearby lamps from a bin grid); :func:`aerial_reference` is the
-numpy reference the tests compare it with. Its facade twin, :func:`facade_map`,
+texel gathering nearby lamps from a bin grid); ``nightbake.oracles.bakes`` holds
+the numpy reference the tests compare it with. Its facade twin, :func:`facade_map`,
 holds the same unoccluded illuminance on every facade texel (the default facade
 light of untraced lamps); the paper's approximation, :func:`facade_factor`, dims
 L below a wall point with its height.
@@ -20,11 +20,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from nightbake.cl import runtime
-from nightbake.facades import FacadeTexels
-from nightbake.lamps import Lamps
+from nightbake.device.runtime import runtime
+from nightbake.device.facades import FacadeTexels
+from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import pack
-from nightbake.raster import Grid
+from nightbake.core.raster import Grid
 
 TILE = 16          # work-group side; lamps are binned in squares of TILE texels
 BAND_ROWS = 1024   # rows per kernel launch (progress, bounded launches); a multiple of TILE
@@ -39,19 +39,6 @@ def lamp_illuminance(lamps: Lamps, i: int, x: np.ndarray, y: np.ndarray, r_max: 
     d = np.stack(np.broadcast_arrays(dx, dy, np.full_like(dx, -q[2])), axis=-1)
     e = lamps.intensity(i, d) * q[2] / (d2 * np.sqrt(d2))
     return np.where(r2 <= r_max * r_max, e, 0.0)
-
-
-def aerial_reference(lamps: Lamps, grid: Grid, r_max: float) -> np.ndarray:
-    """(H, W) float64 L by numpy, lamp by lamp over the texels each one reaches."""
-    out = np.zeros(grid.shape)
-    xs, ys = grid.centres()
-    for i in range(len(lamps)):
-        q = lamps.position[i]
-        rows, cols = grid.window(q[0] - r_max, q[1] - r_max, q[0] + r_max + grid.texel, q[1] + r_max + grid.texel)
-        if rows.stop <= rows.start or cols.stop <= cols.start:
-            continue
-        out[rows, cols] += lamp_illuminance(lamps, i, xs[cols][None, :], ys[rows][:, None], r_max)
-    return out
 
 
 def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, int], None] | None = None,

@@ -3,7 +3,7 @@ as ``-D`` defines (so a constant can never differ between Python and OpenCL)."""
 
 from __future__ import annotations
 
-from nightbake import shadows
+from nightbake.core import shadows
 
 EDGE_NEAR = 30.0  # a texel closer to its lamp than this many texels takes the finer pattern (see gather.cl)
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nightbake.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings
+from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings
 
 PADDING = 2
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.lamps import Lamps
-from nightbake.raster import Grid
+from nightbake.core.lamps import Lamps
+from nightbake.core.raster import Grid
 
 
 def _print(reporter: Callable[[str], None], row: list, widths: list[int]) -> None:
@@ -58,7 +58,8 @@ def random_lamps(n: int, extent: float, seed: int = 0) -> Lamps:
 def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4096, 16384),
                counts=(10_000, 100_000), extent: float = 4096.0, r_max: float = 30.0) -> list[dict]:
     """Aerial map L: lamps × map sizes over a fixed city; baseline = vectorised numpy on the smallest."""
-    from nightbake.bake import aerial_map, aerial_reference
+    from nightbake.oracles.bakes import aerial_reference
+    from nightbake.stages.bake import aerial_map
 
     rows = []
     if quick:
@@ -151,10 +152,11 @@ def embree_floor_bins(triangles: np.ndarray, o: np.ndarray, d: np.ndarray, w: np
 
 def bench_trace(say: Callable[[str], None] = print, quick: bool = False) -> list[dict]:
     """Photons per second on the sample city and a 400-building city; BVH build of 1M triangles."""
-    from nightbake import bvh, pipeline
+    from nightbake.core import bvh
+    from nightbake import pipeline
     from nightbake.config import load_scene
     from nightbake.progress import Reporter
-    from nightbake.samplecity import generate
+    from nightbake.sources.samplecity import generate
 
     rows = []
     rng = np.random.default_rng(0)
@@ -246,7 +248,7 @@ def embree_floor_gather(triangles: np.ndarray, lamps: Lamps, r_max: float, texel
     lamps' floor flux (lm)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from nightbake.bake import lamp_illuminance
+    from nightbake.stages.bake import lamp_illuminance
 
     scene = embree_scene(triangles)
 
@@ -347,9 +349,9 @@ def bench_rays(say: Callable[[str], None] = print, quick: bool = False) -> list[
     """The ray kernels on the 400-building city against Embree 4 (embreex, 2 threads), the same rays:
     photon rays from the lamps (closest hit, one ray at a time), a street camera's primary rays
     (closest hit, packets of 16) and the gather's shadow rays to a lamp (any hit, packets of 16)."""
-    from nightbake import bvh
-    from nightbake.geometry import load_mesh_triangles
-    from nightbake.rays import DeviceScene
+    from nightbake.core import bvh
+    from nightbake.core.geometry import load_mesh_triangles
+    from nightbake.device.rays import DeviceScene
 
     rng = np.random.default_rng(3)
     with tempfile.TemporaryDirectory() as tmp:
@@ -366,7 +368,7 @@ def bench_rays(say: Callable[[str], None] = print, quick: bool = False) -> list[
     d = rng.normal(size=(n, 3))
     cases["photon rays (closest hit)"] = (o, d / np.linalg.norm(d, axis=1, keepdims=True), 60.0, "closest", False)
     # a street camera, 1280 × 720, pixels in 4 × 4 tiles
-    from nightbake.compose import tile_order
+    from nightbake.stages.compose import tile_order
 
     w, h = (640, 360) if quick else (1280, 720)
     px = (2 * (np.arange(w) + 0.5) / w - 1) * math.tan(math.radians(30)) * w / h
@@ -422,7 +424,7 @@ def bench_compose(say: Callable[[str], None] = print, quick: bool = False) -> li
     from nightbake import pipeline
     from nightbake.config import load_scene
     from nightbake.progress import Reporter
-    from nightbake.samplecity import generate
+    from nightbake.sources.samplecity import generate
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -459,9 +461,9 @@ def _measure(task: str, arg) -> tuple[float, float]:
 
 
 def _growth_point(task: str, arg) -> tuple[float, float]:
-    from nightbake.bake import aerial_map
-    from nightbake.bvh import build
-    from nightbake.rays import DeviceScene
+    from nightbake.stages.bake import aerial_map
+    from nightbake.core.bvh import build
+    from nightbake.device.rays import DeviceScene
 
     def timed(fn):
         fn()  # once to build the kernels
@@ -542,7 +544,7 @@ def _compose_growth(pixels: int) -> float:
     from nightbake import pipeline
     from nightbake.config import load_camera, load_scene
     from nightbake.progress import Reporter
-    from nightbake.samplecity import generate
+    from nightbake.sources.samplecity import generate
 
     with tempfile.TemporaryDirectory() as tmp:
         scene = load_scene(generate(Path(tmp) / "c"))

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.atlas import AtlasSet
-from nightbake.imageio import atomic_path, read_exr, write_exr
-from nightbake.manifest import sha256_json
-from nightbake.raster import Grid
-from nightbake.trace import LampPhotons, TraceSettings
+from nightbake.core.atlas import AtlasSet
+from nightbake.core.imageio import atomic_path, read_exr, write_exr
+from nightbake.store.manifest import sha256_json
+from nightbake.core.raster import Grid
+from nightbake.stages.trace import LampPhotons, TraceSettings
 
 PAGE_SLOTS = 8  # floor pages hold 8 × 8 lamps
 

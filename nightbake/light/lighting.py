@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nightbake.bake import facade_factor
-from nightbake.raster import Grid
+from nightbake.stages.bake import facade_factor
+from nightbake.core.raster import Grid
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class TotalLighting:
     @classmethod
     def build(cls, aerial: AerialLighting, improved, cached_floor: list, C_facade: np.ndarray,
               improve_texel: float) -> TotalLighting:
-        from nightbake.improve import down_facade
+        from nightbake.stages.improve import down_facade
 
         floor = improved.floor.astype(np.float64)
         for image, grid in cached_floor:
@@ -93,7 +93,7 @@ class TotalLighting:
         return self.floor(X.ravel(), Y.ravel()).reshape(grid.shape)
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
-        from nightbake.improve import facade_coarse_index
+        from nightbake.stages.improve import facade_coarse_index
 
         e = self.aerial.surface(tri, u, v, p) + self.atlases.lookup(self.C_facade, tri, u, v)
         a, row, col = facade_coarse_index(self.atlases, tri, u, v)

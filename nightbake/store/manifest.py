@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from nightbake.errors import NightbakeError
-from nightbake.imageio import atomic_path
+from nightbake.core.imageio import atomic_path
 
 SCHEMA = "nightbake-manifest/1"
 
