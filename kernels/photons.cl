@@ -298,11 +298,11 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
  * free floor (nothing leaks under the buildings); where no free texel is in reach (S = 0) the
  * texel keeps its own deposit. */
 
-/* 1 where the texel centre lies inside a building: the first surface straight above the floor is a
- * building's roof seen from below (a vertical ray would meet it from behind). Walls have no extent seen
- * from above; the other triangles over the region (region_tri[region_start[s] ..]) are tested in xy, the
- * lowest one above z = 1e-3 decides. One work-item: a 4 × 4 block of texels of a region. */
-__kernel void floor_mask(int n_regions, int side, __global const int2 *region, float texel,
+/* 1 where the texel centre, origin + (region + i + ½) texel, lies under a building: the first surface
+ * straight above it is a building's roof seen from below (a vertical ray would meet it from behind).
+ * Walls have no extent seen from above; the other triangles over the region (region_tri[region_start[s]
+ * ..]) are tested in xy, the lowest one above z = 1e-3 decides. One work-item: a 4 × 4 block of texels. */
+__kernel void floor_mask(int n_regions, int side, __global const int2 *region, float texel, float2 origin,
                          __global const int *region_start, __global const int *region_tri,
                          __global const float4 *tri_vert, __global const float4 *tri_normal, __global uchar *mask)
 {
@@ -311,8 +311,8 @@ __kernel void floor_mask(int n_regions, int side, __global const int2 *region, f
     float x[16], y[16], zbest[16];
     int up[16];
     for (int k = 0; k < 16; ++k) {
-        x[k] = (region[s].x + 4 * bx + (k & 3) + 0.5f) * texel;
-        y[k] = (region[s].y + 4 * by + (k >> 2) + 0.5f) * texel;
+        x[k] = origin.x + (region[s].x + 4 * bx + (k & 3) + 0.5f) * texel;
+        y[k] = origin.y + (region[s].y + 4 * by + (k >> 2) + 0.5f) * texel;
         zbest[k] = INFINITY;
         up[k] = 0;
     }

@@ -117,7 +117,8 @@ def trace(scene: SceneArg, out: OutOpt = None,
     else:
         ids = _ids(lamps)
     summary = pipeline.run_trace(ws, ids)
-    ws.report.info(f"trace: {summary['requested']} lamps, {summary['hits']} in the cache, "
+    rescaled = f" ({summary['rescaled']} rescaled to a new flux)" if summary["rescaled"] else ""
+    ws.report.info(f"trace: {summary['requested']} lamps, {summary['hits']} in the cache{rescaled}, "
                    f"{summary['traced']} traced")
 
 
@@ -130,8 +131,7 @@ def improve(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: 
     pipeline.run_preprocess(ws)
     pipeline.run_bake(ws)
     pipeline.run_improve(ws)
-    ws.report.info(f"improve: {len(ws.manifest.data['improved']['lamps'])} lamps in I, "
-                   f"{len(ws.cache.cached)} in the cache")
+    ws.report.info(f"improve: {len(ws.light.computed())} lamps in I, {len(ws.light.cached_lamps())} in the cache")
 
 
 @command()

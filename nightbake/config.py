@@ -65,7 +65,7 @@ class BuildingsTable:
 @dataclass(frozen=True)
 class LampsTable:
     file: Path = param(doc="Lamps CSV: header `id,x,y,z,flux_lm`, optional `profile`, `azimuth_deg`, "
-                           "`tilt_deg`")
+                           "`tilt_deg`, `dimming`")
     default_profile: str = param("isotropic", "Profile of lamps whose `profile` cell is empty: "
                                               "`isotropic`, `cosine:N` or an .ies/.ldt path")
 

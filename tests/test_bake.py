@@ -110,7 +110,7 @@ def test_facade_map_is_the_unoccluded_closed_form(tmp_path):
     nothing stands between (one lamp, the walls it faces), exactly what the gather's texel centres see."""
     ws = facade_workspace(tmp_path, LAMPS[:1])
     flat = ws.load_facades("L_facade")
-    (res,) = list(ws.tracer.trace(ws.lamps))
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
     lit = np.zeros_like(flat)
     lit[res.facade_index] = res.facade_value
     assert flat.any()
@@ -122,7 +122,7 @@ def test_facade_twin_is_pushed_and_pulled(tmp_path):
     from nightbake.stages.bake import facade_map
 
     ws = facade_workspace(tmp_path, LAMPS)
-    ws.ensure_traced(["A"])
+    ws.light.ensure_traced(["A"])
     rest = ws.lamps.subset([1, 2])
     np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"),
                                   facade_map(rest, ws.facade_texels, ws.scene.aerial.r_max_m))
@@ -130,5 +130,6 @@ def test_facade_twin_is_pushed_and_pulled(tmp_path):
     light = ws.aerial_lighting()
     assert light.facades is not None
     paper = facade_workspace(tmp_path / "paper", LAMPS, extra='[aerial]\nfacade_model = "paper"\n')
+    paper.light.update()
     assert paper.aerial_lighting().facades is None
-    assert not [n for n in paper.manifest.data["outputs"] if n.startswith("L_facade")]
+    assert not [n for n in paper.manifest.outputs if n.startswith("L_facade")]

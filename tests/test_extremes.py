@@ -34,12 +34,12 @@ def traced(tmp_path, lamps, boxes=BOX, names=("b/0",), n_photons=20000, extra=""
     ws = pipeline.Workspace(load_scene(scene, over), tmp_path / "out")
     pipeline.run_preprocess(ws)
     pipeline.run_bake(ws)
-    results = list(ws.tracer.trace(ws.lamps))
+    results = list(ws.light.tracer.trace(ws.lamps))
     return ws, results
 
 
 def assert_sane(ws, results):
-    L = ws.load_L()
+    L = ws.load("L")
     assert np.isfinite(L).all() and L.min() >= 0
     for r in results:
         st = r.stats
@@ -81,7 +81,7 @@ def test_zero_and_huge_flux(tmp_path, flux, direct):
     ws, res = traced(tmp_path, [lamp(flux_lm=flux)], direct=direct)
     assert_sane(ws, res)
     if flux == 0:
-        assert not res[0].floor.any() and not ws.load_L().any()
+        assert not res[0].floor.any() and not ws.load("L").any()
     else:
         assert res[0].floor.max() > 1e6  # a 10⁹ lm lamp is bright, and still finite
 
@@ -91,7 +91,7 @@ def test_zero_and_huge_flux(tmp_path, flux, direct):
 def test_lamp_at_one_centimetre_and_one_kilometre(tmp_path, z, direct):
     ws, res = traced(tmp_path, [lamp(z=z)], direct=direct)
     assert_sane(ws, res)
-    L = ws.load_L()
+    L = ws.load("L")
     grid = ws.aerial_grid()
     xs, ys = grid.centres()
     r, c = np.argmin(np.abs(ys)), np.argmin(np.abs(xs))
@@ -162,7 +162,7 @@ def test_grazing_and_parallel_rays_stay_finite(tmp_path, direct):
     assert_sane(ws, res)
     o = np.array([[0.0, -5.0, 5.0], [0.0, 0.0, 1e-7]])
     d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, -1e-9]])
-    hits, prim, led = ws.tracer.trace_rays(o, d, np.ones(2), np.zeros(2))
+    hits, prim, led = ws.light.tracer.trace_rays(o, d, np.ones(2), np.zeros(2))
     assert np.isfinite(hits).all() and all(np.isfinite(v) for v in led.values())
 
 
@@ -174,7 +174,7 @@ def test_utm_coordinates_give_the_same_maps(tmp_path, direct):
     shifted = [dict(l, x=l["x"] + off[0], y=l["y"] + off[1]) for l in lamps]
     boxes = [(x0 + off[0], y0 + off[1], x1 + off[0], y1 + off[1], h) for x0, y0, x1, y1, h in BOX]
     b, rb = traced(tmp_path / "b", shifted, boxes=boxes, origin=off, direct=direct)
-    la, lb = a.load_L(), b.load_L()
+    la, lb = a.load("L"), b.load("L")
     assert la.shape == lb.shape
     np.testing.assert_allclose(lb, la, rtol=1e-5, atol=1e-5 * la.max())
     for x, y in zip(ra, rb):
@@ -223,12 +223,12 @@ def test_cache_of_one_lamp_and_zero_lamps(tmp_path):
     ws = pipeline.Workspace(load_scene(scene), tmp_path / "out")
     pipeline.run_preprocess(ws)
     pipeline.run_bake(ws)
-    ws.ensure_traced(["L0", "L1", "L2"])
-    assert ws.cache.cached == ["L2"] and set(ws.manifest.data["improved"]["lamps"]) == {"L0", "L1", "L2"}
+    ws.light.ensure_traced(["L0", "L1", "L2"])
+    assert ws.light.cached_lamps() == ["L2"] and set(ws.light.computed()) == {"L0", "L1", "L2"}
     none = write_scene(tmp_path / "z", [])
     wz = pipeline.Workspace(load_scene(none), tmp_path / "zout")
     pipeline.run_all(wz)
-    assert not wz.load_L().any()
+    assert not wz.load("L").any()
 
 
 def test_a_hundred_thousand_lamps_aerial(tmp_path):

@@ -69,7 +69,7 @@ def test_empty_floor_equals_the_closed_form(tmp_path, profile, sample_profile):
             (tmp_path / str(n) / "scene" / "real.ies").write_bytes(shared("ies/aec-italo1-s05.ies").read_bytes())
             lamp["profile"] = "real.ies"
         ws = workspace(tmp_path / str(n), [lamp], extra=SMALL_REACH, gather_samples=n)
-        (res,) = list(ws.tracer.trace(ws.lamps))
+        (res,) = list(ws.light.tracer.trace(ws.lamps))
         assert res.stats["photons"] == 0  # an empty floor needs no photons at all
         g = res.floor_grid
         ref = texel_average(ws, g, 24)
@@ -91,11 +91,11 @@ def test_gathered_map_is_the_aerial_pattern(tmp_path, sample_profile):
         (tmp_path / sub / "scene" / "street.ies").write_text(open(sample_profile.meta["path"]).read())
     lamp = dict(LAMP, profile="street.ies")
     ws = workspace(tmp_path / "one", [lamp], gather_samples=1)
-    (res,) = list(ws.tracer.trace(ws.lamps))
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
     L = aerial_map(ws.lamps, res.floor_grid, ws.scene.aerial.r_max_m)
     np.testing.assert_allclose(res.floor, L, rtol=2e-6, atol=2e-6 * L.max())
     ws4 = workspace(tmp_path / "four", [lamp], gather_samples=4)
-    (res4,) = list(ws4.tracer.trace(ws4.lamps))
+    (res4,) = list(ws4.light.tracer.trace(ws4.lamps))
     g, p = res4.floor_grid, gather_pattern(4).astype(np.float64)
     cols, rows = np.meshgrid(np.arange(g.width), np.arange(g.height))
     e = sum(lamp_illuminance(ws4.lamps, 0, g.x0 + (cols + px) * g.texel, g.y0 + (rows + py) * g.texel, 30.0)
@@ -108,7 +108,7 @@ def test_box_shadow_is_exact(tmp_path):
     and the lit floor is the closed form."""
     lamp = dict(id="L", x=0.0, y=0.0, z=12.0, flux_lm=10000.0, profile="cosine:1")
     ws = workspace(tmp_path, [lamp], boxes=[(4.0, -6.0, 12.0, 6.0, 5.0)], names=["b/0"], gather_samples=16)
-    (res,) = list(ws.tracer.trace(ws.lamps))
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
     g = res.floor_grid
     xs, ys = g.centres()
     t = g.texel
@@ -126,9 +126,9 @@ def test_box_shadow_is_exact(tmp_path):
     ref = texel_average(ws, g, 32, cols=col)[:, 0]
     np.testing.assert_allclose(res.floor[outside, col], ref[outside], rtol=1e-4)
     # and the shadow rays through the BVH draw the very same map as the shadow polygons
-    s = ws.tracer.s
+    s = ws.light.tracer.s
     slot = np.rint(s.slot_origin(ws.lamps.position[:, :2]) / s.floor_texel_m).astype(np.int64)
-    rays = ws.tracer._gather_floor(ws.lamps, slot, raster=False).result()[0]
+    rays = ws.light.tracer._gather_floor(ws.lamps, slot, raster=False).result()[0]
     assert np.array_equal(rays, res.floor)
 
 
@@ -141,7 +141,7 @@ def texel_points(ws, idx):
 def test_wall_facing_a_lamp_gets_the_closed_form(tmp_path):
     lamp = dict(id="L", x=0.0, y=0.0, z=8.0, flux_lm=10000.0, profile="isotropic")
     ws = workspace(tmp_path, [lamp], boxes=[(10.0, -20.0, 14.0, 20.0, 20.0)], names=["w/0"], gather_samples=1)
-    (res,) = list(ws.tracer.trace(ws.lamps))
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
     p, n = texel_points(ws, res.facade_index)
     w = np.array([0.0, 0.0, 8.0]) - p
     d = np.linalg.norm(w, axis=1)
@@ -178,7 +178,7 @@ def test_glass_is_traced_and_nothing_counted_twice(tmp_path):
     """Gathered direct light plus photon-traced glass reflections: the books balance, the photons'
     first hits (direct light) are left to the gather, and the sum matches the photon estimator."""
     ws = glass_scene(tmp_path / "g", per_lamp=400_000)
-    (res,) = list(ws.tracer.trace(ws.lamps))
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
     st = res.stats
     assert st["photons"] == 400_000  # the scene has glass: photons are traced for it
     books = st["stored"] + st["direct"] + st["absorbed"] + st["escaped"] + st["outside"]
@@ -188,7 +188,7 @@ def test_glass_is_traced_and_nothing_counted_twice(tmp_path):
     assert st["gathered_floor"] + st["gathered_facades"] == pytest.approx(st["direct"], rel=0.01)
     # the maps hold gathered direct + reflected light: against the paper's estimator, the same light
     ph = glass_scene(tmp_path / "p", per_lamp=400_000, direct="photons")
-    (ref,) = list(ph.tracer.trace(ph.lamps))
+    (ref,) = list(ph.light.tracer.trace(ph.lamps))
     assert st["floor"] + st["facades"] == pytest.approx(ref.stats["floor"] + ref.stats["facades"], rel=0.01)
     assert st["floor"] - st["gathered_floor"] == pytest.approx(st["stored"] - (st["facades"] - st["gathered_facades"]),
                                                                 rel=1e-6)
@@ -200,7 +200,7 @@ def test_bounces_add_only_indirect_light(tmp_path):
     g = workspace(tmp_path / "g", lamps, boxes=boxes, names=["b/0"], per_lamp=300_000, diffuse_bounces=1)
     p = workspace(tmp_path / "p", lamps, boxes=boxes, names=["b/0"], per_lamp=300_000, diffuse_bounces=1,
                   direct="photons")
-    (rg,), (rp,) = list(g.tracer.trace(g.lamps)), list(p.tracer.trace(p.lamps))
+    (rg,), (rp,) = list(g.light.tracer.trace(g.lamps)), list(p.light.tracer.trace(p.lamps))
     assert rg.stats["photons"] == 300_000 and rg.stats["bounced"] > 0
     for key in ("floor", "facades"):
         assert rg.stats[key] > rg.stats[f"gathered_{key}"]  # the bounce light comes on top
@@ -239,7 +239,7 @@ def test_maps_are_bit_identical_however_the_lamps_are_grouped(tmp_path, monkeypa
     ws.__dict__.pop("lamps", None)
 
     def run(order):
-        return {r.lamp_id: (r.floor, r.facade_index, r.facade_value) for r in ws.tracer.trace(ws.lamps.subset(order))}
+        return {r.lamp_id: (r.floor, r.facade_index, r.facade_value) for r in ws.light.tracer.trace(ws.lamps.subset(order))}
 
     base = run([0, 1, 2, 3, 4])
     monkeypatch.setattr(trace, "GROUP_LAMPS", 2)
@@ -252,9 +252,9 @@ def test_maps_are_bit_identical_however_the_lamps_are_grouped(tmp_path, monkeypa
 
 def test_no_photons_without_glass_or_bounces(tmp_path):
     ws = workspace(tmp_path, [dict(LAMP, profile="cosine:2")], boxes=[(4.0, -6.0, 12.0, 6.0, 5.0)], names=["b/0"])
-    assert not ws.tracer.traces_photons
+    assert not ws.light.tracer.traces_photons
     bounce = workspace(tmp_path / "b", [dict(LAMP, profile="cosine:2")], diffuse_bounces=1)
-    assert bounce.tracer.traces_photons
+    assert bounce.light.tracer.traces_photons
 
 
 def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
@@ -275,8 +275,8 @@ def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
     ws = pipeline.Workspace(load_scene(folder), tmp_path / "out")
     pipeline.run_preprocess(ws)
     side = 200
-    mask, _ = ws.tracer.masks.slot(-100, -60, side, normaliser=False)
-    t = ws.trace_settings.floor_texel_m
+    mask, _ = ws.light.tracer.masks.slot(-100, -60, side, normaliser=False)
+    t = ws.light.settings.floor_texel_m
     ix, iy = np.meshgrid(np.arange(side) - 100, np.arange(side) - 60)
     o = np.stack([(ix.ravel() + 0.5) * t, (iy.ravel() + 0.5) * t, np.full(ix.size, 1e-3)], axis=1)
     _, prim, _, _ = ws.device.closest_hits(o, np.tile([0.0, 0.0, 1.0], (len(o), 1)), np.float32(50.0))

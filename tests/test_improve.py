@@ -13,6 +13,7 @@ from nightbake.stages.bake import aerial_map
 from nightbake.stages.compose import tone_map
 from nightbake.config import load_camera, load_scene
 from nightbake.core.imageio import read_exr, write_exr, write_png
+from nightbake.light.lighting import view_lighting
 
 from conftest import write_camera, write_scene
 
@@ -41,13 +42,13 @@ def total_flux(ws):
 
 def test_flux_is_kept_when_a_lamp_moves_between_cache_and_I(tmp_path):
     ws = workspace(tmp_path)
-    ws.ensure_traced(["A", "B", "C"])
+    ws.light.ensure_traced(["A", "B", "C"])
     f_cached, _ = total_flux(ws)
-    ws.cache.evict("A")
-    ws.ensure_traced([])  # records the move: A now lives in I only
-    assert ws.manifest.data["lamps"]["A"]["state"] == "improved"
+    ws.light.evict(["A"])
+    ws.light.update()  # records the move: A now lives in I only
+    assert ws.manifest.lamps["A"].state == "improved"
     f_improved, _ = total_flux(ws)
-    ws.ensure_traced(["A"])  # back into the cache (traced again: the same map, bit for bit)
+    ws.light.ensure_traced(["A"])  # back into the cache (traced again: the same map, bit for bit)
     f_back, _ = total_flux(ws)
     phi = sum(lp["flux_lm"] for lp in LAMPS)
     assert abs(f_improved - f_cached) / phi < 1e-4
@@ -56,12 +57,11 @@ def test_flux_is_kept_when_a_lamp_moves_between_cache_and_I(tmp_path):
 
 def test_no_lamp_counted_twice_or_lost(tmp_path):
     ws = workspace(tmp_path)
-    ws.ensure_traced(["A", "B", "C"])
+    ws.light.ensure_traced(["A", "B", "C"])
     _, cached = total_flux(ws)
-    for i in ("A", "B", "C"):
-        ws.cache.evict(i)
-    ws.ensure_traced([])
-    assert {v["state"] for v in ws.manifest.data["lamps"].values()} == {"improved"}
+    ws.light.evict(["A", "B", "C"])
+    ws.light.update()
+    assert {v.state for v in ws.manifest.lamps.values()} == {"improved"}
     _, improved = total_flux(ws)
     f = round(ws.scene.improve.texel_m / ws.scene.photons.floor_texel_m)
 
@@ -77,15 +77,15 @@ def test_no_lamp_counted_twice_or_lost(tmp_path):
 
 def test_an_untraced_lamp_contributes_exactly_its_aerial_pattern(tmp_path):
     ws = workspace(tmp_path)
-    ws.ensure_traced(["A"])
+    ws.light.ensure_traced(["A"])
     rem = read_exr(ws.manifest.output_path("L_remaining"))
     grid = ws.aerial_grid()
     others = ws.lamps.subset([ws.lamps.index_of("B"), ws.lamps.index_of("C")])
     assert np.array_equal(rem, aerial_map(others, grid, 30.0))  # A left L, exactly
     # far from A's floor map, E_total is L of B and C, to the last bit
     xs, ys = grid.centres()
-    light = ws.lighting(close=True)
-    _, g = ws.cache.floor("A")
+    light = view_lighting(ws.light, close=True)
+    _, g = ws.light.floor_map("A")
     cols = np.flatnonzero((xs < g.x0 - 1) | (xs > g.x1 + 1))
     X, Y = np.meshgrid(xs[cols], ys)
     np.testing.assert_array_equal(light.floor(X.ravel(), Y.ravel()).reshape(X.shape),
@@ -104,7 +104,7 @@ def test_eviction_while_composing_a_view_that_needs_ten_lamps(tmp_path):
     m = json.loads((tmp_path / "out" / "manifest.json").read_text())
     src = m["views"]["street"]["sources"]
     assert src["aerial"] == [] and len(src["improved"]) == 9 and len(src["cached"]) == 1
-    assert m["cache"]["lru"] == src["cached"] and list(m["cache"]["lamps"]) == src["cached"]
+    assert [m["cache"]["entries"][k]["lamp"] for k in m["cache"]["lru"]] == src["cached"]
     assert m["cache"]["evictions"] >= 9
     first = read_exr(tmp_path / "out" / "views" / "street.exr")
     # again, from a fresh workspace on the same folder: same picture, bit for bit

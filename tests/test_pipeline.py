@@ -42,8 +42,11 @@ def test_run_writes_outputs_and_manifest(scene, tmp_path):
     result = pipeline.run_all(ws)
     m = json.loads((out / "manifest.json").read_text())
     assert m["schema"] == SCHEMA and m["versions"]["numpy"]
+    roles = {r: (rel, rec) for rel, rec in m["inputs"].items() for r in rec["roles"]}
+    assert roles["scene"][0] == "scene.toml" and roles["lamps"][0] == "lamps.csv"
     for role in ("scene", "lamps", "mesh", "orthophoto", "night_photo"):
-        assert m["inputs"][role]["sha256"] == sha256_file(m["inputs"][role]["path"].__class__(m["inputs"][role]["path"]))
+        rel, rec = roles[role]
+        assert rec["sha256"] == sha256_file(scene.parent / rel) and rec["size"] == (scene.parent / rel).stat().st_size
     assert m["parameters"]["aerial"]["r_max_m"] == 30.0
     for name, rec in m["outputs"].items():
         assert sha256_file(out / rec["path"]) == rec["sha256"], name
@@ -82,7 +85,7 @@ def test_interrupted_write_leaves_previous_file(scene, tmp_path, monkeypatch):
     def crash(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("nightbake.pipeline.write_exr", lambda path, *a, **k: _partial_then(path, crash))
+    monkeypatch.setattr("nightbake.workspace.write_exr", lambda path, *a, **k: _partial_then(path, crash))
     ws2 = pipeline.Workspace(load_scene(scene, {"aerial": {"texel_m": 0.25}}), out)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_bake(ws2)

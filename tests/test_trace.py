@@ -41,8 +41,8 @@ def test_empty_floor_map_converges_to_the_aerial_pattern(tmp_path, sample_profil
     lamp = dict(id="L", x=0.3, y=-0.2, z=8.0, flux_lm=10000.0, profile="street.ies", azimuth_deg=30.0)
     # a 0.5 m splat keeps neighbouring texels nearly independent, so the χ² mean is itself precise
     ws = workspace(tmp_path, [lamp], photons={"per_lamp": 1_000_000, "splat_radius_m": 0.5})
-    (res,) = list(ws.tracer.trace(ws.lamps))
-    s, g, lamps = ws.trace_settings, res.floor_grid, ws.lamps
+    (res,) = list(ws.light.tracer.trace(ws.lamps))
+    s, g, lamps = ws.light.settings, res.floor_grid, ws.lamps
     prof = lamps.profiles[0]
     # texel averages of E (closed form, 4 × 4 samples) and of the second moment's density i²/pdf · h/d³
     sub = (np.arange(4) + 0.5) / 4
@@ -79,7 +79,7 @@ def test_energy_bookkeeping(tmp_path):
     for bounces in (0, 2):
         ws = workspace(tmp_path / f"b{bounces}", lamps, boxes=boxes, names=["x/0", "x/1"],
                        photons={"per_lamp": 50000, "diffuse_bounces": bounces})
-        for res in ws.tracer.trace(ws.lamps):
+        for res in ws.light.tracer.trace(ws.lamps):
             st = res.stats
             out = st["floor"] + st["facades"] + st["absorbed"] + st["escaped"] + st["outside"]
             assert abs(out - (st["emitted"] + st["bounced"])) <= 1e-6 * st["emitted"]
@@ -109,7 +109,7 @@ def test_shadow_of_a_box_matches_a_numpy_reference(tmp_path):
     box = (4, -6, 12, 6, 15)
     ws = workspace(tmp_path, [dict(id="L", x=0, y=0, z=8, flux_lm=10000, profile="cosine:1")], boxes=[box],
                    names=["b/0"], photons={"per_lamp": 20000})
-    tr = ws.tracer
+    tr = ws.light.tracer
     o, d, w = tr.emitted_rays(ws.lamps)
     hits, prim, _ = tr.trace_rays(o, d, w, ws.lamps.position[0, :2])
     kind, p = reference_first_hits(ws.prepared.buildings.triangles.astype(np.float64), o.astype(np.float64),
@@ -162,7 +162,7 @@ def test_glass_reflects_with_the_fresnel_fraction(tmp_path, deg):
     d = np.array([math.cos(th), 0.0, -math.sin(th)])
     p_hit = np.array([10.0, 0.0, 15.0])
     o = p_hit - 2.0 * d
-    hits, prim, led = ws.tracer.trace_rays(o[None], d[None], np.array([1.0]), np.array([0.0, 0.0]))
+    hits, prim, led = ws.light.tracer.trace_rays(o[None], d[None], np.array([1.0]), np.array([0.0, 0.0]))
     f = fresnel_unpolarised(th)
     assert led["absorbed"] == pytest.approx(1 - f, rel=1e-5)
     if deg == 0.0:  # straight back, level: it leaves the lamp's reach with the reflected share
@@ -184,7 +184,7 @@ def test_maps_are_bit_identical_however_the_work_is_split(tmp_path, monkeypatch)
 
     def run(order, together=True):
         sub = ws.lamps.subset(order)
-        res = list(ws.tracer.trace(sub)) if together else [r for k in order for r in ws.tracer.trace(
+        res = list(ws.light.tracer.trace(sub)) if together else [r for k in order for r in ws.light.tracer.trace(
             ws.lamps.subset([k]))]
         return {r.lamp_id: (r.floor, r.facade_index, r.facade_value, r.stats) for r in res}
 
@@ -199,7 +199,7 @@ def test_maps_are_bit_identical_however_the_work_is_split(tmp_path, monkeypatch)
             assert np.array_equal(fi, other[k][1]) and np.array_equal(fv, other[k][2])
             assert st == other[k][3]
     ws2 = workspace(tmp_path / "seed", lamps, boxes=boxes, names=["b/0"], photons={"per_lamp": 30000, "seed": 2})
-    r2 = next(ws2.tracer.trace(ws2.lamps.subset([0])))
+    r2 = next(ws2.light.tracer.trace(ws2.lamps.subset([0])))
     assert not np.array_equal(r2.floor, base["L0"][0])
     assert abs(r2.stats["floor"] / base["L0"][3]["floor"] - 1) < 0.02  # same light, other noise
 
@@ -207,7 +207,7 @@ def test_maps_are_bit_identical_however_the_work_is_split(tmp_path, monkeypatch)
 def test_floor_maps_leave_the_ground_under_buildings_dark(tmp_path):
     ws = workspace(tmp_path, [dict(id="L", x=0, y=0, z=8, flux_lm=10000, profile="isotropic")],
                    boxes=[(3, -4, 9, 4, 6)], names=["b/0"], photons={"per_lamp": 100000})
-    res = next(ws.tracer.trace(ws.lamps))
+    res = next(ws.light.tracer.trace(ws.lamps))
     g = res.floor_grid
     xs, ys = g.centres()
     under = ws.prepared.buildings.inside(xs[None, :], ys[:, None])

@@ -1,10 +1,12 @@
 """The lamps table: positions, flux, photometry and orientation of every lamp.
 
 CSV columns: ``id,x,y,z,flux_lm`` (required), ``profile``, ``azimuth_deg``,
-``tilt_deg`` (optional). ``x, y`` are world coordinates, ``z`` the mounting
-height above the floor. ``flux_lm`` is the luminaire's output; an empty cell
-keeps a photometric file's own integrated output (times the IES TILT factor at
-the lamp's tilt, when the file has a TILT table).
+``tilt_deg``, ``dimming`` (optional). ``x, y`` are world coordinates, ``z`` the
+mounting height above the floor. ``flux_lm`` is the luminaire's output; an empty
+cell keeps a photometric file's own integrated output (times the IES TILT factor
+at the lamp's tilt, when the file has a TILT table). ``dimming`` (default 1)
+multiplies the output: a dimming scheme is one column, and since every map is
+linear in flux, trying one rescales the computed lamps instead of tracing them.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
 
 REQUIRED = ("id", "x", "y", "z", "flux_lm")
-OPTIONAL = ("profile", "azimuth_deg", "tilt_deg")
+OPTIONAL = ("profile", "azimuth_deg", "tilt_deg", "dimming")
 
 
 @dataclass(frozen=True)
@@ -31,7 +33,7 @@ class Lamps:
 
     ids: tuple[str, ...]
     position: np.ndarray       # (n, 3) float64, m
-    flux: np.ndarray           # (n,) float64, lm
+    flux: np.ndarray           # (n,) float64, lm (dimming applied)
     profile_index: np.ndarray  # (n,) int32 into ``profiles``
     profiles: tuple[Profile, ...]
     azimuth_deg: np.ndarray    # (n,) float64
@@ -150,8 +152,11 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
             flux = number("flux_lm")
             if flux < 0:
                 raise NightbakeError(f"flux_lm = {flux:g} must be ≥ 0", path, line)
+        dimming = number("dimming", 1.0)
+        if dimming < 0:
+            raise NightbakeError(f"dimming = {dimming:g} must be ≥ 0 (1: full output)", path, line)
         ids.append(lamp_id)
-        rows.append((x - origin[0], y - origin[1], z, flux, number("azimuth_deg", 0.0), tilt))
+        rows.append((x - origin[0], y - origin[1], z, flux * dimming, number("azimuth_deg", 0.0), tilt))
         profile_of_row.append(profile_ids[spec])
 
     if not ids:

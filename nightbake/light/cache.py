@@ -1,201 +1,159 @@
 """The photon-map cache C (paper §3.3): atlas pages with a least-recently-used policy.
 
-- Floor: fixed-size slots (one lamp each) in square atlas pages of PAGE_SLOTS²
-  slots, ``cache/floor_page_P.exr``.
-- Facades: one page per facade atlas, ``cache/facade_A.exr``, holding the sum of
-  the cached lamps' facade photon maps; each lamp's own (sparse) map is kept in
-  ``cache/facade_lamp_K.npz`` so that evicting it is exact.
-- State (lamp → page and rectangle, LRU order, hits, misses, evictions) lives in
-  the manifest under ``cache``.
+- Entries are keyed by the lamp's photon-map key (:func:`nightbake.store.keys.lamp_keys`):
+  a lamp edited back and forth, or traced under other settings for one command, finds
+  its maps again; an entry whose key no lamp has any more is never read.
+- Floor: fixed-size slots (one entry each) in square atlas pages of PAGE_SLOTS² slots,
+  ``cache/floor_page_P.exr``. A page's sha256 is recorded when it is written; entries
+  on a page that no longer matches (an interrupted write) are dropped.
+- Facades: each entry's sparse map in ``cache/facade_lamp_KEY.npz`` (immutable: its
+  name is its key); ``cache/facade_A.exr`` holds, per facade atlas, the sum of the
+  cached lamps the current scene uses.
+- Maps are stored at the flux they were computed with (``flux_lm``); the light state
+  scales them to the lamp's present flux.
 
 Capacity is ``capacity_lamps``: inserting into a full cache evicts the least
-recently used lamp (the pipeline folds every lamp into the improved maps I as it
-is traced, so eviction loses nothing). Memory is bounded by the capacity, not by
-the city.
+recently used entry. Memory is bounded by the capacity, not by the city.
 """
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from nightbake.core.atlas import AtlasSet
 from nightbake.core.imageio import atomic_path, read_exr, write_exr
-from nightbake.store.manifest import sha256_json
 from nightbake.core.raster import Grid
-from nightbake.stages.trace import LampPhotons, TraceSettings
+from nightbake.stages.trace import LampPhotons
+from nightbake.store.manifest import CacheEntry, CacheRecord, sha256_file
 
 PAGE_SLOTS = 8  # floor pages hold 8 × 8 lamps
-
-
-def lamp_file_key(lamp_id: str) -> str:
-    """A file-name-safe key for a lamp id."""
-    return hashlib.sha256(lamp_id.encode()).hexdigest()[:16]
 
 
 class PhotonCache:
     """Read-write view of ``DIR/cache`` and its manifest record."""
 
-    def __init__(self, out: Path, manifest: dict, settings: TraceSettings, capacity: int, atlases: AtlasSet):
+    def __init__(self, out: Path, record: CacheRecord | None, slot_side: int, floor_texel_m: float, capacity: int,
+                 atlases: AtlasSet):
         self.dir = out / "cache"
-        self.settings, self.capacity, self.atlases = settings, capacity, atlases
-        self.side = settings.slot_side
-        key = sha256_json(asdict(settings))[:16]
-        state = manifest.get("cache")
-        if not state or state.get("settings_key") != key:
-            # other photon settings: the cached maps are not these maps; start empty
+        self.side, self.texel, self.capacity, self.atlases = slot_side, floor_texel_m, capacity, atlases
+        if record is None or record.slot_side != slot_side or record.page_slots != PAGE_SLOTS:
+            # other slots: the pages cannot hold these maps; start empty
             self._remove_files()
-            state = {"settings_key": key, "settings": asdict(settings), "slot_side": self.side,
-                     "page_slots": PAGE_SLOTS, "lamps": {}, "lru": [], "hits": 0, "misses": 0, "evictions": 0}
-        state["capacity"] = capacity
-        manifest["cache"] = state
-        self.state = state
+            record = CacheRecord(slot_side, PAGE_SLOTS, capacity)
+        record.capacity = capacity
+        self.record = record
         self._pages: dict[int, np.ndarray] = {}
-        self._facade_pages: dict[int, np.ndarray] = {}
-        self._facade_lamps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self._dirty_pages: set[int] = set()
-        self._dirty_facades: set[int] = set()
-        self._touched: list[np.ndarray] = []  # facade texels to recompute at the next flush
+        self._facades: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._dirty: set[int] = set()
+        self._drop_torn_pages()
+        while len(record.entries) > capacity:
+            self.evict(record.lru[0])
 
     # ------------------------------------------------------------------ queries
-    def __contains__(self, lamp_id: str) -> bool:
-        return lamp_id in self.state["lamps"]
+    def __contains__(self, key: str) -> bool:
+        return key in self.record.entries
+
+    def entry(self, key: str) -> CacheEntry:
+        return self.record.entries[key]
 
     @property
-    def cached(self) -> list[str]:
-        """Cached lamp ids, least recently used first."""
-        return list(self.state["lru"])
+    def keys(self) -> list[str]:
+        """Cached keys, least recently used first."""
+        return list(self.record.lru)
 
-    def touch(self, lamp_ids: list[str]) -> tuple[list[str], list[str]]:
-        """Count hits and misses for a request and mark the hits as recently used."""
-        hits = [i for i in lamp_ids if i in self]
-        misses = [i for i in lamp_ids if i not in self]
-        self.state["hits"] += len(hits)
-        self.state["misses"] += len(misses)
-        lru = self.state["lru"]
-        for i in hits:
-            lru.remove(i)
-            lru.append(i)
-        return hits, misses
+    def touch(self, hits: list[str], misses: int) -> None:
+        """Count a request's hits and misses and mark the hits as recently used."""
+        self.record.hits += len(hits)
+        self.record.misses += misses
+        lru = self.record.lru
+        for k in hits:
+            lru.remove(k)
+            lru.append(k)
 
-    def floor(self, lamp_id: str) -> tuple[np.ndarray, Grid]:
-        """A cached lamp's floor photon map (side, side) lux and its grid."""
-        rec = self.state["lamps"][lamp_id]
-        x, y, w, h = rec["rect"]
-        page = self._page(rec["page"])
-        g = Grid(rec["floor_min_local"][0], rec["floor_min_local"][1], self.settings.floor_texel_m, w, h)
-        return page[y:y + h, x:x + w], g
+    def floor(self, key: str) -> tuple[np.ndarray, Grid]:
+        """An entry's floor photon map (side, side) lux (at its ``flux_lm``) and its grid."""
+        e = self.record.entries[key]
+        x, y, w, h = e.rect
+        return self._page(e.page)[y:y + h, x:x + w], Grid(e.floor_min_local[0], e.floor_min_local[1], self.texel, w, h)
 
-    def facade(self, lamp_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """A cached lamp's facade photon map: flat atlas texel indices and lux."""
-        if lamp_id not in self._facade_lamps:
-            rec = self.state["lamps"][lamp_id]
-            with np.load(self.dir / rec["facade_file"]) as z:
-                self._facade_lamps[lamp_id] = (z["index"], z["value"])
-        return self._facade_lamps[lamp_id]
+    def facade(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """An entry's facade photon map: flat atlas texel indices and lux (at its ``flux_lm``)."""
+        if key not in self._facades:
+            with np.load(self.dir / self.record.entries[key].facade_file, allow_pickle=False) as z:
+                self._facades[key] = (z["index"], z["value"])
+        return self._facades[key]
 
-    def facade_page(self, atlas: int) -> np.ndarray:
-        """(H, W) float32: the sum of the cached lamps' facade maps on one atlas."""
-        if atlas not in self._facade_pages:
-            p = self.dir / f"facade_{atlas}.exr"
-            a = self.atlases
-            self._facade_pages[atlas] = (read_exr(p) if p.is_file()
-                                         else np.zeros((a.height[atlas], a.width[atlas]), np.float32))
-        return self._facade_pages[atlas]
-
-    def facade_flat(self) -> np.ndarray:
-        """(T,) float32 facade lux of all cached lamps over the scene's flat atlas array."""
-        if self._touched:
-            self.flush()
-        out = np.zeros(self.atlases.n_texels, np.float32)
-        for a in range(self.atlases.n_atlases):
-            if (self.dir / f"facade_{a}.exr").is_file() or a in self._facade_pages:
-                out[self.atlases.offset[a]:self.atlases.offset[a + 1]] = self.facade_page(a).ravel()
-        return out
+    def facade_sum(self, scaled: list[tuple[str, float]]) -> np.ndarray:
+        """(T,) float32: the sum of entries' facade maps times their scales, in the order given."""
+        idx = [np.zeros(0, np.int64)] + [self.facade(k)[0] for k, _ in scaled]
+        val = [np.zeros(0)] + [s * self.facade(k)[1].astype(np.float64) for k, s in scaled]
+        return np.bincount(np.concatenate(idx), np.concatenate(val), self.atlases.n_texels).astype(np.float32)
 
     # ------------------------------------------------------------------ updates
-    def insert(self, result: LampPhotons) -> None:
+    def insert(self, key: str, result: LampPhotons, flux_lm: float) -> None:
         """Store a lamp's maps (most recently used), evicting the least recently used to make room."""
-        while len(self.state["lamps"]) >= self.capacity:
-            self.evict(self.state["lru"][0])
-        slot = self._free_slot()
+        while len(self.record.entries) >= self.capacity:
+            self.evict(self.record.lru[0])
+        used = {e.slot for e in self.record.entries.values()}
+        slot = next(k for k in range(self.capacity + 1) if k not in used)
         page, k = divmod(slot, PAGE_SLOTS * PAGE_SLOTS)
         x, y = (k % PAGE_SLOTS) * self.side, (k // PAGE_SLOTS) * self.side
-        pg = self._page(page)
-        pg[y:y + self.side, x:x + self.side] = result.floor
-        self._dirty_pages.add(page)
-        fname = f"facade_lamp_{lamp_file_key(result.lamp_id)}.npz"
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self._page(page)[y:y + self.side, x:x + self.side] = result.floor
+        self._dirty.add(page)
+        fname = f"facade_lamp_{key}.npz"
         with atomic_path(self.dir / fname) as tmp:
-            np.savez(tmp, index=result.facade_index, value=result.facade_value)
-        self.state["lamps"][result.lamp_id] = {
-            "slot": slot, "page": page, "rect": [x, y, self.side, self.side],
-            "floor_min_local": [result.floor_grid.x0, result.floor_grid.y0], "facade_file": fname,
-            "facade_texels": int(len(result.facade_index))}
-        self.state["lru"].append(result.lamp_id)
-        self._facade_lamps[result.lamp_id] = (result.facade_index, result.facade_value)
-        self._touched.append(result.facade_index)
+            with open(tmp, "wb") as f:
+                np.savez(f, index=result.facade_index, value=result.facade_value)
+        self.record.entries[key] = CacheEntry(result.lamp_id, slot, page, [x, y, self.side, self.side],
+                                              [result.floor_grid.x0, result.floor_grid.y0], fname,
+                                              int(len(result.facade_index)), float(flux_lm))
+        self.record.lru.append(key)
+        self._facades[key] = (result.facade_index, result.facade_value)
 
-    def evict(self, lamp_id: str) -> None:
-        """Drop a lamp from the cache (its slot becomes free)."""
-        idx, _ = self.facade(lamp_id)
-        rec = self.state["lamps"].pop(lamp_id)
-        self.state["lru"].remove(lamp_id)
-        self.state["evictions"] += 1
-        x, y, w, h = rec["rect"]
-        self._page(rec["page"])[y:y + h, x:x + w] = 0.0
-        self._dirty_pages.add(rec["page"])
-        (self.dir / rec["facade_file"]).unlink(missing_ok=True)
-        self._facade_lamps.pop(lamp_id, None)
-        self._touched.append(idx)
+    def evict(self, key: str) -> None:
+        """Drop an entry (its slot becomes free)."""
+        e = self.record.entries.pop(key)
+        self.record.lru.remove(key)
+        self.record.evictions += 1
+        x, y, w, h = e.rect
+        self._page(e.page)[y:y + h, x:x + w] = 0.0
+        self._dirty.add(e.page)
+        (self.dir / e.facade_file).unlink(missing_ok=True)
+        self._facades.pop(key, None)
 
-    def _refresh_facades(self, touched: np.ndarray) -> None:
-        """Recompute the facade pages at ``touched`` texels from the cached lamps, in id order
-        (so a page is a function of which lamps are cached, not of the order they came in)."""
-        if not len(touched):
-            return
-        total = np.zeros(len(touched))
-        for lamp_id in sorted(self.state["lamps"]):
-            idx, val = self.facade(lamp_id)
-            pos = np.searchsorted(touched, idx)
-            ok = (pos < len(touched)) & (touched[np.minimum(pos, len(touched) - 1)] == idx)
-            np.add.at(total, pos[ok], val[ok].astype(np.float64))
-        a = self.atlases
-        atlas = np.searchsorted(a.offset, touched, side="right") - 1
-        for at in np.unique(atlas):
-            sel = atlas == at
-            page = self.facade_page(int(at)).ravel()
-            page[touched[sel] - a.offset[at]] = total[sel].astype(np.float32)
-            self._facade_pages[int(at)] = page.reshape(a.height[at], a.width[at])
-            self._dirty_facades.add(int(at))
-
-    def flush(self) -> None:
-        """Bring the facade pages up to date and write the changed pages (atomically)."""
-        if self._touched:
-            self._refresh_facades(np.unique(np.concatenate(self._touched)))
-            self._touched.clear()
+    def flush(self, facade_pages: np.ndarray | None = None) -> None:
+        """Write the changed floor pages (atomically, recording their hashes) and, if given, the
+        facade pages (a flat (T,) map)."""
         self.dir.mkdir(parents=True, exist_ok=True)
-        for p in sorted(self._dirty_pages):
-            write_exr(self.dir / f"floor_page_{p}.exr", self._pages[p], attributes={"units": "lux"})
-        for a in sorted(self._dirty_facades):
-            write_exr(self.dir / f"facade_{a}.exr", self._facade_pages[a], attributes={"units": "lux"})
-        self._dirty_pages.clear()
-        self._dirty_facades.clear()
+        for p in sorted(self._dirty):
+            path = self.dir / f"floor_page_{p}.exr"
+            write_exr(path, self._pages[p], attributes={"units": "lux"})
+            self.record.pages[str(p)] = sha256_file(path)
+        self._dirty.clear()
+        if facade_pages is not None:
+            for a in range(self.atlases.n_atlases):
+                write_exr(self.dir / f"facade_{a}.exr", self.atlases.image(facade_pages, a), attributes={"units": "lux"})
 
     # ------------------------------------------------------------------ internals
-    def _free_slot(self) -> int:
-        used = {rec["slot"] for rec in self.state["lamps"].values()}
-        return next(k for k in range(self.capacity + 1) if k not in used)
-
     def _page(self, page: int) -> np.ndarray:
         if page not in self._pages:
             p = self.dir / f"floor_page_{page}.exr"
             n = PAGE_SLOTS * self.side
             self._pages[page] = read_exr(p) if p.is_file() else np.zeros((n, n), np.float32)
         return self._pages[page]
+
+    def _drop_torn_pages(self) -> None:
+        """Forget the entries of pages whose file is not the one recorded (a write the run never recorded)."""
+        for page in sorted({e.page for e in self.record.entries.values()}):
+            p = self.dir / f"floor_page_{page}.exr"
+            if not p.is_file() or sha256_file(p) != self.record.pages.get(str(page)):
+                for k in [k for k, e in self.record.entries.items() if e.page == page]:
+                    self.record.entries.pop(k)
+                    self.record.lru.remove(k)
+                self.record.pages.pop(str(page), None)
+                p.unlink(missing_ok=True)
 
     def _remove_files(self) -> None:
         if self.dir.is_dir():

@@ -2,7 +2,8 @@
 
 :class:`AerialLighting` answers from the aerial light map L (floor) and its
 facade twin (or the paper's facade approximation: L below the point, dimmed
-with height); :class:`TotalLighting` adds the improved maps I and the cache.
+with height); :class:`TotalLighting` adds the improved maps I and the cache,
+and :func:`view_lighting` puts them together for a view.
 """
 
 from __future__ import annotations
@@ -11,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nightbake.stages.bake import facade_factor
 from nightbake.core.raster import Grid
+from nightbake.stages.bake import facade_factor
 
 
 @dataclass(frozen=True)
@@ -39,47 +40,24 @@ class AerialLighting:
         return self.floor(q[:, 0], q[:, 1]) * facade_factor(p[:, 2], self.lamp_height)
 
 
-@dataclass
+@dataclass(frozen=True)
 class TotalLighting:
     """E_total = Σ lamps only in L (aerial) + Σ lamps in I but not in C (improved) + Σ lamps in C (cached).
 
-    ``L`` is the map of the lamps never computed. ``I_floor`` and ``I_facade`` arrive holding
-    every computed lamp; the cached lamps' share is taken out here with the very same
-    downsampling that put it in (linear, so the sum of the cached maps is downsampled once),
-    and their full-resolution maps are added instead. Rounding can leave texels a hair below
-    zero after the subtraction; they are clamped and the largest clamp is kept in ``clamped``.
+    ``aerial`` holds L of the lamps never computed; ``improved`` the sum of the shares of the
+    computed lamps that are not among ``cached_floor`` (all computed lamps for a far view, whose
+    ``cached_floor`` is empty); ``cached_floor`` and ``C_facade`` the full-resolution maps of the
+    cached ones. Each lamp is in exactly one of the three.
     """
 
     aerial: AerialLighting
-    improved: object               # ImprovedMaps (its grid and coverage)
-    I_floor: np.ndarray            # (h, w) lux on the improved grid, the cached lamps' share taken out
-    cached_floor: list             # [(image (n, n) lux, Grid)] of the cached lamps
-    atlases: object                # AtlasSet
-    I_facade: dict                 # atlas → (h', w') lux at the improved facade resolution
-    C_facade: np.ndarray           # (T,) lux: the cache's facade pages, flat
-    clamped: float = 0.0
-
-    @classmethod
-    def build(cls, aerial: AerialLighting, improved, cached_floor: list, C_facade: np.ndarray,
-              improve_texel: float) -> TotalLighting:
-        from nightbake.stages.improve import down_facade
-
-        floor = improved.floor.astype(np.float64)
-        for image, grid in cached_floor:
-            win, share = improved.floor_share(image, grid, improve_texel)
-            floor[win] -= share
-        facades = {}
-        clamp = float(max(0.0, -floor.min(initial=0.0)))
-        for a, coarse in improved.facades.items():
-            f = coarse.astype(np.float64) - down_facade(C_facade, improved.atlases, a)
-            clamp = max(clamp, float(-f.min(initial=0.0)))
-            facades[a] = np.maximum(f, 0.0).astype(np.float32)
-        return cls(aerial, improved, np.maximum(floor, 0.0).astype(np.float32), cached_floor,
-                   improved.atlases, facades, C_facade, clamp)
+    improved: object               # ImprovedMaps: the computed lamps not in the cache
+    cached_floor: list             # [(image (n, n) lux, Grid)] of the cached lamps, at their present flux
+    C_facade: np.ndarray           # (T,) lux of the cached lamps over the flat atlas array
 
     def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        e = self.aerial.floor(x, y) + self.improved.floor_lux(self.I_floor, x, y)
+        e = self.aerial.floor(x, y) + self.improved.floor_lux(x, y)
         for image, g in self.cached_floor:
             near = (x >= g.x0) & (x <= g.x1) & (y >= g.y0) & (y <= g.y1)
             if near.any():
@@ -93,14 +71,15 @@ class TotalLighting:
         return self.floor(X.ravel(), Y.ravel()).reshape(grid.shape)
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
-        from nightbake.stages.improve import facade_coarse_index
+        return (self.aerial.surface(tri, u, v, p) + self.improved.atlases.lookup(self.C_facade, tri, u, v)
+                + self.improved.facade_lux(tri, u, v))
 
-        e = self.aerial.surface(tri, u, v, p) + self.atlases.lookup(self.C_facade, tri, u, v)
-        a, row, col = facade_coarse_index(self.atlases, tri, u, v)
-        for at in np.unique(a[a >= 0]):
-            sel = a == at
-            img = self.I_facade[int(at)]
-            r = np.clip(row[sel], 0, img.shape[0] - 1)
-            c = np.clip(col[sel], 0, img.shape[1] - 1)
-            e[sel] += img[r, c]
-        return e
+
+def view_lighting(state, close: bool) -> TotalLighting:
+    """The lighting a view or a measurement uses (``state``: the :class:`LightState`): L of the lamps never
+    computed, I of the computed ones and — for a close view — the cache's maps of those it holds."""
+    cached = state.cached_lamps() if close else []
+    computed = state.computed()
+    improved = state.improved_maps([i for i in computed if i not in set(cached)])
+    floors = [state.floor_map(i) for i in cached]
+    return TotalLighting(state.ws.aerial_lighting(remaining=True), improved, floors, state.facade_flat(cached))

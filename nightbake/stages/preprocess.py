@@ -26,7 +26,7 @@ from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
-PREPARED_VERSION = 2  # bump when prepared.npz changes shape: older folders are preprocessed again
+PREPARED_VERSION = 3  # bump when prepared.npz changes shape: older folders are preprocessed again
 MIN_TARGET_PIXELS = 16
 
 
@@ -93,7 +93,6 @@ class Prepared:
     buildings: Buildings
     bvh: bvh_mod.BVH | None
     atlases: AtlasSet
-    domain: tuple[float, float, float, float]  # local floor rectangle all light maps cover
 
     def save(self, path: Path) -> None:
         """Write to ``path`` (an open temporary .npz); no pickles."""
@@ -105,7 +104,7 @@ class Prepared:
             tri=b.triangles, normals=b.normals, material=b.material, block=b.block, side=b.side,
             block_names=np.array(b.block_names, dtype=str), dropped=np.array(b.dropped),
             wkb=np.frombuffer(b"".join(wkb), np.uint8) if wkb else np.zeros(0, np.uint8),
-            wkb_offset=np.cumsum([0] + [len(x) for x in wkb]), domain=np.array(self.domain),
+            wkb_offset=np.cumsum([0] + [len(x) for x in wkb]),
             atlas_texel=np.array(a.texel_m), atlas_block=a.block, atlas_side=a.side, atlas_width=a.width,
             atlas_height=a.height, atlas_offset=a.offset, tri_atlas=a.tri_atlas, tri_uv=a.tri_uv,
             tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.owner, chart=a.chart,
@@ -133,13 +132,20 @@ class Prepared:
             a = AtlasSet(float(z["atlas_texel"]), z["atlas_block"], z["atlas_side"], z["atlas_width"],
                          z["atlas_height"], z["atlas_offset"], z["tri_atlas"], z["tri_uv"], z["tri_chart"],
                          z["tri_texel_area"], z["owner"], z["chart"], z["chart_rect"], z["chart_box"])
-            return cls(b, tree, a, tuple(float(v) for v in z["domain"]))
+            return cls(b, tree, a)
+
+
+def domain_reach(scene: Scene) -> list[float]:
+    """What the domain's margin around the lamps is made of: r_max, the splat, the floor and I texels."""
+    p = scene.photons
+    return [scene.aerial.r_max_m, p.splat_radius_m, p.floor_texel_m, scene.improve.texel_m]
 
 
 def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[float, float, float, float]:
     """Local rectangle covering every lamp's floor photon map, the buildings and the orthophoto."""
-    p = scene.photons  # a floor slot reaches r_max, the splat and two texels of binning, snapped to I's grid
-    r = scene.aerial.r_max_m + p.splat_radius_m + 2 * p.floor_texel_m + scene.improve.texel_m
+    r_max, splat, floor_texel, improve_texel = domain_reach(scene)
+    # a floor slot reaches r_max, the splat and two texels of binning, snapped to I's grid
+    r = r_max + splat + 2 * floor_texel + improve_texel
     boxes = []
     if len(lamps):
         p = lamps.position
@@ -156,13 +162,13 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
     return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 2].max()), float(a[:, 3].max())
 
 
-def prepare_geometry(scene: Scene, lamps: Lamps) -> Prepared:
-    """Load the buildings (if any), build the BVH and the facade atlases."""
+def prepare_geometry(scene: Scene) -> Prepared:
+    """Load the buildings (if any), build the BVH and the facade atlases (the lamps play no part)."""
     buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
                  else Buildings.empty())
     tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
     atlases = build_atlases(buildings, scene.photons.facade_texel_m)
-    return Prepared(buildings, tree, atlases, floor_domain(scene, lamps, buildings))
+    return Prepared(buildings, tree, atlases)
 
 
 # ----------------------------------------------------------------------------- lamp grid
@@ -176,7 +182,7 @@ def lamp_grid(lamps: Lamps, cell_m: float, domain: tuple[float, float, float, fl
         row = np.floor((lamps.position[:, 1] - y0) / cell_m).astype(int)
         for i, lamp_id in enumerate(lamps.ids):
             cells.setdefault(f"{col[i]},{row[i]}", []).append(lamp_id)
-    return {"cell_m": cell_m, "min_local": [x0, y0],
+    return {"cell_m": cell_m, "min_local": [x0, y0], "domain_local": list(domain),
             "cols": max(1, math.ceil((domain[2] - x0) / cell_m)),
             "rows": max(1, math.ceil((domain[3] - y0) / cell_m)), "cells": cells}
 

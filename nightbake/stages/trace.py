@@ -21,16 +21,15 @@ in reach) and outside (downward, leaving the reach: the paper's ~2 %).
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from nightbake.core.atlas import AtlasSet
 from nightbake.device.runtime import Deferred, runtime
 from nightbake.device.facades import FacadeTexels
+from nightbake.device.floor import FloorMasks
 from nightbake.config import PhotonsTable
 from nightbake.core.geometry import GLASS, Buildings
 from nightbake.core.lamps import Lamps
@@ -67,6 +66,35 @@ class TraceSettings:
     def from_tables(cls, p: PhotonsTable, r_max: float, improve_texel: float) -> TraceSettings:
         return cls(p.per_lamp, p.floor_texel_m, p.facade_texel_m, p.splat_radius_m, p.diffuse_bounces,
                    p.specular_depth, p.seed, r_max, improve_texel, p.direct, p.gather_samples, p.gather_edge_samples)
+
+    def traces_photons(self, has_glass: bool) -> bool:
+        """Photons are traced only for what the scene needs: all light when they are the direct
+        estimator, else glass reflections and diffuse bounces (none in a scene without either)."""
+        return self.direct == "photons" or self.diffuse_bounces > 0 or (has_glass and self.specular_depth > 0)
+
+    def relevant(self, has_glass: bool) -> dict:
+        """The settings a lamp's maps depend on in a scene with (or without) glass: photon settings only
+        when photons are traced, gather settings only when direct light is gathered (so changing a
+        setting the scene does not use keeps every cached lamp)."""
+        d = asdict(self)
+        if not self.traces_photons(has_glass):
+            for k in ("photons", "seed", "specular_depth", "diffuse_bounces"):
+                d.pop(k)
+        elif not has_glass:
+            d.pop("specular_depth")
+        if self.direct != "gather":
+            d.pop("gather_samples"), d.pop("gather_edge")
+        return d
+
+    def materials_read(self, has_glass: bool, floor: object, facade: float, roof: float, glass_ior: float) -> dict:
+        """The materials a lamp's maps depend on: reflectances only when photons bounce, the glass index
+        only when photons meet glass (direct light does not depend on either)."""
+        out = {}
+        if self.traces_photons(has_glass) and self.diffuse_bounces > 0:
+            out.update(floor=floor, facade=facade, roof=roof)
+        if has_glass and self.specular_depth > 0 and self.traces_photons(has_glass):
+            out["glass_ior"] = glass_ior
+        return out
 
     @property
     def margin_m(self) -> float:
@@ -191,121 +219,13 @@ class LampPhotons:
     stats: dict = field(default_factory=dict)
 
 
-class FloorMasks:
-    """Free-floor masks and splat normalisers of the global floor-texel grid, in cached tiles.
-
-    Tile (i, j) holds texels [i·TILE, (i+1)·TILE) × [j·TILE, ...) of the grid whose texel
-    (a, b) has its centre at ((a + ½) t, (b + ½) t), with a border of R texels (the splat's
-    reach) for the normalisers, which are made only when photons are splatted. Least recently
-    used tiles are dropped, so memory stays bounded on any city.
-    """
-
-    TILE = 128
-
-    def __init__(self, tracer: PhotonTracer, capacity: int = 1024):
-        self.tr, self.capacity = tracer, capacity
-        s = tracer.s
-        self.texel, self.R = s.floor_texel_m, s.splat_texels
-        self.kr2 = 1.0 / (s.splat_radius_m / s.floor_texel_m) ** 2
-        self.tiles: OrderedDict = OrderedDict()  # key → bordered mask (T + 2R)², uint8
-        self.norms: OrderedDict = OrderedDict()  # key → normaliser T², float32
-
-    def _compute(self, keys: list[tuple[int, int]]) -> None:
-        rt, T, R = self.tr.rt, self.TILE, self.R
-        side = T + 2 * R
-        if not keys:
-            return
-        if self.tr.dev.n_nodes == 0:  # an empty floor: nothing is inside a building
-            for key in keys:
-                self.tiles[key] = np.zeros((side, side), np.uint8)
-            return
-        regions = np.array([(i * T - R, j * T - R) for i, j in keys], np.int32)
-        n = len(keys)
-        # the triangles over each region (their xy boxes overlap it)
-        half = side * self.texel / 2
-        near = [self.tr.tri_grid.near((x + side / 2) * self.texel, (y + side / 2) * self.texel, half)
-                for x, y in regions]
-        start = np.concatenate([[0], np.cumsum([len(k) for k in near])]).astype(np.int32)
-        tri = np.concatenate(near + [np.zeros(1, np.int64)]).astype(np.int32)
-        mask = rt.empty((n, side, side), np.uint8)
-        blocks = -(-side // 4)
-        rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
-                  rt.to_device(regions), np.float32(self.texel), rt.to_device(start), rt.to_device(tri),
-                  self.tr.texels.bufs[0], self.tr.tri_normal, mask)
-        m = rt.from_device(mask, (n, side, side), np.uint8)
-        for k, key in enumerate(keys):
-            self.tiles[key] = m[k]
-
-    def _normalise(self, keys: list[tuple[int, int]]) -> None:
-        rt, T, R = self.tr.rt, self.TILE, self.R
-        if not keys:
-            return
-        side = T + 2 * R
-        n = len(keys)
-        norm = rt.empty((n, T, T), np.float32)
-        rt.launch(rt.kernel("photons", "floor_normaliser"), (T, T, n), np.int32(n), np.int32(side), np.int32(R),
-                  np.float32(self.kr2), rt.to_device(np.stack([self.tiles[k] for k in keys])), norm)
-        nm = rt.from_device(norm, (n, T, T), np.float32)
-        for k, key in enumerate(keys):
-            self.norms[key] = nm[k]
-
-    def _keys(self, ix: int, iy: int, side: int) -> tuple[range, range]:
-        T = self.TILE
-        return range(ix // T, (ix + side - 1) // T + 1), range(iy // T, (iy + side - 1) // T + 1)
-
-    def prefetch(self, corners: np.ndarray, side: int) -> None:
-        """Make the masks of the slots at ``corners`` (n, 2) in one go, as far as the cache holds them (so that
-        no slot waits for a mask behind the work the device has queued)."""
-        keys = []
-        for ix, iy in corners:
-            tx, ty = self._keys(int(ix) - 1, int(iy) - 1, side + 2)
-            keys += [(i, j) for j in ty for i in tx]
-        missing = [k for k in dict.fromkeys(keys) if k not in self.tiles][:self.capacity // 2]
-        for a in range(0, len(missing), 64):
-            self._compute(missing[a:a + 64])
-
-    def slot(self, ix: int, iy: int, side: int, normaliser: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-        """Mask (1 = inside a building) and (if asked) normaliser of texels [ix, ix+side) × [iy, iy+side)."""
-        T, R = self.TILE, self.R
-        tx, ty = self._keys(ix, iy, side)
-        keys = [(i, j) for j in ty for i in tx]
-        self._compute([k for k in keys if k not in self.tiles])
-        if normaliser:
-            self._normalise([k for k in keys if k not in self.norms])
-        mask = np.empty((len(ty) * T, len(tx) * T), np.uint8)
-        norm = np.empty((len(ty) * T, len(tx) * T), np.float32) if normaliser else None
-        for a, j in enumerate(ty):
-            for b, i in enumerate(tx):
-                self.tiles.move_to_end((i, j))
-                mask[a * T:(a + 1) * T, b * T:(b + 1) * T] = self.tiles[(i, j)][R:R + T, R:R + T]
-                if normaliser:
-                    self.norms.move_to_end((i, j))
-                    norm[a * T:(a + 1) * T, b * T:(b + 1) * T] = self.norms[(i, j)]
-        for cache in (self.tiles, self.norms):
-            while len(cache) > self.capacity:
-                cache.popitem(last=False)
-        oy, ox = iy - ty[0] * T, ix - tx[0] * T
-        return mask[oy:oy + side, ox:ox + side], None if norm is None else norm[oy:oy + side, ox:ox + side]
-
-    def state(self, ix: int, iy: int, side: int) -> np.ndarray:
-        """(side, side) uint8 for the gather: 0 free floor, 1 under a building (the mask), 2 free
-        floor with a building texel among its eight neighbours (its sub-texel points are checked)."""
-        mask = self.slot(ix - 1, iy - 1, side + 2, normaliser=False)[0]
-        near = np.zeros((side, side), bool)
-        for dy in range(3):
-            for dx in range(3):
-                near |= mask[dy:dy + side, dx:dx + side] > 0
-        inner = mask[1:-1, 1:-1] > 0
-        return np.where(inner, 1, np.where(near, 2, 0)).astype(np.uint8)
-
-
 class PhotonTracer:
     """Device buffers of one prepared scene, reused for every lamp."""
 
     def __init__(self, buildings: Buildings, atlases: AtlasSet, device, settings: TraceSettings,
                  albedo: tuple[np.ndarray, Grid] | None = None, floor_albedo: float = 0.2,
                  facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5,
-                 texels: FacadeTexels | None = None):
+                 texels: FacadeTexels | None = None, masks: FloorMasks | None = None):
         self.b, self.atlases, self.dev, self.s = buildings, atlases, device, settings
         self.rt = runtime()
         rt = self.rt
@@ -334,15 +254,13 @@ class PhotonTracer:
             self.albedo = (rt.to_device(np.zeros(1, np.float32)), 0.0, 0.0, 1.0, 1.0, 0, 0)
         self.materials = (floor_albedo, facade_albedo, roof_albedo, glass_ior)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
-        self.masks = FloorMasks(self)
+        self.masks = masks if masks is not None else FloorMasks(self.texels, TriangleGrid(buildings.triangles),
+                                                                settings.floor_texel_m, settings.splat_radius_m)
         self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
 
     @property
     def traces_photons(self) -> bool:
-        """Photons are traced only for what the scene needs: all light when they are the direct
-        estimator, else glass reflections and diffuse bounces (none in a scene without either)."""
-        s = self.s
-        return s.direct == "photons" or s.diffuse_bounces > 0 or (self.has_glass and s.specular_depth > 0)
+        return self.s.traces_photons(self.has_glass)
 
     def describe(self) -> str:
         """What computing a lamp means with these settings, in a few words."""
@@ -443,9 +361,9 @@ class PhotonTracer:
                      "flux_lm": float(lamps.flux[i])}
             yield LampPhotons(lamps.ids[i], floor[i], grid, idx, val, stats)
 
-    @cached_property
+    @property
     def tri_grid(self) -> TriangleGrid:
-        return TriangleGrid(self.b.triangles)
+        return self.masks.tri_grid
 
     def floor_shadows(self, lamps: Lamps, slot_idx: np.ndarray) -> Receivers:
         """The shadow polygons of the buildings on each lamp's floor slot (slot texel frame)."""

@@ -1,28 +1,33 @@
 """manifest.json: the single record of what an output folder holds and how it was made.
 
-Schema (``SCHEMA``): ``scene`` (path, name, origin), ``versions``, ``inputs``
-(every input file with its sha256), ``parameters`` (the resolved
-configuration), ``stages`` (per stage: key, status, seconds, outputs),
-``outputs`` (every file with sha256, shape, channels, units, world↔texel
-transform), ``lamps`` (per-lamp state), ``photons`` (per-lamp statistics),
-``cache`` (LRU state) and ``views``. It is rewritten atomically after every
-stage.
+Sections (``SCHEMA``): ``scene`` (path, name, origin), ``versions``, ``parameters``
+(the resolved configuration), ``inputs`` (every input file by its path relative to
+the scene, with size, mtime and sha256), ``products`` (each product's validity key,
+see :mod:`nightbake.store.keys`), ``stages`` (per stage: status, seconds, what it
+did), ``outputs`` (every file with sha256, shape, channels, units, world↔texel
+transform), ``aerial`` (the lamps each aerial map holds), ``cache`` (the photon
+cache's entries and LRU order), ``improved`` (the lamps in I), ``lamps`` (per-lamp
+state), ``photons`` (per-lamp statistics) and ``views``.
+
+Each section is a small typed record; the manifest is rewritten atomically after
+every product.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import platform
-from datetime import datetime, timezone
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nightbake.errors import NightbakeError
 from nightbake.core.imageio import atomic_path
+from nightbake.errors import NightbakeError
 
-SCHEMA = "nightbake-manifest/1"
+SCHEMA = "nightbake-manifest/2"
 
 
 def sha256_file(path: Path) -> str:
@@ -34,16 +39,16 @@ def sha256_file(path: Path) -> str:
 
 
 def sha256_json(data: Any) -> str:
-    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=_default).encode()).hexdigest()
 
 
 def versions() -> dict[str, str]:
     """Versions of nightbake and the libraries that shape its numbers."""
     from importlib import metadata
 
-    out = {"nightbake": metadata.version("nightbake") if _installed() else "source",
-           "python": platform.python_version()}
-    for dist in ("numpy", "pyopencl", "pocl-binary-distribution", "OpenImageIO", "trimesh", "xatlas", "shapely"):
+    out = {"python": platform.python_version()}
+    for dist in ("nightbake", "numpy", "pyopencl", "pocl-binary-distribution", "OpenImageIO", "trimesh", "xatlas",
+                 "shapely"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
@@ -51,78 +56,226 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _installed() -> bool:
-    from importlib import metadata
+# ----------------------------------------------------------------------------- records
 
-    try:
-        metadata.version("nightbake")
-        return True
-    except metadata.PackageNotFoundError:
-        return False
+class Record:
+    """A dataclass that reads itself from JSON (nested records included) and writes itself back."""
+
+    NESTED: dict[str, type] = {}  # field → record type of the values of a dict-valued field
+
+    @classmethod
+    def from_json(cls, data: dict):
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: v for k, v in data.items() if k in names}
+        for name, typ in cls.NESTED.items():
+            if name in kwargs:
+                kwargs[name] = {k: typ.from_json(v) for k, v in kwargs[name].items()}
+        return cls(**kwargs)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class InputRecord(Record):
+    """An input file; ``sha256`` is trusted while ``size`` and ``mtime_ns`` are unchanged."""
+
+    path: str
+    size: int
+    mtime_ns: int
+    sha256: str
+    roles: list[str] = field(default_factory=list)
+
+
+@dataclass
+class OutputRecord(Record):
+    """A file the folder holds: where (relative), its hash, and what it is (shape, units, transform…)."""
+
+    path: str
+    sha256: str
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, data: dict) -> OutputRecord:
+        d = dict(data)
+        return cls(d.pop("path"), d.pop("sha256"), d)
+
+    def to_json(self) -> dict:
+        return {"path": self.path, "sha256": self.sha256, **self.info}
+
+
+@dataclass
+class StageRecord(Record):
+    """The last run of a stage: ``done`` (something was made) or ``skipped`` (all up to date)."""
+
+    status: str
+    seconds: float
+    detail: dict = field(default_factory=dict)
+
+
+@dataclass
+class AerialRecord(Record):
+    """An aerial map (L, its facade twin, or either of the remaining lamps): its ``base`` key (grid,
+    reach) and, per lamp it holds, [x, y, signature] (where it was and what it was when baked)."""
+
+    base: str
+    lamps: dict[str, list] = field(default_factory=dict)
+
+
+@dataclass
+class CacheEntry(Record):
+    """A lamp's photon maps in the cache: floor slot (page, rectangle) and sparse facade file."""
+
+    lamp: str
+    slot: int
+    page: int
+    rect: list[int]
+    floor_min_local: list[float]
+    facade_file: str
+    facade_texels: int
+    flux_lm: float  # the flux it was computed with (maps are linear in flux)
+
+
+@dataclass
+class CacheRecord(Record):
+    """The photon cache C: entries by lamp key, least recently used first in ``lru``."""
+
+    slot_side: int
+    page_slots: int
+    capacity: int
+    entries: dict[str, CacheEntry] = field(default_factory=dict)
+    lru: list[str] = field(default_factory=list)
+    pages: dict[str, str] = field(default_factory=dict)  # floor page → sha256 when last written
+    facade_key: str | None = None  # the cached lamps (and scales) the facade pages hold
+    hits: int = 0
+    misses: int = 0
+    evictions: int = 0
+    NESTED = {"entries": CacheEntry}
+
+
+@dataclass
+class ImprovedEntry(Record):
+    """A computed lamp's share of I (kept after it leaves the cache): file, flux, statistics."""
+
+    lamp: str
+    file: str
+    flux_lm: float
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class ImprovedRecord(Record):
+    """I: the computed lamps' shares by lamp key, and the key of the maps last written."""
+
+    entries: dict[str, ImprovedEntry] = field(default_factory=dict)
+    key: str | None = None
+    NESTED = {"entries": ImprovedEntry}
+
+
+@dataclass
+class LampState(Record):
+    """Where a lamp's light comes from: ``aerial`` (L), ``improved`` (I) or ``cached`` (C)."""
+
+    state: str
+    key: str | None = None
+
+
+@dataclass
+class ViewRecord(Record):
+    camera: str
+    close: bool
+    sources: dict
+    png: str
+
+
+SECTIONS: dict[str, type] = {"inputs": InputRecord, "outputs": OutputRecord, "stages": StageRecord,
+                             "aerial": AerialRecord, "lamps": LampState, "views": ViewRecord}
 
 
 class Manifest:
-    """Read-modify-write access to ``DIR/manifest.json``."""
+    """Typed read-modify-write access to ``DIR/manifest.json``."""
 
     def __init__(self, out_dir: Path):
         self.dir = out_dir
         self.path = out_dir / "manifest.json"
+        data: dict = {}
         if self.path.is_file():
             try:
-                self.data = json.loads(self.path.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as e:
-                raise NightbakeError(f"corrupt manifest ({e.msg}); delete the output folder to start over",
-                                     self.path, e.lineno) from None
-            if self.data.get("schema") != SCHEMA:
-                raise NightbakeError(f"manifest schema {self.data.get('schema')!r} is not {SCHEMA!r}; "
-                                     "use a fresh output folder", self.path)
-        else:
-            self.data = {"schema": SCHEMA}
-        for key in ("inputs", "stages", "outputs", "lamps", "photons", "views"):
-            self.data.setdefault(key, {})
+                data = json.loads(self.path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise NightbakeError(f"corrupt manifest ({e}); delete the output folder to start over",
+                                     self.path, getattr(e, "lineno", None)) from None
+            if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+                got = data.get("schema") if isinstance(data, dict) else None
+                raise NightbakeError(f"manifest schema {got!r} is not {SCHEMA!r} (another nightbake version "
+                                     "made this folder); use a fresh output folder", self.path)
+        try:
+            self.scene: dict = data.get("scene", {})
+            self.parameters: dict = data.get("parameters", {})
+            self.products: dict[str, str] = data.get("products", {})
+            self.photons: dict[str, dict] = data.get("photons", {})
+            self.inputs: dict[str, InputRecord] = self._section(data, "inputs")
+            self.outputs: dict[str, OutputRecord] = self._section(data, "outputs")
+            self.stages: dict[str, StageRecord] = self._section(data, "stages")
+            self.aerial: dict[str, AerialRecord] = self._section(data, "aerial")
+            self.lamps: dict[str, LampState] = self._section(data, "lamps")
+            self.views: dict[str, ViewRecord] = self._section(data, "views")
+            self.cache: CacheRecord | None = CacheRecord.from_json(data["cache"]) if data.get("cache") else None
+            self.improved = ImprovedRecord.from_json(data.get("improved") or {})
+        except (TypeError, KeyError, AttributeError) as e:
+            raise NightbakeError(f"corrupt manifest ({e}); delete the output folder to start over",
+                                 self.path) from None
+
+    @staticmethod
+    def _section(data: dict, name: str) -> dict:
+        return {k: SECTIONS[name].from_json(v) for k, v in data.get(name, {}).items()}
+
+    def to_json(self) -> dict:
+        out = {"schema": SCHEMA, "scene": self.scene, "versions": versions(), "parameters": self.parameters,
+               "inputs": self.inputs, "products": self.products, "stages": self.stages, "outputs": self.outputs,
+               "aerial": self.aerial, "cache": self.cache, "improved": self.improved, "lamps": self.lamps,
+               "photons": self.photons, "views": self.views}
+        return json.loads(json.dumps(out, default=_default))
 
     def save(self) -> None:
-        self.data["versions"] = versions()
-        self.data["updated"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
         self.dir.mkdir(parents=True, exist_ok=True)
         with atomic_path(self.path) as tmp:
-            tmp.write_text(json.dumps(self.data, indent=2, sort_keys=False, default=_default) + "\n",
-                           encoding="utf-8")
+            tmp.write_text(json.dumps(self.to_json(), indent=1) + "\n", encoding="utf-8")
 
-    # ------------------------------------------------------------------ records
-    def record_input(self, role: str, path: Path) -> str:
-        digest = sha256_file(path)
-        self.data["inputs"][role] = {"path": str(path), "sha256": digest}
-        return digest
-
+    # ------------------------------------------------------------------ outputs
     def record_output(self, name: str, path: Path, **info: Any) -> str:
         digest = sha256_file(path)
-        rel = os.path.relpath(path, self.dir)
-        self.data["outputs"][name] = {"path": rel, "sha256": digest, **info}
+        self.outputs[name] = OutputRecord(os.path.relpath(path, self.dir), digest, json.loads(
+            json.dumps(info, default=_default)))
         return digest
 
+    def forget_output(self, name: str) -> None:
+        self.outputs.pop(name, None)
+
     def output_path(self, name: str) -> Path | None:
-        rec = self.data["outputs"].get(name)
-        return None if rec is None else self.dir / rec["path"]
+        rec = self.outputs.get(name)
+        return None if rec is None else self.dir / rec.path
 
     def outputs_intact(self, names: list[str]) -> bool:
         """All named outputs exist and still have the recorded hashes."""
         for name in names:
-            rec = self.data["outputs"].get(name)
+            rec = self.outputs.get(name)
             if rec is None:
                 return False
-            p = self.dir / rec["path"]
-            if not p.is_file() or sha256_file(p) != rec["sha256"]:
+            p = self.dir / rec.path
+            if not p.is_file() or sha256_file(p) != rec.sha256:
                 return False
         return True
 
     def output_hashes(self, names: list[str]) -> dict[str, str]:
-        return {n: self.data["outputs"][n]["sha256"] for n in names if n in self.data["outputs"]}
+        return {n: self.outputs[n].sha256 for n in names if n in self.outputs}
 
 
 def _default(o: Any) -> Any:
     import numpy as np
 
+    if isinstance(o, Record):
+        return o.to_json()
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -182,13 +182,13 @@ def bench_trace(say: Callable[[str], None] = print, quick: bool = False) -> list
                                     Reporter(quiet=True))
             pipeline.run_preprocess(ws)
             lamps = ws.lamps if not quick else ws.lamps.subset(np.arange(min(60, len(ws.lamps))))
-            tracer = ws.tracer
-            photons = len(lamps) * ws.trace_settings.photons
+            tracer = ws.light.tracer
+            photons = len(lamps) * ws.light.settings.photons
             # end to end (masks, splats, cache pages), a cache-full at a time: memory stays flat as lamps pass
             memory = []
             t0 = time.perf_counter()
             for part in np.array_split(np.arange(len(lamps)), math.ceil(len(lamps) / ws.scene.cache.capacity_lamps)):
-                ws.ensure_traced([lamps.ids[k] for k in part])
+                ws.light.ensure_traced([lamps.ids[k] for k in part])
                 memory.append(rss_mb())
             t_total = time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -202,8 +202,8 @@ def bench_trace(say: Callable[[str], None] = print, quick: bool = False) -> list
                 for k0 in range(0, len(lamps), 40):
                     o, d, w = zip(*(tracer.emitted_rays(lamps, k) for k in range(k0, min(k0 + 40, len(lamps)))))
                     t_emb += embree_floor_bins(ws.prepared.buildings.triangles, np.concatenate(o), np.concatenate(d),
-                                               np.concatenate(w), ws.trace_settings.floor_texel_m,
-                                               ws.trace_settings.r_max_m)[0]
+                                               np.concatenate(w), ws.light.settings.floor_texel_m,
+                                               ws.light.settings.r_max_m)[0]
                 ratio = f"{t_emb / t_trace:.2f}"
                 emb_rate = photons / t_emb / 1e6
             _print(say, [name, len(lamps), len(ws.prepared.buildings), f"{t_trace:.2f}",
@@ -290,7 +290,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
         probe = pipeline.Workspace(base, Path(tmp) / "probe", Reporter(quiet=True))
         pipeline.run_preprocess(probe)
         lamps = probe.lamps if not quick else probe.lamps.subset(np.arange(40))
-        s = probe.trace_settings
+        s = probe.light.settings
         say(f"whole-city direct light: {len(probe.prepared.buildings) // 12} buildings, {len(lamps)} lamps, "
             f"{len(probe.prepared.buildings):,} triangles, floor texel {s.floor_texel_m:g} m, r_max {s.r_max_m:g} m, "
             f"gather_samples {s.gather_samples}")
@@ -305,7 +305,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
         # the points the gather evaluates: floor texels in reach and facade texels lit, N each
         ws = pipeline.Workspace(base, Path(tmp) / "gather", Reporter(quiet=True))
         pipeline.run_preprocess(ws)
-        tr = ws.tracer
+        tr = ws.light.tracer
         n_floor = len(lamps) * math.pi * s.r_max_m**2 / s.floor_texel_m**2 * s.gather_samples
         n_facade = sum(len(tr.texels.lit_blocks(lamps, i, s.r_max_m)) for i in range(len(lamps))) * 16 * s.gather_samples
         for label in ("cold: its floor masks made on the way", "warm"):
@@ -322,13 +322,13 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
                                                                     "per_lamp": 20000 if quick else 75000}}),
                                 Path(tmp) / "photons", Reporter(quiet=True))
         pipeline.run_preprocess(ph)
-        list(ph.tracer.trace(lamps.subset([0])))
+        list(ph.light.tracer.trace(lamps.subset([0])))
         t0 = time.perf_counter()
-        for _ in ph.tracer.trace(lamps):
+        for _ in ph.light.tracer.trace(lamps):
             pass
         dt = time.perf_counter() - t0
-        n_ph = len(lamps) * ph.trace_settings.photons
-        _print(say, [f"nightbake photons, {ph.trace_settings.photons:,} a lamp", f"{dt:.2f}",
+        n_ph = len(lamps) * ph.light.settings.photons
+        _print(say, [f"nightbake photons, {ph.light.settings.photons:,} a lamp", f"{dt:.2f}",
                      f"{n_ph / dt / 1e6:.1f}", f"{t_emb / dt:.2f}" if t_emb else ""], widths)
         rows.append(dict(estimator="photons", seconds=dt, points=n_ph, ratio_embree=t_emb / dt if t_emb else None))
         say(f"points: floor {n_floor / 1e6:.1f} M and facades {n_facade / 1e6:.1f} M texel points for the gather "
@@ -438,12 +438,12 @@ def bench_compose(say: Callable[[str], None] = print, quick: bool = False) -> li
         _print(say, ["view (1280×720)", "seconds", "lamps traced"], widths)
         for label, ws, cam in (("aerial (far: L + I)", cold, "aerial"), ("street, cold cache", cold, "street"),
                                ("street, warm cache", cold, "street")):
-            before = len(ws.manifest.data.get("photons", {}))
-            ws.manifest.data["stages"].pop(f"compose:{cam}", None)  # compose again, do not skip
+            before = len(ws.manifest.photons)
+            ws.manifest.products.pop(f"view:{cam}", None)  # compose again, do not skip
             t0 = time.perf_counter()
             pipeline.run_compose(ws, cams[cam])
             dt = time.perf_counter() - t0
-            traced = len(ws.manifest.data.get("photons", {})) - before
+            traced = len(ws.manifest.photons) - before
             _print(say, [label, f"{dt:.2f}", traced], widths)
             rows.append(dict(view=label, seconds=dt, traced=traced))
     return rows
@@ -508,9 +508,9 @@ def _trace_growth(n_lamps: int, photons: int, direct: str) -> float:
                                 Reporter(quiet=True))
         pipeline.run_preprocess(ws)
         lamps = ws.lamps.subset(np.arange(n_lamps))
-        list(ws.tracer.trace(ws.lamps.subset(np.arange(n_lamps, n_lamps + 2))))
+        list(ws.light.tracer.trace(ws.lamps.subset(np.arange(n_lamps, n_lamps + 2))))
         t0 = time.perf_counter()
-        for _ in ws.tracer.trace(lamps):
+        for _ in ws.light.tracer.trace(lamps):
             pass
         return time.perf_counter() - t0
 
@@ -543,6 +543,7 @@ def _compose_growth(pixels: int) -> float:
 
     from nightbake import pipeline
     from nightbake.config import load_camera, load_scene
+    from nightbake.light.lighting import view_lighting
     from nightbake.progress import Reporter
     from nightbake.sources.samplecity import generate
 
@@ -554,7 +555,7 @@ def _compose_growth(pixels: int) -> float:
         cam = load_camera(scene.compose.cameras[0], scene.origin)
         w = int(round(math.sqrt(pixels * 16 / 9)))
         cam = replace(cam, width=w, height=max(1, pixels // w))
-        light = ws.lighting(close=False)
+        light = view_lighting(ws.light, close=False)
         pipeline.render_view(ws, replace(cam, width=64, height=36), light)
         t0 = time.perf_counter()
         pipeline.render_view(ws, cam, light)

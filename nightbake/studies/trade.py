@@ -207,13 +207,9 @@ class Study:
 
     def facades(self, ws: pipeline.Workspace) -> np.ndarray | None:
         """(T,) the studied lamps' facade maps summed, when all are in the cache (else None)."""
-        if not all(i in ws.cache for i in self.ids):
+        if not set(self.ids) <= set(ws.light.cached_lamps()):
             return None
-        out = np.zeros(ws.prepared.atlases.n_texels)
-        for i in self.ids:
-            idx, val = ws.cache.facade(i)
-            np.add.at(out, idx, val)
-        return out
+        return ws.light.facade_flat(self.ids).astype(np.float64)
 
     def visible(self, ws: pipeline.Workspace, lit: np.ndarray) -> np.ndarray:
         """(T,) bool: the lit texels one can see — not the wall behind a window pane."""
@@ -276,20 +272,16 @@ def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> li
         plan += [("preset", use, over) for use, over in PRESETS.items()]
     for knob, v, over in plan:
         ws = st.workspace(f"{knob}-{v}", over)
-        ws.ensure_traced(st.ids)  # once to warm the kernels and floor masks
+        ws.light.ensure_traced(st.ids)  # once to warm the kernels and floor masks
         seconds = math.inf
         for _ in range(1 if quick else 2):  # then from an empty cache and I: the best of the runs
-            for i in [i for i in st.ids if i in ws.cache]:
-                ws.cache.evict(i)
-            ws.manifest.data.pop("improved", None)
-            ws.__dict__.pop("improved", None)
+            ws.light.forget(st.ids)
             t0 = time.perf_counter()  # the cost of the solution: tracing, splatting, folding into I
-            ws.ensure_traced(st.ids)  # with a small cache, the lamps pass through it into I
+            ws.light.ensure_traced(st.ids)  # with a small cache, the lamps pass through it into I
             seconds = min(seconds, time.perf_counter() - t0)
         if knob == "improved texel (m)":  # every lamp from I alone
-            for i in st.ids:
-                ws.cache.evict(i)
-        m = pipeline.run_measure(ws, st.window, st.texel, "total", st.ids)
+            ws.light.evict(st.ids)
+        m = pipeline.run_measure(ws, st.window, st.texel, "total")  # the study scene holds its lamps alone
         p = ws.scene.photons
         against = "glass + 2 bounces" if p.diffuse_bounces else "glass" if p.specular_depth else "direct"
         facades = st.facades(ws)

@@ -1,0 +1,241 @@
+"""The light state: who holds each lamp's light, kept consistent in one place (the push-pull).
+
+A lamp is *computed* when a share of I exists under its present photon-map key
+(:func:`nightbake.store.keys.lamp_keys`): then its light comes from I, or from the
+photon cache C when C holds its maps; otherwise it comes from L of the remaining
+lamps. :meth:`LightState.update` derives everything from the keys — which shares
+still hold, I, L_remaining and its facade twin, the per-lamp states — so a lamp
+moved, a profile replaced, a building removed or a photon setting changed can
+never leave old light behind. Flux is not part of a key: maps are linear in flux,
+so a lamp whose flux (or dimming) changed is rescaled, not traced again.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import cached_property
+
+import numpy as np
+
+from nightbake.core.raster import Grid
+from nightbake.light.cache import PhotonCache
+from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share
+from nightbake.stages.trace import PhotonTracer, TraceSettings
+from nightbake.store import keys as K
+from nightbake.store.manifest import ImprovedEntry, LampState
+
+
+class LightState:
+    """The photon cache, the computed lamps' shares and I, L of the remaining lamps, and lamp states."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        s = ws.scene
+        self.settings = TraceSettings.from_tables(s.photons, s.aerial.r_max_m, s.improve.texel_m)
+        self.cache = PhotonCache(ws.out, ws.manifest.cache, self.settings.slot_side, self.settings.floor_texel_m,
+                                 s.cache.capacity_lamps, ws.prepared.atlases)
+        ws.manifest.cache = self.cache.record
+        self.record = ws.manifest.improved
+        self.dir = ws.out / "improved" / "lamps"
+        self._shares: dict[str, Share] = {}
+
+    # ------------------------------------------------------------------ keys
+    @cached_property
+    def keys(self) -> dict[str, str]:
+        """Each lamp's photon-map key."""
+        ws, st = self.ws, self.settings
+        m = ws.materials()
+        floor = ws.manifest.products.get("floor_albedo") if m.floor_image is not None else m.floor_albedo
+        mats = st.materials_read(ws.has_glass, floor, m.facade_albedo, m.roof_albedo, m.glass_ior)
+        return K.lamp_keys(ws.lamps, K.trace_context(st.relevant(ws.has_glass), ws.geometry_key, mats))
+
+    def scale(self, lamp_id: str, computed_with: float) -> float:
+        """Present flux over the flux a lamp's maps were computed with."""
+        now = float(self.ws.lamps.flux[self.ws.lamps.index_of(lamp_id)])
+        return now / computed_with if computed_with > 0 else 0.0
+
+    def computed(self) -> dict[str, str]:
+        """Lamp id → key of the lamps whose share holds, in lamp order."""
+        return {i: k for i, k in self.keys.items() if k in self.record.entries}
+
+    def cached_lamps(self) -> list[str]:
+        """The computed lamps whose maps the cache holds, least recently used first."""
+        current = {k: i for i, k in self.computed().items()}
+        return [current[k] for k in self.cache.keys if k in current]
+
+    # ------------------------------------------------------------------ tracing
+    @cached_property
+    def tracer(self) -> PhotonTracer:
+        from nightbake.stages.preprocess import REC709
+
+        ws = self.ws
+        b, m = ws.prepared.buildings, ws.materials()
+        albedo = None
+        if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
+            albedo = (np.ascontiguousarray(m.floor_image @ REC709.astype(np.float32)), m.floor_grid)
+        return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, albedo, m.floor_albedo, m.facade_albedo,
+                            m.roof_albedo, m.glass_ior, ws.facade_texels, ws.floor_masks)
+
+    def ensure_traced(self, lamp_ids: list[str]) -> dict:
+        """Make sure the lamps are computed and in the cache: trace the misses (each keeps its share of I,
+        so eviction loses nothing), then bring I, L_remaining and the lamp states up to date."""
+        ws, lamps = self.ws, self.ws.lamps
+        ids = list(dict.fromkeys(lamp_ids))
+        hits, misses = [], []
+        for i in ids:
+            e = self.cache.record.entries.get(self.keys[i])
+            usable = e is not None and (e.flux_lm > 0 or lamps.flux[lamps.index_of(i)] == 0)
+            (hits if usable else misses).append(i)
+        self.cache.touch([self.keys[i] for i in hits], len(misses))
+        cap = ws.scene.cache.capacity_lamps
+        if len(misses) > cap:
+            ws.report.warn(f"{len(misses)} lamps to trace but the cache holds {cap}: the least recently used "
+                           "leave it (for I) as they are traced")
+        if misses:
+            self._trace(misses)
+        rescaled = sum(1 for i in hits if self.cache.entry(self.keys[i]).flux_lm != lamps.flux[lamps.index_of(i)])
+        wrote = self.update()
+        return {"requested": len(ids), "hits": len(hits), "traced": len(misses), "rescaled": rescaled,
+                "improved": wrote, "traced_lamps": misses}
+
+    def _trace(self, misses: list[str]) -> None:
+        ws, lamps = self.ws, self.ws.lamps
+        sub = lamps.subset([lamps.index_of(i) for i in misses])
+        tr = self.tracer
+        n_ph = self.settings.photons if tr.traces_photons else 0
+        with ws.report.bar(f"{len(misses)} lamps: {tr.describe()}", len(misses)) as up:
+            t0 = time.perf_counter()
+            for done, result in enumerate(tr.trace(sub), 1):
+                key, flux = self.keys[result.lamp_id], float(sub.flux[done - 1])
+                if key in self.cache:  # computed with no flux: its maps cannot be rescaled
+                    self.cache.evict(key)
+                self.cache.insert(key, result, flux)
+                if key not in self.record.entries or self.record.entries[key].flux_lm == 0:
+                    self._keep_share(key, result.lamp_id, Share.of(result.floor, result.floor_grid,
+                                                                   self.settings.improve_texel_m, result.facade_index,
+                                                                   result.facade_value, ws.prepared.atlases),
+                                     flux, result.stats)
+                up(done)
+            seconds = time.perf_counter() - t0
+        rate = f", {len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s" if n_ph else ""
+        ws.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({tr.describe()}{rate})")
+        self.cache.flush()
+        ws.manifest.save()
+
+    def evict(self, lamp_ids: list[str]) -> None:
+        """Take lamps' maps out of the cache (their light stays in I)."""
+        for i in lamp_ids:
+            if self.keys[i] in self.cache:
+                self.cache.evict(self.keys[i])
+
+    def forget(self, lamp_ids: list[str]) -> None:
+        """Drop lamps' maps and shares: they are aerial again until traced (studies start from nothing)."""
+        self.evict(lamp_ids)
+        for i in lamp_ids:
+            entry = self.record.entries.pop(self.keys[i], None)
+            if entry is not None:
+                (self.ws.out / entry.file).unlink(missing_ok=True)
+                self._shares.pop(self.keys[i], None)
+
+    def _keep_share(self, key: str, lamp_id: str, share: Share, flux: float, stats: dict) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        share.save(self.dir / f"{key}.npz")
+        self._shares[key] = share
+        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats)
+
+    def share(self, key: str) -> Share:
+        if key not in self._shares:
+            self._shares[key] = Share.load(self.ws.out / self.record.entries[key].file)
+        return self._shares[key]
+
+    # ------------------------------------------------------------------ the maps
+    def floor_map(self, lamp_id: str) -> tuple[np.ndarray, Grid]:
+        """A cached lamp's floor photon map at its present flux, and its grid."""
+        key = self.keys[lamp_id]
+        image, grid = self.cache.floor(key)
+        return image * np.float32(self.scale(lamp_id, self.cache.entry(key).flux_lm)), grid
+
+    def facade_flat(self, cached: list[str]) -> np.ndarray:
+        """(T,) float32 facade lux of cached lamps at their present flux (summed in lamp order)."""
+        order = sorted(cached)
+        return self.cache.facade_sum([(self.keys[i], self.scale(i, self.cache.entry(self.keys[i]).flux_lm))
+                                      for i in order])
+
+    def improved_maps(self, lamp_ids: list[str]) -> ImprovedMaps:
+        """The sum of the computed lamps' shares at their present flux, in the order of their ids."""
+        ws = self.ws
+        shares = [(self.share(self.keys[i]), self.scale(i, self.record.entries[self.keys[i]].flux_lm))
+                  for i in sorted(lamp_ids)]
+        return ImprovedMaps.build(self.grid, ws.prepared.atlases, self.coverage(bool(lamp_ids)), shares)
+
+    @property
+    def grid(self) -> Grid:
+        return self.ws.floor_grid(self.settings.improve_texel_m)
+
+    def coverage(self, any_lamp: bool) -> np.ndarray:
+        """I's free-floor share per texel (all ones while no lamp is computed: nothing reads it)."""
+        grid = self.grid
+        if not any_lamp:
+            return np.ones(grid.shape, np.float32)
+        ws = self.ws
+        key = K.digest({"geometry": ws.geometry_key, "grid": grid.transform(), "floor_texel_m": self.settings.floor_texel_m})
+        if ws.manifest.products.get("I_coverage") != key or not ws.manifest.outputs_intact(["I_coverage"]):
+            ws.save_exr("I_coverage", "improved_coverage.exr", ws.floor_masks.coverage(grid), "free share of the texel",
+                        grid)
+            ws.manifest.products["I_coverage"] = key
+        return ws.load("I_coverage")
+
+    # ------------------------------------------------------------------ keeping it consistent
+    def update(self) -> bool:
+        """Derive I, L_remaining (and its facade twin), the cache's facade pages and the lamp states from
+        the present keys; write what changed. Returns whether anything was written."""
+        ws, m = self.ws, self.ws.manifest
+        current = set(self.keys.values())
+        for key in self.cache.keys:  # a cached lamp whose share a killed run did not keep
+            if key in current and key not in self.record.entries:
+                e = self.cache.entry(key)
+                image, g = self.cache.floor(key)
+                self._keep_share(key, e.lamp, Share.of(image, g, self.settings.improve_texel_m, *self.cache.facade(key),
+                                                       ws.prepared.atlases), e.flux_lm, {})
+        for key in [k for k in self.record.entries if k not in current and k not in self.cache]:
+            (ws.out / self.record.entries.pop(key).file).unlink(missing_ok=True)
+            self._shares.pop(key, None)
+        computed = self.computed()
+        wrote = self._save_improved(computed)
+        lamps = ws.lamps
+        aerial = lamps.subset([k for k, i in enumerate(lamps.ids) if i not in computed])
+        wrote |= ws.update_aerial("L_remaining", aerial)
+        if ws.unoccluded_facades:
+            wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
+        cached = self.cached_lamps()
+        pages = K.digest([(i, self.keys[i], self.scale(i, self.cache.entry(self.keys[i]).flux_lm)) for i in sorted(cached)])
+        self.cache.flush(self.facade_flat(cached) if self.cache.record.facade_key != pages else None)
+        self.cache.record.facade_key = pages
+        in_cache = set(cached)
+        m.lamps = {i: LampState("cached" if i in in_cache else "improved" if i in computed else "aerial", computed.get(i))
+                   for i in lamps.ids}
+        m.photons = {i: {**self.record.entries[k].stats, "flux_lm": float(lamps.flux[lamps.index_of(i)]),
+                         "computed_with_lm": self.record.entries[k].flux_lm} for i, k in computed.items()}
+        m.save()
+        return wrote
+
+    def _save_improved(self, computed: dict[str, str]) -> bool:
+        ws, grid = self.ws, self.grid
+        atlases = ws.prepared.atlases
+        shares = [(i, k, self.scale(i, self.record.entries[k].flux_lm)) for i, k in computed.items()]
+        key = K.improved_key(shares, grid.transform(), ws.geometry_key, FACADE_LEVEL)
+        names = ["I_floor", "I_coverage"] + [f"I_facade_{a}" for a in range(atlases.n_atlases)]
+        if self.record.key == key and ws.manifest.outputs_intact(names):
+            return False
+        imp = self.improved_maps(list(computed))
+        ws.save_exr("I_floor", "improved_floor.exr", imp.floor, "lux", grid, lamps=len(computed))
+        if not computed:
+            ws.save_exr("I_coverage", "improved_coverage.exr", imp.coverage, "free share of the texel", grid)
+            ws.manifest.products.pop("I_coverage", None)
+        b = ws.prepared.buildings
+        for a, img in imp.facades.items():
+            ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a,
+                        block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
+        self.record.key = key
+        ws.manifest.save()
+        return True

@@ -1,0 +1,147 @@
+"""Validity keys: what every product depends on, in one place.
+
+A key is a digest of exactly the inputs a product is made from; a product whose
+recorded key matches (and whose files are intact) is reused, any other is made
+again. Nothing else decides staleness.
+
+========================  ====================================================
+product                   depends on
+========================  ====================================================
+prepared geometry         the mesh's content, the facade texel, the origin, the
+                          format version (not the lamps)
+floor albedo              orthophoto and night photo contents, [floor] bounds,
+                          [night] threshold, the origin
+domain, lamp grid         the lamps' ids and positions, the reach and margins of
+                          the maps, the floor bounds, the buildings (geometry key)
+L, its facade twin        per lamp a *signature* (position, flux, orientation,
+                          profile content); the map's *base* (grid, reach)
+a lamp's photon maps      trace settings, geometry key, the materials the tracer
+                          reads, the lamp's id (its random key), position,
+                          orientation and profile content — not its flux: maps
+                          are linear in flux, a flux change rescales them
+I                         the computed lamps (keys and flux scales), its grid,
+                          the geometry key
+a view                    the camera file, [compose], the materials, and the
+                          hashes of the maps it reads
+========================  ====================================================
+
+Input files are keyed by their path relative to the scene folder; their sha256
+is recomputed only when size or mtime changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nightbake.core.lamps import Lamps
+from nightbake.photometry import Profile
+from nightbake.store.manifest import InputRecord, sha256_file, sha256_json
+
+KEY_CHARS = 24  # hex digits of a per-lamp key (96 bits: no collision in any city)
+
+
+def digest(data) -> str:
+    """The key of a JSON-able document."""
+    return sha256_json(data)
+
+
+class InputFiles:
+    """sha256 of input files by path relative to the scene folder, re-hashed only when changed."""
+
+    def __init__(self, root: Path, records: dict[str, InputRecord]):
+        self.root, self.records = root, records
+
+    def rel(self, path: Path) -> str:
+        return os.path.relpath(Path(path).resolve(), self.root.resolve()).replace(os.sep, "/")
+
+    def sha256(self, path: Path, role: str) -> str:
+        from nightbake.errors import NightbakeError
+
+        rel = self.rel(path)
+        try:
+            st = os.stat(path)
+        except OSError as e:
+            raise NightbakeError(f"cannot read input ({e.strerror})", path) from None
+        rec = self.records.get(rel)
+        if rec is None or rec.size != st.st_size or rec.mtime_ns != st.st_mtime_ns:
+            try:
+                sha = sha256_file(Path(path))
+            except OSError as e:
+                raise NightbakeError(f"cannot read input ({e.strerror})", path) from None
+            rec = InputRecord(str(path), st.st_size, st.st_mtime_ns, sha, rec.roles if rec else [])
+            self.records[rel] = rec
+        if role not in rec.roles:
+            rec.roles = sorted({*rec.roles, role})
+        return rec.sha256
+
+
+# ----------------------------------------------------------------------------- lamps
+
+def profile_digest(p: Profile) -> str:
+    """The content of a 1-lm profile: its kind, exponent and tables (not the file's name or path)."""
+    h = hashlib.sha256(np.array([p.kind, p.exponent], np.float64).tobytes())
+    for a in (p.theta, p.phi, p.candela):
+        if a is not None:
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _per_lamp(lamps: Lamps, context: str, with_flux: bool) -> dict[str, str]:
+    prof = [profile_digest(p) for p in lamps.profiles]
+    cols = [lamps.position, lamps.azimuth_deg[:, None], lamps.tilt_deg[:, None]]
+    if with_flux:
+        cols.append(lamps.flux[:, None])
+    rows = np.ascontiguousarray(np.concatenate(cols, axis=1), np.float64) if len(lamps) else np.zeros((0, 5))
+    out = {}
+    for i, lamp_id in enumerate(lamps.ids):
+        h = hashlib.sha256(context.encode())
+        h.update(lamp_id.encode("utf-8") + b"\0" + prof[lamps.profile_index[i]].encode() + rows[i].tobytes())
+        out[lamp_id] = h.hexdigest()[:KEY_CHARS]
+    return out
+
+
+def lamp_keys(lamps: Lamps, trace_context: str) -> dict[str, str]:
+    """Per lamp, the key of its photon maps: ``trace_context`` (see :func:`trace_context`) and the lamp's
+    id (its random key), position, orientation and profile content — not its flux."""
+    return _per_lamp(lamps, trace_context, with_flux=False)
+
+
+def aerial_signatures(lamps: Lamps) -> dict[str, str]:
+    """Per lamp, everything its aerial pattern depends on: position, flux, orientation, profile content."""
+    return _per_lamp(lamps, "aerial", with_flux=True)
+
+
+def trace_context(settings: dict, geometry: str, materials: dict) -> str:
+    """The part of every lamp's photon-map key that the scene sets: the trace settings the scene uses
+    (:meth:`TraceSettings.relevant`), the geometry, the materials the tracer reads
+    (:meth:`TraceSettings.materials_read`)."""
+    return digest({"trace": settings, "geometry": geometry, "materials": materials})
+
+
+# ----------------------------------------------------------------------------- scene products
+
+def geometry_key(mesh_sha: str | None, facade_texel_m: float, origin, version: int) -> str:
+    return digest({"mesh": mesh_sha, "facade_texel_m": facade_texel_m, "origin": list(origin), "format": version})
+
+
+def albedo_key(ortho_sha: str | None, night_sha: str | None, bounds, dark_threshold: float | None,
+               origin) -> str:
+    return digest({"orthophoto": ortho_sha, "night": night_sha, "bounds": bounds, "dark_threshold": dark_threshold,
+                   "origin": list(origin)})
+
+
+def domain_key(lamps: Lamps, geometry: str, reach: list[float], bounds, origin, cell_m: float) -> str:
+    """Domain and lamp grid: the lamps' ids and positions (not their light), reach, bounds, buildings."""
+    pos = hashlib.sha256(np.ascontiguousarray(lamps.position[:, :2], np.float64).tobytes())
+    pos.update("\0".join(lamps.ids).encode("utf-8"))
+    return digest({"lamps": pos.hexdigest(), "geometry": geometry, "reach": reach, "bounds": bounds,
+                   "origin": list(origin), "cell_m": cell_m})
+
+
+def improved_key(shares: list[tuple[str, str, float]], grid: dict, geometry: str, facade_level: int) -> str:
+    """I: the computed lamps as (id, key, flux scale), sorted, its grid and the geometry."""
+    return digest({"lamps": sorted(shares), "grid": grid, "geometry": geometry, "facade_level": facade_level})

@@ -1,0 +1,281 @@
+"""A scene and its output folder: the manifest, lazily loaded inputs and products, the files.
+
+The workspace loads what a stage asks for once (the lamps, the prepared geometry,
+its device buffers, the floor masks, the light state) and forgets it on an explicit
+:meth:`Workspace.invalidate` when the product it came from is made again. It writes
+every file atomically and records it in the manifest; :meth:`Workspace.run_product`
+skips a product whose key (:mod:`nightbake.store.keys`) and files are unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from nightbake.config import Scene
+from nightbake.core.geometry import GLASS
+from nightbake.core.imageio import read_exr, write_exr, write_text
+from nightbake.core.lamps import Lamps, load_lamps
+from nightbake.core.raster import Grid
+from nightbake.errors import NightbakeError
+from nightbake.light.lighting import AerialLighting
+from nightbake.photometry import TABLE
+from nightbake.progress import Reporter
+from nightbake.stages import compose, preprocess
+from nightbake.store import keys as K
+from nightbake.store.manifest import AerialRecord, Manifest
+
+# what each lazily loaded attribute is made from: invalidating one forgets those made from it
+DEPENDS = {
+    "lamps": ("domain_key", "light"),
+    "prepared": ("device", "facade_texels", "floor_masks", "has_glass", "light"),
+    "floor_albedo": ("light", "_materials"),
+    "lamp_grid": ("light",),
+}
+STAGE_OF = {"prepared": "preprocess", "floor_albedo": "preprocess", "lamp_grid": "preprocess", "L": "bake",
+            "L_facade": "bake"}  # and the light state's maps: improve
+
+
+class Workspace:
+    """A scene and its output folder."""
+
+    def __init__(self, scene: Scene, out: Path, reporter: Reporter | None = None):
+        self.scene = scene
+        self.out = Path(out)
+        self.report = reporter or Reporter(quiet=True)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.manifest = Manifest(self.out)
+        m = self.manifest
+        m.scene = {"path": str(scene.path), "name": scene.scene.name, "origin": list(scene.scene.origin)}
+        m.parameters = scene.parameters()
+        self.files = K.InputFiles(scene.root, m.inputs)
+
+    def invalidate(self, *names: str) -> None:
+        """Forget loaded attributes (and what was made from them): their product was made again."""
+        for name in names:
+            self.__dict__.pop(name, None)
+            self.invalidate(*DEPENDS.get(name, ()))
+
+    # ------------------------------------------------------------------ inputs
+    @cached_property
+    def lamps(self) -> Lamps:
+        return load_lamps(self.scene.lamps.file, self.scene.origin, self.scene.lamps.default_profile)
+
+    def record_inputs(self) -> None:
+        """Hash every input file of the scene into the manifest (by path relative to the scene)."""
+        s = self.scene
+        files = [("scene", s.path), ("lamps", s.lamps.file)]
+        if s.buildings is not None:
+            files.append(("mesh", s.buildings.mesh))
+        if s.floor.orthophoto is not None:
+            files.append(("orthophoto", s.floor.orthophoto))
+        if s.night is not None and s.night.photo is not None:
+            files.append(("night_photo", s.night.photo))
+        files += [("profile", Path(p.meta["path"])) for p in self.lamps.profiles
+                  if p.kind == TABLE and "path" in p.meta]
+        for role, path in files:
+            self.files.sha256(path, role)
+
+    # ------------------------------------------------------------------ keys of the scene products
+    @cached_property
+    def geometry_key(self) -> str:
+        s = self.scene
+        mesh = self.files.sha256(s.buildings.mesh, "mesh") if s.buildings is not None else None
+        return K.geometry_key(mesh, s.photons.facade_texel_m, s.scene.origin, preprocess.PREPARED_VERSION)
+
+    @cached_property
+    def albedo_key(self) -> str:
+        s = self.scene
+        night = s.night.photo if s.night is not None else None
+        return K.albedo_key(self.files.sha256(s.floor.orthophoto, "orthophoto"),
+                            None if night is None else self.files.sha256(night, "night_photo"), s.floor.bounds,
+                            s.night.dark_threshold if night is not None else None, s.scene.origin)
+
+    @cached_property
+    def domain_key(self) -> str:
+        s = self.scene
+        return K.domain_key(self.lamps, self.geometry_key, preprocess.domain_reach(s), s.floor.bounds, s.scene.origin,
+                            s.grid.cell_m)
+
+    # ------------------------------------------------------------------ products
+    @cached_property
+    def prepared(self) -> preprocess.Prepared:
+        return preprocess.Prepared.load(self.need("prepared"))
+
+    @cached_property
+    def lamp_grid(self) -> dict:
+        return json.loads(self.need("lamp_grid").read_text(encoding="utf-8"))
+
+    @property
+    def domain(self) -> tuple[float, float, float, float]:
+        """The local floor rectangle every light map covers."""
+        return tuple(self.lamp_grid["domain_local"])
+
+    @cached_property
+    def device(self):
+        from nightbake.device.rays import DeviceScene
+
+        return DeviceScene(self.prepared.bvh, self.prepared.buildings.triangles)
+
+    @cached_property
+    def facade_texels(self):
+        from nightbake.device.facades import FacadeTexels
+
+        return FacadeTexels(self.prepared.buildings, self.prepared.atlases)
+
+    @cached_property
+    def floor_masks(self):
+        from nightbake.core.shadows import TriangleGrid
+        from nightbake.device.floor import FloorMasks
+
+        p = self.scene.photons
+        return FloorMasks(self.facade_texels, TriangleGrid(self.prepared.buildings.triangles), p.floor_texel_m,
+                          p.splat_radius_m)
+
+    @cached_property
+    def has_glass(self) -> bool:
+        b = self.prepared.buildings
+        return bool(len(b) and (b.material == GLASS).any())
+
+    @cached_property
+    def light(self):
+        """The light state (:class:`nightbake.light.state.LightState`)."""
+        from nightbake.light.state import LightState
+
+        return LightState(self)
+
+    def aerial_grid(self) -> Grid:
+        return self.floor_grid(self.scene.aerial.texel_m)
+
+    def floor_grid(self, texel: float) -> Grid:
+        """A grid over the floor domain, anchored on the improved-map texel so all maps align."""
+        return Grid.covering(*self.domain, texel, anchor=self.scene.improve.texel_m)
+
+    def need(self, name: str) -> Path:
+        """The file of an output that must exist (else: which command makes it)."""
+        p = self.manifest.output_path(name)
+        if p is None or not p.is_file():
+            stage = STAGE_OF.get(name.rsplit("_", 1)[0] if name.startswith("L_facade_") else name, "improve")
+            raise NightbakeError(f"{name} is missing: run `nightbake {stage}` first", self.out)
+        return p
+
+    def load(self, name: str) -> np.ndarray:
+        return read_exr(self.need(name))
+
+    def materials(self) -> compose.Materials:
+        if "_materials" not in self.__dict__:
+            s = self.scene
+            image, grid = None, None
+            if s.floor.orthophoto is not None:
+                image = self.load("floor_albedo")
+                grid = Grid.from_transform(self.manifest.outputs["floor_albedo"].info["transform"])
+            b = s.buildings
+            self.__dict__["_materials"] = compose.Materials(image, grid, s.floor.albedo,
+                                                            b.facade_albedo if b else 0.35,
+                                                            b.roof_albedo if b else -1.0, b.glass_ior if b else 1.5)
+        return self.__dict__["_materials"]
+
+    # ------------------------------------------------------------------ aerial maps
+    @property
+    def unoccluded_facades(self) -> bool:
+        """Whether untraced lamps light the facades with the facade twin of L (else the paper's dimming)."""
+        return self.scene.aerial.facade_model == "unoccluded" and self.prepared.atlases.n_texels > 0
+
+    def facade_names(self, prefix: str) -> list[str]:
+        return [f"{prefix}_{a}" for a in range(self.prepared.atlases.n_atlases)]
+
+    def save_facades(self, prefix: str, folder: str, flat: np.ndarray, **info) -> None:
+        """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr``."""
+        a = self.prepared.atlases
+        for k in range(a.n_atlases):
+            self.save_exr(f"{prefix}_{k}", f"{folder}/facade_{k}.exr", a.image(flat, k), "lux", atlas=k, **info)
+
+    def load_facades(self, prefix: str) -> np.ndarray:
+        """The flat (T,) float32 facade map saved by :meth:`save_facades`."""
+        a = self.prepared.atlases
+        out = np.zeros(a.n_texels, np.float32)
+        for k, name in enumerate(self.facade_names(prefix)):
+            out[a.offset[k]:a.offset[k + 1]] = self.load(name).ravel()
+        return out
+
+    def update_aerial(self, name: str, lamps: Lamps, facade: bool = False) -> bool:
+        """Bring an aerial map (``L``/``L_remaining``, or with ``facade`` its twin) to exactly what a whole
+        bake of ``lamps`` gives: re-baked only around the lamps that came, went or changed since it was
+        made. Returns whether it was written."""
+        from nightbake.stages import bake
+
+        s, m = self.scene, self.manifest
+        r_max, grid = s.aerial.r_max_m, self.aerial_grid()
+        if facade:
+            base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
+            names, folder = self.facade_names(name), {"L_facade": "aerial_facades"}.get(name, "aerial_facades_remaining")
+        else:
+            base = K.digest({"grid": grid.transform(), "r_max": r_max})
+            names = [name]
+        sig = K.aerial_signatures(lamps)
+        now = {i: [float(lamps.position[k, 0]), float(lamps.position[k, 1]), sig[i]] for k, i in enumerate(lamps.ids)}
+        rec = m.aerial.get(name)
+        fresh = rec is None or rec.base != base or not m.outputs_intact(names)
+        changed = [] if fresh else [i for i in {*rec.lamps, *now} if rec.lamps.get(i) != now.get(i)]
+        if not fresh and not changed:
+            return False
+        points = np.array([v[:2] for i in changed for v in (rec.lamps.get(i), now.get(i)) if v is not None])
+        if facade:
+            flat = (bake.facade_map(lamps, self.facade_texels, r_max) if fresh else
+                    bake.rebake_facades_near(self.load_facades(name), lamps, self.facade_texels, points, r_max))
+            self.save_facades(name, folder, flat, lamps=len(lamps))
+        else:
+            if fresh:
+                with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height}",
+                                     grid.height) as up:
+                    L = bake.aerial_map(lamps, grid, r_max, progress=lambda d, t: up(d))
+            else:
+                L = bake.rebake_near(self.load(name), grid, lamps, points, r_max)
+            self.save_exr(name, {"L": "aerial_L.exr"}.get(name, "aerial_L_remaining.exr"), L, "lux", grid,
+                          lamps=len(lamps))
+        m.aerial[name] = AerialRecord(base, now)
+        m.save()
+        return True
+
+    def aerial_lighting(self, remaining: bool = True) -> AerialLighting:
+        """L and the facade light of the lamps never computed (``remaining``), or of every lamp."""
+        b = self.prepared.buildings
+        L = self.load("L_remaining" if remaining else "L")
+        facades = None
+        if self.unoccluded_facades:
+            facades = self.load_facades("L_facade_remaining" if remaining else "L_facade")
+        return AerialLighting(L, self.aerial_grid(), self.typical_lamp_height(), b.triangles, b.normals, facades,
+                              self.prepared.atlases)
+
+    def typical_lamp_height(self) -> float:
+        return float(np.median(self.lamps.position[:, 2])) if len(self.lamps) else 8.0
+
+    # ------------------------------------------------------------------ writing
+    def save_exr(self, name: str, rel: str, pixels: np.ndarray, units: str, grid: Grid | None = None,
+                 channels: tuple[str, ...] | None = None, **info) -> None:
+        path = self.out / rel
+        attrs = {"units": units, **(grid.exr_attributes(self.scene.origin) if grid is not None else {})}
+        write_exr(path, pixels, channels, attrs)
+        a = np.asarray(pixels)
+        extra = {"transform": grid.transform(self.scene.origin)} if grid is not None else {}
+        self.manifest.record_output(name, path, shape=list(a.shape[:2]),
+                                    channels=list(channels or (["Y"] if a.ndim == 2 else ["R", "G", "B"])),
+                                    dtype="float32", units=units, **extra, **info)
+
+    def save_json(self, name: str, rel: str, data: dict) -> None:
+        path = self.out / rel
+        write_text(path, json.dumps(data, indent=1) + "\n")
+        self.manifest.record_output(name, path, kind="json")
+
+    def run_product(self, name: str, key: str, outputs: list[str], make) -> bool:
+        """Make a product unless its key matches and its outputs are intact; returns whether it was made."""
+        m = self.manifest
+        if m.products.get(name) == key and m.outputs_intact(outputs):
+            return False
+        make()
+        m.products[name] = key
+        m.save()
+        return True
