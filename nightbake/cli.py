@@ -1,12 +1,17 @@
 """The ``nightbake`` command line: thin typer commands over :mod:`nightbake.pipeline`.
 
 :class:`NightbakeError` is caught here, and only here: its message is printed
-and the exit code is 2, without a traceback.
+and the exit code is 2, without a traceback. So are the operating system's
+refusals (OSError: a full disk, a file that vanished) and a MemoryError the
+stages' estimates did not foresee. :class:`NightbakeWarning` prints as a
+warning line. A command that opens an output folder holds its lock throughout.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Optional
@@ -15,7 +20,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from nightbake.errors import NightbakeError
+from nightbake.errors import NightbakeError, NightbakeWarning
 
 app = typer.Typer(
     name="nightbake",
@@ -26,22 +31,47 @@ app = typer.Typer(
 err = Console(stderr=True, highlight=False)
 
 
+_held: list[contextlib.ExitStack] = []  # the running command's locks (released when it returns)
+
+
 def command(name: str | None = None) -> Callable:
     """Register a CLI command whose NightbakeError becomes a message and exit code 2."""
 
     def register(fn: Callable) -> Callable:
         @functools.wraps(fn)
         def run_command(*args, **kwargs):
-            try:
-                return fn(*args, **kwargs)
-            except NightbakeError as e:
-                err.print(f"[bold red]error:[/bold red] {escape(str(e))}", soft_wrap=True)
-                raise typer.Exit(e.exit_code) from None
+            from nightbake.core.files import os_error
+
+            show = warnings.showwarning
+            with warnings.catch_warnings(), contextlib.ExitStack() as held:
+                warnings.showwarning = lambda message, category, *rest: (
+                    err.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
+                    if issubclass(category, NightbakeWarning) else show(message, category, *rest))
+                _held.append(held)
+                try:
+                    return fn(*args, **kwargs)
+                except (NightbakeError, OSError, MemoryError) as e:
+                    if isinstance(e, OSError):
+                        e = os_error(e)
+                    elif isinstance(e, MemoryError):
+                        e = NightbakeError("out of memory: choose coarser texels, fewer photons or a smaller "
+                                           "picture")
+                    err.print(f"[bold red]error:[/bold red] {escape(str(e))}", soft_wrap=True)
+                    raise typer.Exit(e.exit_code) from None
+                finally:
+                    _held.pop()
 
         app.command(name)(run_command)
         return fn
 
     return register
+
+
+def _lock(out: Path, say: Callable[[str], None]) -> None:
+    """Hold the output folder's lock until the command returns."""
+    from nightbake.store.lock import locked
+
+    _held[-1].enter_context(locked(out, say))
 
 
 SceneArg = Annotated[Path, typer.Argument(help="scene.toml, or the folder that holds it")]
@@ -66,7 +96,12 @@ def _workspace(scene_path: Path, out: Path | None, quiet: bool, overrides: dict 
     for table, values in (overrides or {}).items():  # the commands' own options win over --set
         merged.setdefault(table, {}).update({k: v for k, v in values.items() if v is not None})
     scene = load_scene(scene_path, merged)
-    return Workspace(scene, out if out is not None else Path("out") / scene.scene.name, Reporter(quiet))
+    report = Reporter(quiet)
+    for note in scene.notices:
+        report.info(note)
+    folder = out if out is not None else Path("out") / scene.scene.name
+    _lock(folder, report.info)
+    return Workspace(scene, folder, report)
 
 
 @command()
@@ -258,6 +293,7 @@ def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compos
     if scene_file is None:
         raise NightbakeError(f"{what!r} is neither a benchmark ({', '.join(SUITES)}) nor a scene")
     folder = out if out is not None else Path("out") / load_scene(scene_file).scene.name / "bench"
+    _lock(folder, say)
     run_trade(scene_file, folder, quick=quick, say=say)
     say(f"trade written: {folder / 'trade.md'}, {folder / 'trade.png'}, {folder / 'aerial_error.png'}")
 

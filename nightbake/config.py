@@ -24,6 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from nightbake.core import budget
+from nightbake.core.budget import MAX_COORD_M
+from nightbake.core.files import check_file, read_text, resolve
 from nightbake.errors import NightbakeError
 
 Vec2 = tuple[float, float]
@@ -47,8 +50,10 @@ def param(default: Any = dataclasses.MISSING, doc: str = "", *, unit: str = "", 
 @dataclass(frozen=True)
 class SceneTable:
     name: str = param(doc="Name of the scene, used in output names and reports")
-    origin: Vec2 = param((0.0, 0.0), "World coordinates of the local origin; all files hold world coordinates",
-                         unit="m")
+    origin: Vec2 | None = param(None, "World coordinates of the local origin; all files hold world coordinates. "
+                                      "Absent, or farther than 100 km from the data: the centre of the lamps "
+                                      "(else of [floor] bounds, else of the buildings), rounded to 100 m",
+                                unit="m", ge=-MAX_COORD_M, le=MAX_COORD_M)
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,7 @@ class LampsTable:
 class FloorTable:
     orthophoto: Path | None = param(None, "Day orthophoto of the floor (any image OpenImageIO reads)")
     bounds: Bounds | None = param(None, "World rectangle `[xmin, ymin, xmax, ymax]` the orthophoto covers",
-                                  unit="m")
+                                  unit="m", ge=-MAX_COORD_M, le=MAX_COORD_M)
     albedo: float = param(0.2, "Floor reflectance where there is no orthophoto", ge=0.0, le=1.0)
 
 
@@ -164,10 +169,15 @@ class Scene:
     grid: GridTable
     improve: ImproveTable
     compose: ComposeTable
+    notices: tuple[str, ...] = ()  # what loading decided for the user (an origin chosen), to be told
 
     @property
     def root(self) -> Path:
         return self.path.parent
+
+    def line_of(self, table: str, key: str) -> int | None:
+        """The line of ``key`` in ``[table]`` of the scene file (for messages), None if not there."""
+        return _line_of(read_text(self.path), table, key)
 
     @property
     def origin(self) -> np.ndarray:
@@ -199,18 +209,18 @@ def _jsonable(value: Any, root: Path) -> Any:
 
 def find_scene_file(path: str | Path) -> Path:
     """SCENE may be a scene.toml or the folder that holds one."""
-    p = Path(path)
+    p = resolve(Path(path))
     if p.is_dir():
-        p = p / "scene.toml"
-    if not p.is_file():
+        p = resolve(p / "scene.toml")
+    if not p.exists():
         raise NightbakeError("no such scene file (give a scene.toml or the folder that holds it)", p)
-    return p.resolve()
+    return check_file(p, what="scene file")
 
 
 def load_scene(path: str | Path, overrides: dict[str, dict[str, Any]] | None = None) -> Scene:
     """Read, validate and resolve a scene file. ``overrides[table][key]`` win over the file."""
     file = find_scene_file(path)
-    text = file.read_text(encoding="utf-8")
+    text = read_text(file)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -235,7 +245,40 @@ def load_scene(path: str | Path, overrides: dict[str, dict[str, Any]] | None = N
         tables[name] = _build_table(cls, name, raw.get(name, {}), file, text)
     scene = Scene(path=file, **tables)
     _cross_checks(scene, file, text)
-    return scene
+    return _with_origin(scene, _line_of(text, "scene", "origin"))
+
+
+FAR_M = 1e5  # beyond this from the origin, float32 local coordinates are coarser than a centimetre
+
+
+def _with_origin(scene: Scene, line: int | None) -> Scene:
+    """The scene with its origin set: the user's, unless absent or far from the data (then the data's
+    centre, rounded to 100 m, and a notice saying so). Reading the lamps here also checks them."""
+    from nightbake.core.geometry import load_mesh_triangles
+    from nightbake.core.lamps import load_lamps
+
+    given = scene.scene.origin
+    p = load_lamps(scene.lamps.file, np.zeros(2), scene.lamps.default_profile).position
+    if len(p):
+        what, box = "lamps", np.r_[p[:, :2].min(axis=0), p[:, :2].max(axis=0)]
+    elif scene.floor.bounds is not None:
+        what, box = "[floor] bounds", np.asarray(scene.floor.bounds)
+    elif scene.buildings is not None and len(tri := load_mesh_triangles(scene.buildings.mesh)[0]):
+        what, box = "buildings", np.r_[tri[..., :2].min(axis=(0, 1)), tri[..., :2].max(axis=(0, 1))]
+    else:
+        return dataclasses.replace(scene, scene=dataclasses.replace(scene.scene, origin=given or (0.0, 0.0)))
+    far = 0.0
+    if given is not None:
+        far = float(np.max(np.maximum(np.maximum(box[:2] - given, np.asarray(given) - box[2:]), 0.0)))
+        if far <= FAR_M:
+            return scene
+    origin = tuple(float(v) for v in np.round((box[:2] + box[2:]) / 2 / 100.0) * 100.0)
+    shown = f"[{origin[0]:.0f}, {origin[1]:.0f}]"
+    note = (f"{scene.path}: [scene] origin not given: using {shown}, the centre of the {what}" if given is None else
+            f"{scene.path}:{line}: [scene] origin = {list(given)} lies {far:.3g} m from the {what}: using {shown}, "
+            f"their centre, instead")
+    return dataclasses.replace(scene, scene=dataclasses.replace(scene.scene, origin=origin),
+                               notices=scene.notices + (note,))
 
 
 def _build_table(cls: type, table: str, values: dict[str, Any], file: Path, text: str) -> Any:
@@ -269,10 +312,10 @@ def _coerce(value: Any, hint: Any, meta: dict, where: str, file: Path, line: int
     if hint is Path:
         if not isinstance(value, str) or not value:
             fail("expected a file path (a string)")
-        p = (file.parent / value).resolve()
-        if not p.exists():
-            fail(f"no such file: {p}")
-        return p
+        try:
+            return check_file(file.parent / value, file, line)
+        except NightbakeError as e:
+            fail(e.message)
     if origin is tuple:
         if not isinstance(value, list):
             fail("expected a list")
@@ -384,11 +427,9 @@ CAMERA_KEYS = {
 
 def load_camera(path: str | Path, origin: np.ndarray | None = None) -> Camera:
     """Read and validate a camera JSON file; world positions become local via ``origin``."""
-    file = Path(path)
-    if not file.is_file():
-        raise NightbakeError("no such camera file", file)
+    file = check_file(Path(path), what="camera file")
     try:
-        raw = json.loads(file.read_text(encoding="utf-8"))
+        raw = json.loads(read_text(file))
     except json.JSONDecodeError as e:
         raise NightbakeError(f"not valid JSON: {e.msg}", file, e.lineno) from None
     if not isinstance(raw, dict):
@@ -404,8 +445,8 @@ def load_camera(path: str | Path, origin: np.ndarray | None = None) -> Camera:
         v = raw[key]
         if (not isinstance(v, list) or len(v) != 3
                 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
-                or not all(math.isfinite(c) for c in v)):
-            raise NightbakeError(f"{key!r} must be three finite numbers, got {v!r}", file)
+                or not all(math.isfinite(c) and abs(c) <= MAX_COORD_M for c in v)):
+            raise NightbakeError(f"{key!r} must be three finite numbers within ±{MAX_COORD_M:g} m, got {v!r}", file)
         return np.asarray(v, dtype=np.float64)
 
     def number(key: str, lo: float, hi: float, integer: bool = False) -> float:
@@ -423,11 +464,12 @@ def load_camera(path: str | Path, origin: np.ndarray | None = None) -> Camera:
         raise NightbakeError("'look_at' equals 'position'", file)
     if np.linalg.norm(np.cross(fwd / np.linalg.norm(fwd), up)) < 1e-6:
         raise NightbakeError("'up' is parallel to the viewing direction (or zero)", file)
-    return Camera(
-        name=file.stem, position=tuple(pos), look_at=tuple(at), up=tuple(up),
-        fov_deg=number("fov_deg", 0.0, 179.0), width=int(number("width", 0, 16384, True)),
-        height=int(number("height", 0, 16384, True)), exposure=number("exposure", 0.0, 1e9),
-    )
+    width, height = int(number("width", 0, 16384, True)), int(number("height", 0, 16384, True))
+    budget.require(width * height, "pixels", f"'width' × 'height' = {width} × {height}", budget.BYTES_PER_PIXEL,
+                   "make the picture smaller", file)
+    return Camera(name=file.stem, position=tuple(pos), look_at=tuple(at), up=tuple(up),
+                  fov_deg=number("fov_deg", 0.0, 179.0), width=width, height=height,
+                  exposure=number("exposure", 0.0, 1e9))
 
 
 def scene_toml(tables: dict[str, dict[str, Any]], comment: str = "") -> str:

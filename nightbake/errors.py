@@ -26,3 +26,8 @@ class NightbakeError(Exception):
             return self.message
         loc = self.where if self.line is None else f"{self.where}:{self.line}"
         return f"{loc}: {self.message}"
+
+
+class NightbakeWarning(UserWarning):
+    """Something the user should know about the result (an input clamped, an estimate coarsened):
+    stage modules warn with it, the CLI prints it as a warning line."""

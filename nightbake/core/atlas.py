@@ -132,11 +132,17 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
             pack_opts.bilinear = True
             atlas.generate(chart_opts, pack_opts)
             vmap, idx, uv = atlas[0]
-            _, charts = atlas.get_mesh_vertex_assignment(0)
+            charts = atlas.get_mesh_vertex_assignment(0)[1][idx[:, 0]].astype(np.int64)
+            # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
+            # like undersides, they get no texels
+            charted = charts <= np.iinfo(np.int32).max
+            if not charted.any():
+                continue
+            sel, charts = sel[charted], charts[charted]
             a = len(blocks)
             tri_atlas[sel] = a
-            tri_uv[sel] = (uv * np.array([atlas.width, atlas.height]))[idx].astype(np.float32)
-            tri_chart[sel] = chart_base + charts[idx[:, 0]].astype(np.int32)
+            tri_uv[sel] = (uv * np.array([atlas.width, atlas.height]))[idx[charted]].astype(np.float32)
+            tri_chart[sel] = chart_base + charts
             chart_base += int(charts.max()) + 1
             blocks.append(blk)
             sides.append(side)

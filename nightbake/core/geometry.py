@@ -13,10 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core.budget import MAX_COORD_M
 from nightbake.errors import NightbakeError
 
 WALL, ROOF, GLASS, UNDERSIDE = 0, 1, 2, 3
 EXTERIOR, INTERIOR = 0, 1
+MAX_HEIGHT_M = 1e5
 MIN_AREA_M2 = 1e-8  # triangles smaller than this cannot be hit and are dropped
 TOUCH_M = 0.01      # footprints closer than this belong to the same block
 
@@ -97,6 +99,11 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
         if not np.isfinite(v).all():
             bad = int(np.argwhere(~np.isfinite(v).all(axis=1))[0, 0])
             raise NightbakeError(f"object {node!r}: vertex {bad} is not finite ({v[bad].tolist()})", path)
+        far = np.abs(v) > np.array([MAX_COORD_M, MAX_COORD_M, MAX_HEIGHT_M])
+        if far.any():
+            bad = int(np.argwhere(far.any(axis=1))[0, 0])
+            raise NightbakeError(f"object {node!r}: vertex {bad} at {v[bad].tolist()} lies beyond ±{MAX_COORD_M:g} m "
+                                 f"(x, y) or ±{MAX_HEIGHT_M:g} m (z): not metres?", path)
         if f.min() < 0 or f.max() >= len(v):
             raise NightbakeError(f"object {node!r}: a face refers to a missing vertex", path)
         material = getattr(getattr(geom.visual, "material", None), "name", None) or ""
@@ -104,16 +111,15 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
         glass.append("glass" in f"{node} {gname} {material}".lower())
         part.append(np.full(len(f), len(names) - 1, np.int32))
         tris.append(v[f])
-    if not tris:
-        return np.zeros((0, 3, 3)), [], np.zeros(0, np.int32), []
+    if not tris:  # trimesh reads many files it does not understand as nothing at all
+        raise NightbakeError("no triangles in the file: not a mesh trimesh can read (leave out [buildings] "
+                             "for an empty floor)", path)
     return np.concatenate(tris), names, np.concatenate(part), glass
 
 
 def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     """Load the buildings mesh, drop degenerate triangles, find blocks and facade sides."""
     tri, names, part, glass = load_mesh_triangles(path)
-    if len(tri) == 0:
-        return Buildings.empty()
     tri = tri - np.array([origin[0], origin[1], 0.0])
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area2 = np.linalg.norm(n, axis=1)
@@ -130,7 +136,7 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     dropped += int((~unique).sum())
     tri, n, area2, part = tri[unique], n[unique], area2[unique], part[unique]
     if len(tri) == 0:
-        return Buildings.empty()
+        raise NightbakeError(f"all {dropped} triangles are degenerate (zero area)", path)
     normals = n / area2[:, None]
     is_glass = np.asarray(glass, bool)[part]
     material = np.where(is_glass, GLASS,

@@ -1,7 +1,9 @@
 """Image files through OpenImageIO: EXR light maps, PNG previews, input photos.
 
 Every write goes to a temporary name in the same folder and is renamed into
-place, so an interrupted run never leaves a half-written file.
+place, so an interrupted run never leaves a half-written file; the temporary
+names left by a killed run are :func:`stale_partials`. Files hold no time
+stamps: identical products are identical bytes, so their hashes mean what they say.
 """
 
 from __future__ import annotations
@@ -13,20 +15,42 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core import budget
+from nightbake.core.files import check_file
 from nightbake.errors import NightbakeError
+
+
+PARTIAL = ".partial-"  # in the temporary names of files being written
 
 
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix); rename it into place on success."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
+    tmp = path.with_name(f".{path.stem}{PARTIAL}{os.getpid()}{path.suffix}")
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def stale_partials(folder: Path) -> list[Path]:
+    """The temporary files a killed writer left in ``folder`` (any depth)."""
+    return sorted(p for p in folder.rglob(f".*{PARTIAL}*") if p.is_file())
+
+
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Write arrays as an uncompressed .npz (what ``np.savez`` writes, without its entries' time
+    stamps); ``path`` is the temporary name of an :func:`atomic_path`."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w") as z:
+        for name, a in arrays.items():
+            with z.open(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w",
+                        force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 def write_text(path: Path, text: str) -> None:
@@ -53,16 +77,21 @@ def save_figure(fig, path: Path) -> None:
 
 
 def write_exr(path: Path, pixels: np.ndarray, channels: tuple[str, ...] | None = None,
-              attributes: dict[str, str | float | int] | None = None) -> None:
-    """Write (H, W) or (H, W, C) float32 pixels as a zip-compressed float EXR."""
+              attributes: dict[str, str | float | int] | None = None, allow_nan: bool = False) -> None:
+    """Write (H, W) or (H, W, C) float32 pixels as a zip-compressed float EXR; NaN only where
+    ``allow_nan`` (a measurement's texels under buildings)."""
     import OpenImageIO as oiio
 
     a = np.asarray(pixels, np.float32)
     if a.ndim == 2:
         a = a[:, :, None]
     a = np.ascontiguousarray(a)
+    bad = np.isinf(a) if allow_nan else ~np.isfinite(a)
+    if bad.any():  # garbage is an error, never a product
+        raise NightbakeError(f"refusing to write {int(bad.sum())} non-finite values (an input out of range?)", path)
     h, w, c = a.shape
     spec = oiio.ImageSpec(w, h, c, oiio.FLOAT)
+    spec.attribute("DateTime", "")  # OpenEXR would stamp the clock: identical maps must be identical files
     names = channels or {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or tuple(
         f"c{i}" for i in range(c))
     spec.channelnames = tuple(names)
@@ -93,11 +122,17 @@ def read_image(path: Path) -> np.ndarray:
     """Read any image as float32 (H, W, C); 8/16-bit files are scaled to [0, 1], row 0 at the top."""
     import OpenImageIO as oiio
 
+    check_file(Path(path), what="image")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise NightbakeError(f"cannot read image: {oiio.geterror() or 'unknown format'}", path)
     try:
-        pixels = inp.read_image(0, 0, 0, inp.spec().nchannels, oiio.FLOAT)
+        spec = inp.spec()
+        budget.require(float(spec.width) * spec.height * spec.nchannels, "values", f"an image of {spec.width} × "
+                       f"{spec.height} pixels, {spec.nchannels} channels", 48, "make it smaller", path)
+        if spec.width * spec.height * spec.nchannels == 0:
+            raise NightbakeError("the image holds no pixels", path)
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
     finally:
         inp.close()
     if pixels is None:

@@ -17,11 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core.budget import MAX_COORD_M
+from nightbake.core.files import read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
 
 REQUIRED = ("id", "x", "y", "z", "flux_lm")
+# what float32 maps can carry: E = Φ I/Φ cos θ / d² stays far below 3e38 lux at these limits
+Z_RANGE_M = (1e-4, 1e5)
+MAX_FLUX_LM = 1e12     # a thousand of the brightest searchlights ever built
 OPTIONAL = ("profile", "azimuth_deg", "tilt_deg")
 
 
@@ -78,10 +83,7 @@ class Lamps:
 
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
     """Parse and validate the lamps CSV; errors name the file and line."""
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise NightbakeError("not a UTF-8 text file", path) from None
+    text = read_text(path, "utf-8-sig")
     reader = csv.reader(text.splitlines())
     try:
         header = [h.strip() for h in next(reader)]
@@ -117,7 +119,7 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
             raise NightbakeError(f"duplicate lamp id {lamp_id!r} (first on line {seen[lamp_id]})", path, line)
         seen[lamp_id] = line
 
-        def number(name: str, default: float | None = None) -> float:
+        def number(name: str, default: float | None = None, lo: float = -math.inf, hi: float = math.inf) -> float:
             raw = get.get(name, "")
             if raw == "" and default is not None:
                 return default
@@ -127,11 +129,16 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
                 raise NightbakeError(f"{name} = {raw!r} is not a number", path, line) from None
             if not math.isfinite(v):
                 raise NightbakeError(f"{name} = {raw!r} must be finite", path, line)
+            if not lo <= v <= hi:
+                raise NightbakeError(f"{name} = {raw!r} must lie in [{lo:g}, {hi:g}]", path, line)
             return v
 
-        x, y, z = number("x"), number("y"), number("z")
+        x, y = number("x", lo=-MAX_COORD_M, hi=MAX_COORD_M), number("y", lo=-MAX_COORD_M, hi=MAX_COORD_M)
+        z = number("z")
         if z <= 0:
             raise NightbakeError(f"z = {z:g}: a lamp must hang above the floor (z > 0)", path, line)
+        if not Z_RANGE_M[0] <= z <= Z_RANGE_M[1]:
+            raise NightbakeError(f"z = {z:g} m must lie in [{Z_RANGE_M[0]:g}, {Z_RANGE_M[1]:g}]", path, line)
         spec = get.get("profile", "") or default_profile
         if spec not in profile_ids:
             profile_ids[spec] = len(profiles)
@@ -150,8 +157,11 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
             flux = number("flux_lm")
             if flux < 0:
                 raise NightbakeError(f"flux_lm = {flux:g} must be ≥ 0", path, line)
+        if not flux <= MAX_FLUX_LM:
+            raise NightbakeError(f"flux_lm = {flux:g} lm is more than the {MAX_FLUX_LM:g} lm float32 maps can carry",
+                                 path, line)
         ids.append(lamp_id)
-        rows.append((x - origin[0], y - origin[1], z, flux, number("azimuth_deg", 0.0), tilt))
+        rows.append((x - origin[0], y - origin[1], z, flux, number("azimuth_deg", 0.0, -360.0, 360.0), tilt))
         profile_of_row.append(profile_ids[spec])
 
     if not ids:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core.atlas import AtlasSet
-from nightbake.core.imageio import atomic_path, read_exr, write_exr
+from nightbake.core.imageio import atomic_path, read_exr, write_exr, write_npz
 from nightbake.store.manifest import sha256_json
 from nightbake.core.raster import Grid
 from nightbake.stages.trace import LampPhotons, TraceSettings
@@ -130,7 +130,7 @@ class PhotonCache:
         fname = f"facade_lamp_{lamp_file_key(result.lamp_id)}.npz"
         self.dir.mkdir(parents=True, exist_ok=True)
         with atomic_path(self.dir / fname) as tmp:
-            np.savez(tmp, index=result.facade_index, value=result.facade_value)
+            write_npz(tmp, index=result.facade_index, value=result.facade_value)
         self.state["lamps"][result.lamp_id] = {
             "slot": slot, "page": page, "rect": [x, y, self.side, self.side],
             "floor_min_local": [result.floor_grid.x0, result.floor_grid.y0], "facade_file": fname,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from nightbake.core.files import check_file
 from nightbake.errors import NightbakeError
 from nightbake.photometry.profile import (COSINE, ISOTROPIC, TABLE, Profile, cosine, direction_angles,
                                           isotropic, world_to_local)
@@ -33,11 +34,12 @@ def resolve_profile(spec: str, base: Path, where: str | Path = "profile", line: 
             raise NightbakeError(f"profile {spec!r}: cosine:N needs 0 ≤ N ≤ 10000", where, line)
         return cosine(n)
     name, _, set_no = s.partition("#")
-    path = (base / name).resolve()
-    if path.suffix.lower() not in (".ies", ".ldt"):
+    if Path(name).suffix.lower() not in (".ies", ".ldt"):
         raise NightbakeError(f"profile {spec!r}: expected isotropic, cosine:N or an .ies/.ldt file", where, line)
-    if not path.is_file():
-        raise NightbakeError(f"profile {spec!r}: no such file {path}", where, line)
+    try:
+        path = check_file(base / name, where, line)
+    except NightbakeError as e:
+        raise NightbakeError(f"profile {spec!r}: {e.message}", where, line) from None
     if set_no and (not set_no.isdigit() or int(set_no) < 1 or path.suffix.lower() != ".ldt"):
         raise NightbakeError(f"profile {spec!r}: '#N' picks lamp set N ≥ 1 of an .ldt file", where, line)
     key = (path, int(set_no or 1))

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core.files import check_file, read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry.profile import Profile, from_table, unfold_planes
 
@@ -56,11 +57,7 @@ class _Tokens:
 
 def read_ies(path: Path) -> Profile:
     """Parse an LM-63 file into a 1-lm :class:`Profile` with the file's facts in ``meta``."""
-    try:
-        text = path.read_text(encoding="latin-1")
-    except OSError as e:
-        raise NightbakeError(f"cannot read: {e.strerror}", path) from None
-    lines = text.splitlines()
+    lines = read_text(path, "latin-1").splitlines()
     if not lines:
         raise NightbakeError("empty file", path, 1)
     first = lines[0].strip().upper()
@@ -93,10 +90,11 @@ def read_ies(path: Path) -> Profile:
     if tilt_spec.upper() == "INCLUDE":
         tilt = _read_tilt(tokens, path)
     elif tilt_spec.upper() != "NONE":
-        tilt_file = (path.parent / tilt_spec)
-        if not tilt_file.is_file():
+        tilt_file = path.parent / tilt_spec
+        if not tilt_file.exists():
             raise NightbakeError(f"TILT={tilt_spec}: tilt file not found ({tilt_file})", path, tilt_at + 1)
-        tilt = _read_tilt(_Tokens(tilt_file.read_text(encoding="latin-1").splitlines(), 1, tilt_file), tilt_file)
+        tilt_file = check_file(tilt_file, path, tilt_at + 1, "tilt file")
+        tilt = _read_tilt(_Tokens(read_text(tilt_file, "latin-1").splitlines(), 1, tilt_file), tilt_file)
 
     head_line = tokens.line()
     head, _ = tokens.take(10, "the photometric header (lamps, lumens, multiplier, angles, type, units, size)")
@@ -134,7 +132,10 @@ def read_ies(path: Path) -> Profile:
             "candela_multiplier": multiplier, "ballast_factor": ballast[0], "tilt": tilt,
             "luminaire": keywords.get("LUMINAIRE") or keywords.get("LUMCAT") or path.stem,
             "manufacturer": keywords.get("MANUFAC", ""), "angles": f"{len(v)} vertical × {len(h)} horizontal"}
-    prof = from_table(path.name, v, phi, full, meta)
+    try:
+        prof = from_table(path.name, v, phi, full, meta)
+    except ValueError as e:
+        raise NightbakeError(str(e), path, cd_lines[0]) from None
     if not prof.meta["integrated_lm"] > 0:
         raise NightbakeError("the candela table emits no light (all zero)", path, cd_lines[0])
     return prof

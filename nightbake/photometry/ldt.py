@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core.files import read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry.profile import Profile, from_table, unfold_planes
 
@@ -37,10 +38,7 @@ SYMMETRY = {0: "none", 1: "rotational", 2: "c0", 3: "c90", 4: "quadrant"}
 class _Lines:
     def __init__(self, path: Path):
         self.path = path
-        try:
-            self.lines = path.read_text(encoding="latin-1").splitlines()
-        except OSError as e:
-            raise NightbakeError(f"cannot read: {e.strerror}", path) from None
+        self.lines = read_text(path, "latin-1").splitlines()
         self.pos = 0
 
     def text(self, what: str) -> str:
@@ -144,7 +142,10 @@ def read_ldt(path: Path, lamp_set: int = 1) -> Profile:
             "lamp_sets": sets, "lamp_set": lamp_set, "absolute": absolute,
             "declared_lm": None if absolute else chosen["flux_lm"], "input_watts": chosen["watts"],
             "angles": f"{mc} C-planes ({stored} stored) × {ng} γ"}
-    prof = from_table(path.name if lamp_set == 1 else f"{path.name}#{lamp_set}", g_angles, phi, full, meta)
+    try:
+        prof = from_table(path.name if lamp_set == 1 else f"{path.name}#{lamp_set}", g_angles, phi, full, meta)
+    except ValueError as e:
+        raise NightbakeError(str(e), path, v_line) from None
     if not prof.meta["integrated_lm"] > 0:
         raise NightbakeError("the intensity table emits no light (all zero)", path, v_line)
     return prof

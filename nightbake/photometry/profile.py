@@ -291,12 +291,18 @@ def cosine(n: float) -> Profile:
 
 def from_table(name: str, theta_deg: np.ndarray, phi_deg: np.ndarray, candela: np.ndarray,
                meta: dict | None = None) -> Profile:
-    """A table profile normalised to 1 lm; ``meta['candela_scale']`` keeps cd per lm of the file."""
+    """A table profile normalised to 1 lm; ``meta['candela_scale']`` keeps cd per lm of the file.
+    ValueError when the kernels cannot carry it (values beyond the float range, angles too close)."""
     theta = np.radians(np.asarray(theta_deg, np.float64))
     phi = np.radians(np.asarray(phi_deg, np.float64))
     cd = np.asarray(candela, np.float64)
     raw = Profile(TABLE, name, theta=theta, phi=phi, candela=cd)
-    flux = raw.flux()
+    with np.errstate(over="ignore", invalid="ignore"):
+        flux = raw.flux()
+    if not (np.isfinite(cd).all() and math.isfinite(flux)):
+        raise ValueError("the candela values (× the file's multipliers) overflow the float range")
+    for angles in (theta, phi):
+        _interval_lut(angles)
     meta = dict(meta or {})
     meta["integrated_lm"] = flux
     if not flux > 0:

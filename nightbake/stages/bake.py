@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.device.runtime import runtime
 from nightbake.device.facades import FacadeTexels
 from nightbake.core.lamps import Lamps
@@ -58,6 +59,9 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
     if rows.start % TILE or cols.start % TILE:
         raise ValueError("a window of the aerial map must start on a tile")
     height, width = rows.stop - rows.start, cols.stop - cols.start
+    budget.require(height * width, "texels in L", f"[aerial] texel_m = {grid.texel:g} over a "
+                   f"{grid.width * grid.texel:.4g} × {grid.height * grid.texel:.4g} m floor",
+                   budget.BYTES_PER_FLOOR_TEXEL, "raise [aerial] texel_m")
     out = np.zeros((height, width), np.float32)
     if len(lamps) == 0 or height <= 0 or width <= 0:
         return out
@@ -66,6 +70,9 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
     prof_bufs = [rt.to_device(a) for a in pack(lamps.profiles)]
     bin_m = TILE * grid.texel
     reach = math.floor(r_max / bin_m) + 1
+    budget.require((width / TILE + 2 * reach + 1) * (min(height, BAND_ROWS) / TILE + 2 * reach + 1), "lamp bins",
+                   f"[aerial] r_max_m = {r_max:g} at a texel of {grid.texel:g} m", 16,
+                   "lower [aerial] r_max_m or raise the texel")
     for r0 in range(0, height, BAND_ROWS):
         band = min(BAND_ROWS, height - r0)
         row0, col0 = rows.start + r0, cols.start

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.errors import NightbakeError
 from nightbake.core.raster import Grid
 
@@ -45,14 +46,14 @@ class Measurement:
 def window_grid(window: tuple[float, float, float, float], texel: float, origin: np.ndarray) -> Grid:
     """The texels of a world window [xmin, ymin, xmax, ymax] at ``texel`` metres (local frame)."""
     xmin, ymin, xmax, ymax = window
-    if not all(math.isfinite(v) for v in window) or not (xmax > xmin and ymax > ymin):
-        raise NightbakeError(f"--window {window}: need finite xmin < xmax and ymin < ymax")
+    if not all(abs(v) <= budget.MAX_COORD_M for v in window) or not (xmax > xmin and ymax > ymin):
+        raise NightbakeError(f"--window {window}: need xmin < xmax and ymin < ymax, within ±{budget.MAX_COORD_M:g} m")
     if not (math.isfinite(texel) and texel > 0):
         raise NightbakeError(f"--texel {texel}: must be a positive number of metres")
-    w, h = math.ceil((xmax - xmin) / texel - 1e-9), math.ceil((ymax - ymin) / texel - 1e-9)
-    if w * h > 1 << 28:
-        raise NightbakeError(f"--window at --texel {texel} is {w}×{h} texels; choose a coarser texel")
-    return Grid(xmin - origin[0], ymin - origin[1], texel, w, h)
+    w, h = (xmax - xmin) / texel, (ymax - ymin) / texel  # floats: the check comes before any integer
+    budget.require(w * h, "texels", f"--window {' '.join(f'{v:g}' for v in window)} at --texel {texel:g}",
+                   budget.BYTES_PER_WINDOW_TEXEL, "choose a coarser --texel or a smaller --window")
+    return Grid(xmin - origin[0], ymin - origin[1], texel, math.ceil(w - 1e-9), math.ceil(h - 1e-9))
 
 
 def sample_floor_map(image: np.ndarray, map_grid: Grid, grid: Grid) -> np.ndarray:
@@ -80,7 +81,7 @@ def save(path: Path, m: Measurement, origin: np.ndarray) -> None:
         with atomic_path(path) as tmp:
             np.save(tmp, m.lux.astype(np.float32))
     elif suffix == ".exr":
-        write_exr(path, m.lux, attributes={"units": "lux", **m.grid.exr_attributes(origin)})
+        write_exr(path, m.lux, attributes={"units": "lux", **m.grid.exr_attributes(origin)}, allow_nan=True)
     elif suffix == ".csv":
         xs, ys = m.grid.centres()
         x, y = np.meshgrid(xs + origin[0], ys + origin[1])

@@ -11,23 +11,25 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from nightbake.core import bvh as bvh_mod
-from nightbake.core.atlas import AtlasSet, build_atlases
+from nightbake.core import budget, bvh as bvh_mod
+from nightbake.core.atlas import PADDING, AtlasSet, build_atlases
 from nightbake.config import Scene
-from nightbake.errors import NightbakeError
-from nightbake.core.geometry import Buildings, load_buildings
-from nightbake.core.imageio import read_image, srgb_to_linear
+from nightbake.errors import NightbakeError, NightbakeWarning
+from nightbake.core.geometry import UNDERSIDE, Buildings, load_buildings
+from nightbake.core.imageio import read_image, srgb_to_linear, write_npz
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 PREPARED_VERSION = 2  # bump when prepared.npz changes shape: older folders are preprocessed again
 MIN_TARGET_PIXELS = 16
+FAR_M = 1e5  # data farther apart than this is not one city block: say where each part lies
 
 
 # ----------------------------------------------------------------------------- histogram matching
@@ -77,6 +79,12 @@ def floor_reflectance(scene: Scene) -> tuple[np.ndarray, Grid] | None:
             raise NightbakeError(e.message, scene.night.photo) from None
     else:
         matched = ortho
+    outside = (matched < 0) | (matched > 1)
+    if outside.any():  # a float image (EXR) may hold anything; a reflectance lies in [0, 1]
+        warnings.warn(NightbakeWarning(
+            f"{fl.orthophoto}: {int(outside.sum())} values outside [0, 1] (from {matched.min():.3g} to "
+            f"{matched.max():.3g}) clamped: a reflectance lies in [0, 1]"))
+        matched = np.clip(matched, 0.0, 1.0)
     h, w = ortho.shape[:2]
     xmin, ymin, xmax, ymax = fl.bounds
     ox, oy = scene.origin
@@ -114,7 +122,7 @@ class Prepared:
         if self.bvh is not None:
             arrays.update(bvh_lo=self.bvh.lo, bvh_hi=self.bvh.hi, bvh_child=self.bvh.child,
                           bvh_count=self.bvh.count, bvh_order=self.bvh.order, bvh_depth=np.array(self.bvh.depth))
-        np.savez(path, **arrays)
+        write_npz(path, **arrays)
 
     @classmethod
     def load(cls, path: Path) -> Prepared:
@@ -157,12 +165,63 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
 
 
 def prepare_geometry(scene: Scene, lamps: Lamps) -> Prepared:
-    """Load the buildings (if any), build the BVH and the facade atlases."""
+    """Load the buildings (if any), check what the maps over them would cost, build the BVH and the
+    facade atlases."""
     buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
                  else Buildings.empty())
+    domain = floor_domain(scene, lamps, buildings)
+    check_floor(scene, lamps, buildings, domain)
+    check_atlases(scene, buildings)
     tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
     atlases = build_atlases(buildings, scene.photons.facade_texel_m)
-    return Prepared(buildings, tree, atlases, floor_domain(scene, lamps, buildings))
+    return Prepared(buildings, tree, atlases, domain)
+
+
+def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float]) -> None:
+    """Refuse a floor domain whose maps (L, I) cannot be held, naming what made it so large: the
+    reach [aerial] r_max_m, data far apart (lamps, buildings and [floor] bounds in different frames?)
+    or the texel."""
+    w, h = domain[2] - domain[0], domain[3] - domain[1]
+    parts = []
+    if len(lamps):
+        p = lamps.position[:, :2] + scene.origin
+        parts.append((f"the lamps ({scene.lamps.file.name})", p.min(axis=0), p.max(axis=0)))
+    if (bb := buildings.bounds_xy()) is not None:
+        parts.append((f"the buildings ({scene.buildings.mesh.name})", np.add(bb[:2], scene.origin),
+                      np.add(bb[2:], scene.origin)))
+    if scene.floor.bounds is not None:
+        parts.append(("[floor] bounds", np.array(scene.floor.bounds[:2]), np.array(scene.floor.bounds[2:])))
+    span = float(np.max(np.max([hi for *_, hi in parts], 0) - np.min([lo for _, lo, _ in parts], 0))) if parts else 0.0
+    for table, what in (("aerial", "L"), ("improve", "I")):
+        texel = getattr(scene, table).texel_m
+        n = budget.grid_texels(w, h, texel)
+        floor = f"a {w:.4g} × {h:.4g} m floor at [{table}] texel_m = {texel:g}"
+        if 2 * scene.aerial.r_max_m > span:
+            cause, key, hint = f"[aerial] r_max_m = {scene.aerial.r_max_m:g} ({floor})", ("aerial", "r_max_m"), \
+                "lower [aerial] r_max_m"
+        elif span > FAR_M:
+            where = "; ".join(f"{name} x {lo[0]:.6g}..{hi[0]:.6g}, y {lo[1]:.6g}..{hi[1]:.6g}" for name, lo, hi in parts)
+            cause, key, hint = f"{floor} ({where})", ("scene", "origin"), \
+                "are all in one coordinate system, in metres?"
+        else:
+            cause, key, hint = f"[{table}] texel_m = {texel:g} over a {w:.4g} × {h:.4g} m floor", (table, "texel_m"), \
+                f"raise [{table}] texel_m"
+        budget.require(n, f"texels in {what}", cause, budget.BYTES_PER_FLOOR_TEXEL, hint, scene.path,
+                       scene.line_of(*key))
+
+
+def check_atlases(scene: Scene, b: Buildings) -> None:
+    """Refuse facade atlases that cannot be held (xatlas, the owner raster and the facade maps)."""
+    if not len(b):
+        return
+    t = scene.photons.facade_texel_m
+    lit = b.material != UNDERSIDE
+    area = 0.5 * np.linalg.norm(np.cross(b.triangles[lit, 1] - b.triangles[lit, 0],
+                                         b.triangles[lit, 2] - b.triangles[lit, 0]), axis=1).sum(dtype=np.float64)
+    n = budget.ATLAS_PACKING * area / t**2 + (1 + 2 * PADDING) ** 2 * lit.sum()
+    budget.require(n, "facade atlas texels", f"[photons] facade_texel_m = {t:g} over {area:.4g} m² of facades",
+                   budget.BYTES_PER_ATLAS_TEXEL, "raise [photons] facade_texel_m", scene.path,
+                   scene.line_of("photons", "facade_texel_m"))
 
 
 # ----------------------------------------------------------------------------- lamp grid
@@ -182,12 +241,13 @@ def lamp_grid(lamps: Lamps, cell_m: float, domain: tuple[float, float, float, fl
 
 
 def lamps_near(grid: dict, x: float, y: float, radius: float) -> list[str]:
-    """Ids of the lamps in the grid cells that a disc of ``radius`` around (x, y) touches."""
+    """Ids of the lamps in the grid cells that a disc of ``radius`` around (x, y) touches, column by
+    column. Only the occupied cells are visited, so tiny cells cost no more than large ones."""
     c = grid["cell_m"]
     x0, y0 = grid["min_local"]
-    out: list[str] = []
-    for col in range(math.floor((x - radius - x0) / c), math.floor((x + radius - x0) / c) + 1):
-        for row in range(math.floor((y - radius - y0) / c), math.floor((y + radius - y0) / c) + 1):
-            out += grid["cells"].get(f"{col},{row}", [])
-    return out
+    cols = (math.floor((x - radius - x0) / c), math.floor((x + radius - x0) / c))
+    rows = (math.floor((y - radius - y0) / c), math.floor((y + radius - y0) / c))
+    keys = sorted((tuple(map(int, k.split(","))), k) for k in grid["cells"])
+    return [i for (col, row), k in keys if cols[0] <= col <= cols[1] and rows[0] <= row <= rows[1]
+            for i in grid["cells"][k]]
 

@@ -28,6 +28,7 @@ from functools import cached_property
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.core.atlas import AtlasSet
 from nightbake.device.runtime import Deferred, runtime
 from nightbake.device.facades import FacadeTexels
@@ -206,6 +207,10 @@ class FloorMasks:
         self.tr, self.capacity = tracer, capacity
         s = tracer.s
         self.texel, self.R = s.floor_texel_m, s.splat_texels
+        budget.require(capacity * (self.TILE + 2 * self.R) ** 2, "mask texels held", f"[photons] splat_radius_m = "
+                       f"{s.splat_radius_m:g} at [photons] floor_texel_m = {s.floor_texel_m:g} ({self.R} texels)",
+                       1 + 4 * self.TILE**2 / (self.TILE + 2 * self.R) ** 2,
+                       "lower [photons] splat_radius_m or raise [photons] floor_texel_m")
         self.kr2 = 1.0 / (s.splat_radius_m / s.floor_texel_m) ** 2
         self.tiles: OrderedDict = OrderedDict()  # key → bordered mask (T + 2R)², uint8
         self.norms: OrderedDict = OrderedDict()  # key → normaliser T², float32
@@ -387,6 +392,7 @@ class PhotonTracer:
         computes the one before."""
         per_group = self.lamps_per_group()
         s = self.s
+        self.check(len(lamps), min(per_group, len(lamps)))
         self.masks.prefetch(np.rint(s.slot_origin(lamps.position[:, :2]) / s.floor_texel_m).astype(np.int64),
                             s.slot_side)
         pending = None
@@ -400,6 +406,19 @@ class PhotonTracer:
             pending = job
             if job is None:
                 break
+
+    def check(self, n_lamps: int, group: int) -> None:
+        """Refuse a trace whose slots cannot be held or indexed, or whose rays would take days."""
+        s, side = self.s, self.s.slot_side
+        photons = s.photons * (1 + s.diffuse_bounces) if self.traces_photons else 0
+        facades = group * self.atlases.n_texels * 12 if self.traces_photons else 0  # sums (int64) and maps
+        budget.require(group * side**2, "floor-slot texels", f"[photons] floor_texel_m = {s.floor_texel_m:g} "
+                       f"(slots of {side}² texels to reach [aerial] r_max_m = {s.r_max_m:g}, {group} lamps at a time)",
+                       budget.BYTES_PER_SLOT_TEXEL + facades / max(group * side**2, 1),
+                       "raise [photons] floor_texel_m or lower [aerial] r_max_m")
+        budget.require(n_lamps * (photons + side**2 * (s.gather_samples + s.gather_edge)), "rays",
+                       f"[photons] per_lamp = {s.photons} and the slots of {side}² texels for {n_lamps} lamps", 0,
+                       "lower [photons] per_lamp or raise [photons] floor_texel_m", limit=budget.MAX_RAYS)
 
     def _start_group(self, lamps: Lamps) -> tuple:
         """Queue a group's work: the gathers run on the device behind whatever is queued (the host goes

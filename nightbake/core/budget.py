@@ -1,0 +1,62 @@
+"""What a request costs before anything is allocated: texels, rays and bytes.
+
+Every stage asks :func:`require` about the arrays its parameters imply; a request
+that cannot be held in this machine's memory, or indexed by the kernels' 32-bit
+indices, is refused with a message that names its cause (the key and its value)
+and the estimate, instead of a MemoryError after many GiB, an integer overflow
+or a crash in a library.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from nightbake.errors import NightbakeError
+
+MAX_INDEX = 2**31 - 1  # the kernels index their buffers with 32-bit ints
+MAX_RAYS = 1e13        # days of work on any machine this runs on: surely a typo
+MAX_COORD_M = 1e8      # world x, y: no projection goes beyond ±2e7 m; more is a unit mistake
+# peak bytes per element, measured on runs (the maps a stage keeps at once, its copies for writing)
+BYTES_PER_FLOOR_TEXEL = 24   # L or I, its remaining twin, the EXR copy, the lookups of compose
+BYTES_PER_ATLAS_TEXEL = 64   # owner, chart, normaliser, L and I facades, cache pages, kernel copies
+BYTES_PER_PIXEL = 400        # compose: rays, hits, shading (float64, glass rays), image and PNG
+BYTES_PER_WINDOW_TEXEL = 48  # measure: the lux grid (float64), the mask, the aerial bake and its copies
+BYTES_PER_SLOT_TEXEL = 40    # trace: gather output, masks, photon sums (int64) and the slot copies
+ATLAS_PACKING = 2.0          # xatlas atlases hold about twice the surface (charts, padding), measured
+
+
+def memory_bytes() -> int:
+    """Physical memory of this machine."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not POSIX: assume a modest machine
+        return 8 << 30
+
+
+def size(n: float) -> str:
+    """Bytes as a short human figure."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"
+
+
+def require(count: float, what: str, cause: str, bytes_each: float, hint: str = "",
+            where: str | Path | None = None, line: int | None = None, limit: float = MAX_INDEX) -> None:
+    """Refuse ``count`` elements (``what``: "texels in L") of ``bytes_each`` that ``cause`` asks for
+    ("[aerial] texel_m = 1e-05") when they exceed ``limit`` or this machine's memory."""
+    total = count * bytes_each
+    mem = memory_bytes()
+    if math.isfinite(total) and count <= limit and total <= mem:
+        return
+    why = f"more than the {limit:.3g} the kernels can index" if not count <= limit else \
+        f"{size(total)}; this machine has {size(mem)}"
+    raise NightbakeError(f"{cause} gives {count:.3g} {what} ({why})" + (f": {hint}" if hint else ""), where, line)
+
+
+def grid_texels(width_m: float, height_m: float, texel_m: float) -> float:
+    """Texels of a grid covering width × height metres (float: never overflows)."""
+    return (math.ceil(width_m / texel_m) + 1.0) * (math.ceil(height_m / texel_m) + 1.0)
