@@ -100,3 +100,13 @@ def ldt_text(isym, c_angles, g_angles, planes, flux=5000.0, n_lamps=1, lorl=80.0
     rows += ["0.5"] * 10 + [f"{a:g}" for a in c_angles] + [f"{a:g}" for a in g_angles]
     rows += [f"{x:.6f}" for plane in np.asarray(planes) for x in plane]
     return "\n".join(rows) + "\n"
+
+
+def cli(*args):
+    """Run the command line in this process (OpenCL starts once for the whole session): a click
+    Result with ``exit_code``, ``output`` (stdout and stderr) and ``exception``."""
+    from typer.testing import CliRunner
+
+    from nightbake.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
