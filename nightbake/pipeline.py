@@ -67,6 +67,7 @@ def run_preprocess(ws: Workspace) -> None:
 
     def lamp_grid() -> None:
         domain = preprocess.floor_domain(s, ws.lamps, ws.prepared.buildings)
+        preprocess.check_floor(s, ws.lamps, ws.prepared.buildings, domain)
         ws.save_json("lamp_grid", "lamp_grid.json", preprocess.lamp_grid(ws.lamps, s.grid.cell_m, domain))
         ws.invalidate("lamp_grid")
 
@@ -88,7 +89,8 @@ def run_bake(ws: Workspace) -> None:
 
 def run_trace(ws: Workspace, lamp_ids: list[str]) -> dict:
     """Trace (or find in the cache) the given lamps; the trace stage of `nightbake trace`."""
-    unknown = [i for i in lamp_ids if i not in set(ws.lamps.ids)]
+    known = set(ws.lamps.ids)
+    unknown = [i for i in lamp_ids if i not in known]
     if unknown:
         raise NightbakeError(f"no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     t0 = time.perf_counter()
@@ -219,7 +221,8 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
     grid = window_grid(window, texel, ws.scene.origin)
     if lamp_ids is None:
         lamp_ids = lamps_reaching(ws, grid)
-    unknown = [i for i in lamp_ids if i not in set(ws.lamps.ids)]
+    known = set(ws.lamps.ids)
+    unknown = [i for i in lamp_ids if i not in known]
     if unknown:
         raise NightbakeError(f"--lamps: no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     if source == "aerial":

@@ -15,15 +15,21 @@ import csv
 import hashlib
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from nightbake.core.budget import MAX_COORD_M
+from nightbake.core.files import read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
 
 REQUIRED = ("id", "x", "y", "z", "flux_lm")
+# what float32 maps can carry: E = Φ I/Φ cos θ / d² stays far below 3e38 lux at these limits
+Z_RANGE_M = (1e-4, 1e5)
+MAX_FLUX_LM = 1e12     # a thousand of the brightest searchlights ever built
 OPTIONAL = ("profile", "azimuth_deg", "tilt_deg", "dimming")
 
 
@@ -56,10 +62,14 @@ class Lamps:
             out[i] = np.frombuffer(h[:8], "<u4")
         return out
 
+    @cached_property
+    def _row_of(self) -> dict[str, int]:
+        return {lamp_id: i for i, lamp_id in enumerate(self.ids)}
+
     def index_of(self, lamp_id: str) -> int:
         try:
-            return self.ids.index(lamp_id)
-        except ValueError:
+            return self._row_of[lamp_id]
+        except KeyError:
             raise NightbakeError(f"no lamp with id {lamp_id!r}") from None
 
     def intensity(self, i: int, d_world: np.ndarray) -> np.ndarray:
@@ -78,15 +88,25 @@ class Lamps:
         return Lamps((), np.zeros((0, 3)), z, np.zeros(0, np.int32), (), z, z)
 
 
+def _csv_rows(text: str, path: Path):
+    """(line, cells) of each CSV row; a malformed row (an unclosed quote) is an error naming its line."""
+    reader = csv.reader(text.splitlines(), strict=True)
+    while True:
+        try:
+            cells = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise NightbakeError(f"malformed CSV: {e}", path, reader.line_num) from None
+        yield reader.line_num, cells
+
+
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
     """Parse and validate the lamps CSV; errors name the file and line."""
+    text = read_text(path, "utf-8-sig")
+    rows_of = _csv_rows(text, path)
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise NightbakeError("not a UTF-8 text file", path) from None
-    reader = csv.reader(text.splitlines())
-    try:
-        header = [h.strip() for h in next(reader)]
+        header = [h.strip() for h in next(rows_of)[1]]
     except StopIteration:
         raise NightbakeError("empty file (expected a header id,x,y,z,flux_lm)", path, 1) from None
     missing = [c for c in REQUIRED if c not in header]
@@ -105,8 +125,7 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
     profile_of_row: list[int] = []
     profiles: list[Profile] = []
     profile_ids: dict[str, int] = {}
-    for cells in reader:
-        line = reader.line_num
+    for line, cells in rows_of:
         if not cells or all(not c.strip() for c in cells):
             continue
         if len(cells) != len(header):
@@ -119,7 +138,7 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
             raise NightbakeError(f"duplicate lamp id {lamp_id!r} (first on line {seen[lamp_id]})", path, line)
         seen[lamp_id] = line
 
-        def number(name: str, default: float | None = None) -> float:
+        def number(name: str, default: float | None = None, lo: float = -math.inf, hi: float = math.inf) -> float:
             raw = get.get(name, "")
             if raw == "" and default is not None:
                 return default
@@ -129,11 +148,16 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
                 raise NightbakeError(f"{name} = {raw!r} is not a number", path, line) from None
             if not math.isfinite(v):
                 raise NightbakeError(f"{name} = {raw!r} must be finite", path, line)
+            if not lo <= v <= hi:
+                raise NightbakeError(f"{name} = {raw!r} must lie in [{lo:g}, {hi:g}]", path, line)
             return v
 
-        x, y, z = number("x"), number("y"), number("z")
+        x, y = number("x", lo=-MAX_COORD_M, hi=MAX_COORD_M), number("y", lo=-MAX_COORD_M, hi=MAX_COORD_M)
+        z = number("z")
         if z <= 0:
             raise NightbakeError(f"z = {z:g}: a lamp must hang above the floor (z > 0)", path, line)
+        if not Z_RANGE_M[0] <= z <= Z_RANGE_M[1]:
+            raise NightbakeError(f"z = {z:g} m must lie in [{Z_RANGE_M[0]:g}, {Z_RANGE_M[1]:g}]", path, line)
         spec = get.get("profile", "") or default_profile
         if spec not in profile_ids:
             profile_ids[spec] = len(profiles)
@@ -155,8 +179,11 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
         dimming = number("dimming", 1.0)
         if dimming < 0:
             raise NightbakeError(f"dimming = {dimming:g} must be ≥ 0 (1: full output)", path, line)
+        if not flux * dimming <= MAX_FLUX_LM:
+            raise NightbakeError(f"flux_lm = {flux * dimming:g} lm is more than the {MAX_FLUX_LM:g} lm float32 maps can carry",
+                                 path, line)
         ids.append(lamp_id)
-        rows.append((x - origin[0], y - origin[1], z, flux * dimming, number("azimuth_deg", 0.0), tilt))
+        rows.append((x - origin[0], y - origin[1], z, flux * dimming, number("azimuth_deg", 0.0, -360.0, 360.0), tilt))
         profile_of_row.append(profile_ids[spec])
 
     if not ids:

@@ -17,6 +17,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.core.raster import Grid
 from nightbake.core.shadows import TriangleGrid
 from nightbake.device.facades import FacadeTexels
@@ -38,6 +39,10 @@ class FloorMasks:
         self.tx, self.tri_grid, self.capacity = texels, tri_grid, capacity
         self.texel = texel
         self.R = int(np.ceil(splat_radius / texel))
+        budget.require(capacity * (self.TILE + 2 * self.R) ** 2, "mask texels held", f"[photons] splat_radius_m = "
+                       f"{splat_radius:g} at [photons] floor_texel_m = {texel:g} ({self.R} texels)",
+                       1 + 4 * self.TILE**2 / (self.TILE + 2 * self.R) ** 2,
+                       "lower [photons] splat_radius_m or raise [photons] floor_texel_m")
         self.kr2 = 1.0 / (splat_radius / texel) ** 2
         self.tiles: OrderedDict = OrderedDict()  # key → bordered mask (T + 2R)², uint8
         self.norms: OrderedDict = OrderedDict()  # key → normaliser T², float32

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core.atlas import AtlasSet
-from nightbake.core.imageio import atomic_path, read_exr, write_exr
+from nightbake.core.imageio import atomic_path, read_exr, write_exr, write_npz
 from nightbake.core.raster import Grid
 from nightbake.stages.trace import LampPhotons
 from nightbake.store.manifest import CacheEntry, CacheRecord, sha256_file
@@ -104,8 +104,7 @@ class PhotonCache:
         self._dirty.add(page)
         fname = f"facade_lamp_{key}.npz"
         with atomic_path(self.dir / fname) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, index=result.facade_index, value=result.facade_value)
+            write_npz(tmp, index=result.facade_index, value=result.facade_value)
         self.record.entries[key] = CacheEntry(result.lamp_id, slot, page, [x, y, self.side, self.side],
                                               [result.floor_grid.x0, result.floor_grid.y0], fname,
                                               int(len(result.facade_index)), float(flux_lm))

@@ -80,6 +80,7 @@ def view_lighting(state, close: bool) -> TotalLighting:
     computed, I of the computed ones and — for a close view — the cache's maps of those it holds."""
     cached = state.cached_lamps() if close else []
     computed = state.computed()
-    improved = state.improved_maps([i for i in computed if i not in set(cached)])
+    cached_set = set(cached)
+    improved = state.improved_maps([i for i in computed if i not in cached_set])
     floors = [state.floor_map(i) for i in cached]
     return TotalLighting(state.ws.aerial_lighting(remaining=True), improved, floors, state.facade_flat(cached))

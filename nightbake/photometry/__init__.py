@@ -10,13 +10,16 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from nightbake.core.files import check_file
 from nightbake.errors import NightbakeError
+from nightbake.photometry.ldt import LampSetError
 from nightbake.photometry.profile import (COSINE, ISOTROPIC, TABLE, Profile, cosine, direction_angles,
                                           isotropic, world_to_local)
 
 __all__ = ["Profile", "ISOTROPIC", "COSINE", "TABLE", "resolve_profile", "direction_angles", "world_to_local"]
 
-_FILE_CACHE: dict[tuple[Path, int], Profile] = {}
+# a file replaced in place (same path, new size or mtime) is read again
+_FILE_CACHE: dict[tuple[Path, int, int, int], Profile] = {}
 
 
 def resolve_profile(spec: str, base: Path, where: str | Path = "profile", line: int | None = None) -> Profile:
@@ -33,16 +36,21 @@ def resolve_profile(spec: str, base: Path, where: str | Path = "profile", line: 
             raise NightbakeError(f"profile {spec!r}: cosine:N needs 0 ≤ N ≤ 10000", where, line)
         return cosine(n)
     name, _, set_no = s.partition("#")
-    path = (base / name).resolve()
-    if path.suffix.lower() not in (".ies", ".ldt"):
+    if Path(name).suffix.lower() not in (".ies", ".ldt"):
         raise NightbakeError(f"profile {spec!r}: expected isotropic, cosine:N or an .ies/.ldt file", where, line)
-    if not path.is_file():
-        raise NightbakeError(f"profile {spec!r}: no such file {path}", where, line)
+    try:
+        path = check_file(base / name, where, line)
+    except NightbakeError as e:
+        raise NightbakeError(f"profile {spec!r}: {e.message}", where, line) from None
     if set_no and (not set_no.isdigit() or int(set_no) < 1 or path.suffix.lower() != ".ldt"):
         raise NightbakeError(f"profile {spec!r}: '#N' picks lamp set N ≥ 1 of an .ldt file", where, line)
-    key = (path, int(set_no or 1))
+    st = path.stat()
+    key = (path, int(set_no or 1), st.st_size, st.st_mtime_ns)
     if key not in _FILE_CACHE:
-        _FILE_CACHE[key] = load_file(path, key[1])
+        try:
+            _FILE_CACHE[key] = load_file(path, key[1])
+        except LampSetError as e:
+            raise NightbakeError(f"profile {spec!r}: {e.message} ({path.name})", where, line) from None
     return _FILE_CACHE[key]
 
 

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.core.atlas import AtlasSet
 from nightbake.device.runtime import Deferred, runtime
 from nightbake.device.facades import FacadeTexels
@@ -305,6 +306,7 @@ class PhotonTracer:
         computes the one before."""
         per_group = self.lamps_per_group()
         s = self.s
+        self.check(len(lamps), min(per_group, len(lamps)))
         self.masks.prefetch(np.rint(s.slot_origin(lamps.position[:, :2]) / s.floor_texel_m).astype(np.int64),
                             s.slot_side)
         pending = None
@@ -318,6 +320,19 @@ class PhotonTracer:
             pending = job
             if job is None:
                 break
+
+    def check(self, n_lamps: int, group: int) -> None:
+        """Refuse a trace whose slots cannot be held or indexed, or whose rays would take days."""
+        s, side = self.s, self.s.slot_side
+        photons = s.photons * (1 + s.diffuse_bounces) if self.traces_photons else 0
+        facades = group * self.atlases.n_texels * 12 if self.traces_photons else 0  # sums (int64) and maps
+        budget.require(group * side**2, "floor-slot texels", f"[photons] floor_texel_m = {s.floor_texel_m:g} "
+                       f"(slots of {side}² texels to reach [aerial] r_max_m = {s.r_max_m:g}, {group} lamps at a time)",
+                       budget.BYTES_PER_SLOT_TEXEL + facades / max(group * side**2, 1),
+                       "raise [photons] floor_texel_m or lower [aerial] r_max_m")
+        budget.require(n_lamps * (photons + side**2 * (s.gather_samples + s.gather_edge)), "rays",
+                       f"[photons] per_lamp = {s.photons} and the slots of {side}² texels for {n_lamps} lamps", 0,
+                       "lower [photons] per_lamp or raise [photons] floor_texel_m", limit=budget.MAX_RAYS)
 
     def _start_group(self, lamps: Lamps) -> tuple:
         """Queue a group's work: the gathers run on the device behind whatever is queued (the host goes
