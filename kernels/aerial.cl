@@ -4,15 +4,12 @@
  * with i in cd/lm (profile_intensity) and h the lamp height. A work-item owns a strip
  * of STRIP texels in one row and gathers the lamps binned near its tile: no atomics
  * and a fixed summation order, so the map is deterministic. Lamps are sorted
- * row-major into bins of TILE x TILE texels; bin (bx, by) is tile (bx - reach,
+ * row-major into bins of AERIAL_TILE x AERIAL_TILE texels; bin (bx, by) is tile (bx - reach,
  * by - reach) of the map, so lamps outside the map have bins too.
  */
 #include "nightbake.h"
 
-#ifndef TILE
-#define TILE 16
-#endif
-#define STRIP TILE
+#define STRIP AERIAL_TILE
 
 /* KIND (compile time) is the profile kind of every lamp in a launch: with it fixed, the
  * strip loop has no branches the compiler cannot flatten */
@@ -33,7 +30,7 @@ __kernel void aerial(int width, int height, float x0, float y0, int col0, int ro
     int strip = get_global_id(0), gy = get_global_id(1);
     int gx0 = strip * STRIP;
     if (gx0 >= width || gy >= height) return;
-    int tbx = gx0 / TILE + reach, tby = gy / TILE + reach;
+    int tbx = gx0 / AERIAL_TILE + reach, tby = gy / AERIAL_TILE + reach;
     /* texel centres from the whole map's origin: a window reproduces the same texels exactly */
     float py = y0 + ((row0 + gy) + 0.5f) * texel;
     float px0 = x0 + ((col0 + gx0) + 0.5f) * texel;
@@ -100,8 +97,8 @@ __kernel void aerial_facades(int n_blocks, __global const int4 *block, __global 
     long off = atlas_offset[at];
     float16 px, py, pz, nx, ny, nz;
     int16 valid = (int16)(0);
-    for (int k = 0; k < 16; ++k) {
-        int x = bk.z + (k & 3), y = bk.w + (k >> 2);
+    for (int k = 0; k < LANES; ++k) {
+        int x = bk.z + k % BLOCK, y = bk.w + k / BLOCK;
         int o = x < rx + rw && y < ry + rh ? owner[off + (long)y * W + x] : -1;
         bool ok = o >= 0 && chart[off + (long)y * W + x] == c && as_int(tri_normal[o].w) != MAT_GLASS;
         o = ok ? o : 0;
@@ -117,8 +114,8 @@ __kernel void aerial_facades(int n_blocks, __global const int4 *block, __global 
     for (int i = lamp_start[b]; i < lamp_start[b + 1]; ++i)
         e += direct16(lamp_list[i], px, py, pz, nx, ny, nz, r_max * r_max, valid, lamp_pos, lamp_rot, lamp_prof,
                       prof_head, prof_param, prof_data);
-    for (int k = 0; k < 16; ++k) {
-        int x = bk.z + (k & 3), y = bk.w + (k >> 2);
+    for (int k = 0; k < LANES; ++k) {
+        int x = bk.z + k % BLOCK, y = bk.w + k / BLOCK;
         if (valid[k]) out[off + (long)y * W + x] = e[k];
     }
 }

@@ -24,13 +24,12 @@
 #define LAMP_PASS lamp_pos, lamp_rot, lamp_prof, prof_head, prof_param, prof_data
 #define BVH_ARGS __global const float4 *nodes, __global const float4 *tris, int n_nodes
 /* floor slots: slot l covers the global floor texels [origin.x, origin.x + side) × [origin.y, ...), texel
- * (a, b) spanning [a t, (a + 1) t) × [b t, (b + 1) t); state and shadow polygons per slot (see gather_floor) */
-#define FLOOR_ARGS int n_slots, int side, float texel, float r_max, __global const int2 *slot_origin, \
-                   __global const float4 *tri_normal, float z_top, __global const uchar *state, int raster, \
-                   __global const float4 *poly_edges, __global const int *tile_start, __global const int *tile_poly, \
-                   int tiles_x
-#define FLOOR_PASS n_slots, side, texel, r_max, slot_origin, tri_normal, z_top, state, raster, poly_edges, \
-                   tile_start, tile_poly, tiles_x
+ * (a, b) spanning [a t, (a + 1) t) × [b t, (b + 1) t); state and shadow polygons per slot (see gather_floor);
+ * the scalars in one struct (FloorSlots, nightbake/device/contract.py), the buffers beside it */
+#define FLOOR_ARGS FloorSlots fs, __global const int2 *slot_origin, __global const float4 *tri_normal, \
+                   __global const uchar *state, __global const float4 *poly_edges, __global const int *tile_start, \
+                   __global const int *tile_poly
+#define FLOOR_PASS fs, slot_origin, tri_normal, state, poly_edges, tile_start, tile_poly
 /* facade texels: atlases, owners, charts, and each triangle's vertices and UV → barycentric map */
 #define TEXEL_ARGS __global const float4 *tri_normal, __global const float4 *tri_vert, \
                    __global const float4 *tri_uv_inv, __global const int *atlas_w, __global const long *atlas_offset, \
@@ -39,7 +38,7 @@
 
 #define LANE_X (float16)(0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3)
 #define LANE_Y (float16)(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3)
-#define LANES (float16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
+#define LANE_ID (float16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
 
 /* Lanes whose texel a shadow edge crosses (some of its points lit, some dark) or whose texel (centre p)
  * lies within EDGE_NEAR texels (of size t) of the lamp at q, where the light changes too fast across a
@@ -75,24 +74,24 @@ inline float16 floor_light16(int l, float16 x, float16 y, int16 live, int16 besi
     const float16 zero = (float16)(0.0f), one = (float16)(1.0f);
     float4 q = lamp_pos[l];
     int2 org = slot_origin[l];
-    float16 px = ((float)org.x + x) * texel, py = ((float)org.y + y) * texel;
+    float16 px = ((float)org.x + x) * fs.texel, py = ((float)org.y + y) * fs.texel;
     int16 free = live;
     if (any(beside & live)) { /* beside a building: is the point inside it (a ray up meets a roof from below)? */
-        for (int k = 0; k < 16; ++k) {
+        for (int k = 0; k < LANES; ++k) {
             if (!(beside[k] && live[k])) continue;
-            Hit h = closest_hit(nodes, tris, n_nodes, (float3)(px[k], py[k], 1e-3f), (float3)(0.0f, 0.0f, 1.0f),
-                                0.0f, z_top + 1.0f);
+            Hit h = closest_hit(nodes, tris, n_nodes, (float3)(px[k], py[k], ABOVE_FLOOR), (float3)(0.0f, 0.0f, 1.0f),
+                                0.0f, fs.z_top + 1.0f);
             if (h.prim >= 0 && tri_normal[h.prim].z > 0.0f) free[k] = 0;
         }
     }
     *counts = free;
     float16 rx = px - q.x, ry = py - q.y;
-    int16 lit = free & islessequal(rx * rx + ry * ry, (float16)(r_max * r_max));
-    if (raster) { /* the shadow polygons first: no light to compute where the lamp is hidden */
+    int16 lit = free & islessequal(rx * rx + ry * ry, (float16)(fs.r_max * fs.r_max));
+    if (fs.raster) { /* the shadow polygons first: no light to compute where the lamp is hidden */
         *dark = shadowed16(x, y, tile_start[tile], tile_start[tile + 1], tile_poly, poly_edges, lit);
-        return direct16(l, px, py, zero, zero, zero, one, r_max * r_max, lit & ~*dark, LAMP_PASS);
+        return direct16(l, px, py, zero, zero, zero, one, fs.r_max * fs.r_max, lit & ~*dark, LAMP_PASS);
     }
-    float16 e = direct16(l, px, py, zero, zero, zero, one, r_max * r_max, lit, LAMP_PASS);
+    float16 e = direct16(l, px, py, zero, zero, zero, one, fs.r_max * fs.r_max, lit, LAMP_PASS);
     lit &= isgreater(e, zero);
     *dark = occluded16(nodes, tris, n_nodes, toward_lamp16(q, px, py, zero, zero, zero, one, 0.0f), lit);
     return select(zero, e, lit & ~*dark);
@@ -106,24 +105,24 @@ __kernel void gather_floor(FLOOR_ARGS, LAMP_ARGS, int n_samples, __global const 
                            BVH_ARGS, __global float *out, __global uchar *edge)
 {
     int bx = get_global_id(0), by = get_global_id(1), l = get_global_id(2);
-    if (4 * bx >= side || 4 * by >= side || l >= n_slots) return;
+    if (BLOCK * bx >= fs.side || BLOCK * by >= fs.side || l >= fs.n_slots) return;
     float4 q = lamp_pos[l];
     int2 org = slot_origin[l];
-    long base = (long)l * side * side;
+    long base = (long)l * fs.side * fs.side;
     /* the block's nearest point to the lamp: beyond the reach, it is dark */
-    float x0 = (org.x + 4 * bx) * texel, y0 = (org.y + 4 * by) * texel;
-    float cx = clamp(q.x, x0, x0 + 4 * texel) - q.x, cy = clamp(q.y, y0, y0 + 4 * texel) - q.y;
-    bool reach = cx * cx + cy * cy <= r_max * r_max;
+    float x0 = (org.x + BLOCK * bx) * fs.texel, y0 = (org.y + BLOCK * by) * fs.texel;
+    float cx = clamp(q.x, x0, x0 + BLOCK * fs.texel) - q.x, cy = clamp(q.y, y0, y0 + BLOCK * fs.texel) - q.y;
+    bool reach = cx * cx + cy * cy <= fs.r_max * fs.r_max;
     int16 valid = (int16)(0), beside = (int16)(0);
-    for (int k = 0; k < 16; ++k) {
-        int x = 4 * bx + (k & 3), y = 4 * by + (k >> 2);
-        uchar st = reach && x < side && y < side ? state[base + (long)y * side + x] : 1;
+    for (int k = 0; k < LANES; ++k) {
+        int x = BLOCK * bx + k % BLOCK, y = BLOCK * by + k / BLOCK;
+        uchar st = reach && x < fs.side && y < fs.side ? state[base + (long)y * fs.side + x] : 1;
         valid[k] = st != 1 ? -1 : 0;
         beside[k] = st == 2 ? -1 : 0;
     }
     const float16 zero = (float16)(0.0f), one = (float16)(1.0f);
-    float16 tx = (float)(4 * bx) + LANE_X, ty = (float)(4 * by) + LANE_Y;
-    int tile = l * tiles_x * tiles_x + (4 * by / SHADOW_TILE) * tiles_x + 4 * bx / SHADOW_TILE;
+    float16 tx = (float)(BLOCK * bx) + LANE_X, ty = (float)(BLOCK * by) + LANE_Y;
+    int tile = l * fs.tiles_x * fs.tiles_x + (BLOCK * by / SHADOW_TILE) * fs.tiles_x + BLOCK * bx / SHADOW_TILE;
     float16 acc = zero, counted = zero, lit = zero, dark = zero;
     for (int s = 0; s < n_samples && any(valid); ++s) {
         float2 f = pattern[s];
@@ -136,13 +135,13 @@ __kernel void gather_floor(FLOOR_ARGS, LAMP_ARGS, int n_samples, __global const 
         dark += select(zero, one, shadowed);
     }
     float16 value = select(zero, acc / fmax(counted, one), isgreater(counted, zero));
-    int16 fine = n_edge > 0 ? valid & uneven(lit, dark, q, ((float)org.x + tx + 0.5f) * texel,
-                                             ((float)org.y + ty + 0.5f) * texel, zero, texel) : (int16)(0);
-    for (int k = 0; k < 16; ++k) {
-        int x = 4 * bx + (k & 3), y = 4 * by + (k >> 2);
-        if (x < side && y < side) {
-            out[base + (long)y * side + x] = value[k];
-            edge[base + (long)y * side + x] = fine[k] ? 1 : 0;
+    int16 fine = n_edge > 0 ? valid & uneven(lit, dark, q, ((float)org.x + tx + 0.5f) * fs.texel,
+                                             ((float)org.y + ty + 0.5f) * fs.texel, zero, fs.texel) : (int16)(0);
+    for (int k = 0; k < LANES; ++k) {
+        int x = BLOCK * bx + k % BLOCK, y = BLOCK * by + k / BLOCK;
+        if (x < fs.side && y < fs.side) {
+            out[base + (long)y * fs.side + x] = value[k];
+            edge[base + (long)y * fs.side + x] = fine[k] ? 1 : 0;
         }
     }
 }
@@ -152,24 +151,24 @@ __kernel void gather_floor_edges(FLOOR_ARGS, LAMP_ARGS, int n_edge, __global con
                                  __global float *out, __global const uchar *edge)
 {
     int x = get_global_id(0), y = get_global_id(1), l = get_global_id(2);
-    if (x >= side || y >= side || l >= n_slots) return;
-    long t = ((long)l * side + y) * side + x;
+    if (x >= fs.side || y >= fs.side || l >= fs.n_slots) return;
+    long t = ((long)l * fs.side + y) * fs.side + x;
     if (!edge[t]) return;
     const float16 zero = (float16)(0.0f), one = (float16)(1.0f);
     int16 beside = (int16)(state[t] == 2 ? -1 : 0);
-    int tile = l * tiles_x * tiles_x + (y / SHADOW_TILE) * tiles_x + x / SHADOW_TILE;
+    int tile = l * fs.tiles_x * fs.tiles_x + (y / SHADOW_TILE) * fs.tiles_x + x / SHADOW_TILE;
     float acc = 0.0f, counted = 0.0f;
-    for (int s0 = 0; s0 < n_edge; s0 += 16) {
+    for (int s0 = 0; s0 < n_edge; s0 += LANES) {
         float16 fx, fy;
-        for (int k = 0; k < 16; ++k) {
+        for (int k = 0; k < LANES; ++k) {
             float2 f = edge_pattern[min(s0 + k, n_edge - 1)];
             fx[k] = f.x; fy[k] = f.y;
         }
-        int16 live = islessequal(LANES, (float16)(n_edge - 1 - s0));
+        int16 live = islessequal(LANE_ID, (float16)(n_edge - 1 - s0));
         int16 free, shadowed;
         float16 c = floor_light16(l, (float)x + fx, (float)y + fy, live, beside, tile, &free, &shadowed, FLOOR_PASS,
                                   LAMP_PASS, nodes, tris, n_nodes);
-        for (int k = 0; k < 16; ++k) { acc += free[k] ? c[k] : 0.0f; counted += free[k] ? 1.0f : 0.0f; }
+        for (int k = 0; k < LANES; ++k) { acc += free[k] ? c[k] : 0.0f; counted += free[k] ? 1.0f : 0.0f; }
     }
     out[t] = counted > 0.0f ? acc / counted : 0.0f;
 }
@@ -208,7 +207,8 @@ inline float16 facade_light16(int l, float16 px, float16 py, float16 pz, float16
 
 /* Facade texels: block b = (lamp slot, chart, x0, y0) covers atlas texels [x0, x0 + 4) × [y0, y0 + 4),
  * clipped to the chart's rectangle. A sub-texel point is placed on the texel owner's plane through its
- * UV map. Output out[16 b + k] (and its flag edge[16 b + k]), lane k = texel (x0 + k % 4, y0 + k / 4). */
+ * UV map. Output out[LANES b + k] (and its flag edge[LANES b + k]), lane k = texel
+ * (x0 + k % BLOCK, y0 + k / BLOCK). */
 __kernel void gather_facade(int n_blocks, __global const int4 *block, float r_max, float texel, LAMP_ARGS,
                             int n_samples, __global const float2 *pattern, int n_edge, BVH_ARGS, TEXEL_ARGS,
                             __global float *out, __global uchar *edge)
@@ -219,9 +219,9 @@ __kernel void gather_facade(int n_blocks, __global const int4 *block, float r_ma
     int l = bk.x;
     float16 p0x, p0y, p0z, ux, uy, uz, vx, vy, vz, nx, ny, nz;
     int16 valid;
-    for (int k = 0; k < 16; ++k) {
+    for (int k = 0; k < LANES; ++k) {
         float3 p0, u, v, n;
-        valid[k] = texel_frame(bk.y, bk.z + (k & 3), bk.w + (k >> 2), &p0, &u, &v, &n, TEXEL_PASS) ? -1 : 0;
+        valid[k] = texel_frame(bk.y, bk.z + k % BLOCK, bk.w + k / BLOCK, &p0, &u, &v, &n, TEXEL_PASS) ? -1 : 0;
         p0x[k] = p0.x; p0y[k] = p0.y; p0z[k] = p0.z; ux[k] = u.x; uy[k] = u.y; uz[k] = u.z;
         vx[k] = v.x; vy[k] = v.y; vz[k] = v.z; nx[k] = n.x; ny[k] = n.y; nz[k] = n.z;
     }
@@ -239,7 +239,7 @@ __kernel void gather_facade(int n_blocks, __global const int4 *block, float r_ma
     int16 fine = n_edge > 0 ? valid & uneven(lit, dark, lamp_pos[l], p0x + 0.5f * (ux + vx), p0y + 0.5f * (uy + vy),
                                              p0z + 0.5f * (uz + vz), texel) : (int16)(0);
     vstore16(acc * (1.0f / (float)n_samples), b, out);
-    for (int k = 0; k < 16; ++k) edge[16 * b + k] = fine[k] ? 1 : 0;
+    for (int k = 0; k < LANES; ++k) edge[LANES * b + k] = fine[k] ? 1 : 0;
 }
 
 /* The flagged facade texels again, with the finer pattern: one work-item a texel, its points as lanes. */
@@ -248,23 +248,23 @@ __kernel void gather_facade_edges(int n_blocks, __global const int4 *block, floa
                                   __global const uchar *edge)
 {
     int i = get_global_id(0);
-    if (i >= 16 * n_blocks || !edge[i]) return;
-    int4 bk = block[i / 16];
-    int k = i % 16;
+    if (i >= LANES * n_blocks || !edge[i]) return;
+    int4 bk = block[i / LANES];
+    int k = i % LANES;
     float3 p0, u, v, n;
-    texel_frame(bk.y, bk.z + (k & 3), bk.w + (k >> 2), &p0, &u, &v, &n, TEXEL_PASS);
+    texel_frame(bk.y, bk.z + k % BLOCK, bk.w + k / BLOCK, &p0, &u, &v, &n, TEXEL_PASS);
     float acc = 0.0f;
-    for (int s0 = 0; s0 < n_edge; s0 += 16) {
+    for (int s0 = 0; s0 < n_edge; s0 += LANES) {
         float16 fx, fy;
-        for (int j = 0; j < 16; ++j) {
+        for (int j = 0; j < LANES; ++j) {
             float2 f = edge_pattern[min(s0 + j, n_edge - 1)];
             fx[j] = f.x; fy[j] = f.y;
         }
-        int16 live = islessequal(LANES, (float16)(n_edge - 1 - s0)), shadowed;
+        int16 live = islessequal(LANE_ID, (float16)(n_edge - 1 - s0)), shadowed;
         float16 c = facade_light16(bk.x, p0.x + fx * u.x + fy * v.x, p0.y + fx * u.y + fy * v.y,
                                    p0.z + fx * u.z + fy * v.z, (float16)(n.x), (float16)(n.y), (float16)(n.z), live,
                                    r_max, &shadowed, LAMP_PASS, nodes, tris, n_nodes);
-        for (int j = 0; j < 16; ++j) acc += live[j] ? c[j] : 0.0f;
+        for (int j = 0; j < LANES; ++j) acc += live[j] ? c[j] : 0.0f;
     }
     out[i] = acc / (float)n_edge;
 }
@@ -279,9 +279,9 @@ __kernel void facade_block_bounds(int n_blocks, __global const int4 *block, TEXE
     int4 bk = block[b];
     float3 mn = (float3)(INFINITY), mx = (float3)(-INFINITY);
     int count = 0;
-    for (int k = 0; k < 16; ++k) {
+    for (int k = 0; k < LANES; ++k) {
         float3 p0, u, v, n;
-        if (!texel_frame(bk.y, bk.z + (k & 3), bk.w + (k >> 2), &p0, &u, &v, &n, TEXEL_PASS)) continue;
+        if (!texel_frame(bk.y, bk.z + k % BLOCK, bk.w + k / BLOCK, &p0, &u, &v, &n, TEXEL_PASS)) continue;
         float3 p = p0 + 0.5f * (u + v);
         mn = fmin(mn, p);
         mx = fmax(mx, p);

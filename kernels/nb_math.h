@@ -5,7 +5,7 @@
 inline NB_T __attribute__((overloadable)) nb_atan2(NB_T y, NB_T x) {
     /* Cephes atanf after reduction to [0, 1] and to |t| <= tan(pi/8) */
     NB_T ax = fabs(x), ay = fabs(y);
-    NB_T a = fmin(ax, ay) / fmax(fmax(ax, ay), (NB_T)(1e-37f));
+    NB_T a = fmin(ax, ay) / fmax(fmax(ax, ay), (NB_T)(ATAN_EPS));
     NB_IT big = isgreater(a, (NB_T)(0.41421356237f));
     NB_T t = select(a, (a - 1.0f) / (a + 1.0f), big);
     NB_T z = t * t;

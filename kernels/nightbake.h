@@ -3,36 +3,30 @@
  * Units: metres, local frame (world - scene origin), z up, floor z = 0.
  * BVH: 4-wide nodes of seven float4 each (nightbake/bvh.py, widen): rows 0-2 the four
  *   children's box minima (x, y, z), rows 3-5 their maxima, row 6 the children as int bits:
- *   a node index, or -1 - (first << 4 | count) for a leaf; empty slots have a point box at 1e30.
+ *   a node index, or -1 - (first << LEAF_BITS | count) for a leaf; empty slots have a point box at 1e30.
  * Triangle k (BVH order) = three float4 at tris[3k..3k+2]: v0, e1 = v1 - v0, e2 = v2 - v0;
  *   v0.w = as_float(original triangle index).
- * Profiles (see nightbake/photometry/profile.py, pack): ProfileHead per profile gives offsets
+ * Profiles (see nightbake/photometry/profile.py, pack): a ProfileHead per profile gives offsets
  *   into one float array: theta[nt], phi[np] (radians), candela[nt * np] (cd per lm, row-major),
  *   interval lookup tables for theta and phi, the cells' alias table (keep-probabilities,
  *   aliases), cos(theta)[nt] and the cells' probabilities[(nt-1) * (np-1)];
  *   param[p] = (cosine exponent, theta LUT bins per radian,
  *   phi LUT bins per radian, 0).
+ * Constants (PRIM_*, MAT_*, KIND_*, tolerances, sizes) and structs (ProfileHead, PhotonScene,
+ *   FloorSlots) are not defined here: every build gets them from nightbake/device/contract.py.
  */
 #ifndef NIGHTBAKE_H
 #define NIGHTBAKE_H
 
-#define NB_PI 3.14159265358979323846f
-#define NB_INF INFINITY
-#define PRIM_SKY (-1)
-#define PRIM_FLOOR (-2)
-#define FLOOR_EPS 1e-4f
-#ifndef BVH_STACK
-#define BVH_STACK 192 /* up to three pushes per level of a tree at most 64 deep */
+#ifndef NB_CONTRACT
+#error "NB_CONTRACT is missing: build through nightbake.device.runtime, which passes nightbake/device/contract.py"
+#endif
+#if LANES != 16 || BLOCK * BLOCK != LANES
+#error "the kernels' packets and texel blocks are float16 vectors: contract.py must have LANES = BLOCK * BLOCK = 16"
 #endif
 
-#define KIND_ISOTROPIC 0
-#define KIND_COSINE 1
-#define KIND_TABLE 2
-
-#define MAT_WALL 0
-#define MAT_ROOF 1
-#define MAT_GLASS 2
-#define SHADOW_OFFSET 1e-3f /* m: shadow rays leave a surface this far along its normal */
+#define NB_PI 3.14159265358979323846f
+#define NB_INF INFINITY
 
 typedef struct {
     float t;
@@ -42,11 +36,11 @@ typedef struct {
 
 /* 1/d with zeros replaced by a huge finite value: slabs never see 0 * inf = NaN. */
 inline float3 safe_inv(float3 d) {
-    const float big = 1e30f;
+    const float big = HUGE;
     float3 r;
-    r.x = fabs(d.x) > 1e-30f ? 1.0f / d.x : copysign(big, d.x);
-    r.y = fabs(d.y) > 1e-30f ? 1.0f / d.y : copysign(big, d.y);
-    r.z = fabs(d.z) > 1e-30f ? 1.0f / d.z : copysign(big, d.z);
+    r.x = fabs(d.x) > TINY ? 1.0f / d.x : copysign(big, d.x);
+    r.y = fabs(d.y) > TINY ? 1.0f / d.y : copysign(big, d.y);
+    r.z = fabs(d.z) > TINY ? 1.0f / d.z : copysign(big, d.z);
     return r;
 }
 
@@ -55,14 +49,14 @@ inline bool ray_tri(float3 o, float3 d, float3 v0, float3 e1, float3 e2, float t
                     float *t, float *u, float *v) {
     float3 p = cross(d, e2);
     float det = dot(e1, p);
-    if (fabs(det) < 1e-20f) return false; /* parallel to the plane, or degenerate */
+    if (fabs(det) < DET_EPS) return false; /* parallel to the plane, or degenerate */
     float inv = 1.0f / det;
     float3 s = o - v0;
     float uu = dot(s, p) * inv;
-    if (uu < -1e-7f || uu > 1.0f + 1e-7f) return false;
+    if (uu < -BARY_EPS || uu > 1.0f + BARY_EPS) return false;
     float3 q = cross(s, e1);
     float vv = dot(d, q) * inv;
-    if (vv < -1e-7f || uu + vv > 1.0f + 1e-7f) return false;
+    if (vv < -BARY_EPS || uu + vv > 1.0f + BARY_EPS) return false;
     float tt = dot(e2, q) * inv;
     if (!(tt > tmin && tt < tmax)) return false;
     *t = tt; *u = uu; *v = vv;
@@ -91,8 +85,8 @@ inline Hit closest_hit(__global const float4 *nodes, __global const float4 *tris
         --sp;
         if (stack_t[sp] > h.t) continue;
         int ref = stack_ref[sp];
-        if (ref < 0) { /* a leaf: -1 - (first << 4 | count) */
-            int code = -1 - ref, first = code >> 4, count = code & 15;
+        if (ref < 0) { /* a leaf: -1 - (first << LEAF_BITS | count) */
+            int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
                 float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
                 float t, u, v;
@@ -145,18 +139,18 @@ inline int16 occluded16(__global const float4 *nodes, __global const float4 *tri
                         int16 active) {
     int16 blocked = (int16)(0);
     if (n_nodes == 0 || !any(active)) return blocked;
-    const float16 big = (float16)(1e30f);
-    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(1e-30f)));
-    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(1e-30f)));
-    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(1e-30f)));
+    const float16 big = (float16)(HUGE);
+    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(TINY)));
+    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(TINY)));
+    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(TINY)));
     int16 live = active;
     int stack[BVH_STACK];
     int sp = 0;
     stack[sp++] = 0;
     while (sp > 0) {
         int ref = stack[--sp];
-        if (ref < 0) { /* a leaf: -1 - (first << 4 | count) */
-            int code = -1 - ref, first = code >> 4, count = code & 15;
+        if (ref < 0) { /* a leaf: -1 - (first << LEAF_BITS | count) */
+            int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
                 float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
                 float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
@@ -168,8 +162,8 @@ inline int16 occluded16(__global const float4 *nodes, __global const float4 *tri
                 float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
                 float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
                 float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
-                int16 h = isgreater(fabs(det), (float16)(1e-20f)) & isgreaterequal(u, (float16)(-1e-7f))
-                          & isgreaterequal(v, (float16)(-1e-7f)) & islessequal(u + v, (float16)(1.0f + 1e-7f))
+                int16 h = isgreater(fabs(det), (float16)(DET_EPS)) & isgreaterequal(u, (float16)(-BARY_EPS))
+                          & isgreaterequal(v, (float16)(-BARY_EPS)) & islessequal(u + v, (float16)(1.0f + BARY_EPS))
                           & isgreater(t, (float16)(0.0f)) & isless(t, r.tmax);
                 blocked |= h & live;
                 live &= ~h;
@@ -211,10 +205,10 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
     h.t = select(h.t, tf, floor_hit);
     h.prim = select(h.prim, (int16)(PRIM_FLOOR), floor_hit);
     if (n_nodes == 0 || !any(active)) return h;
-    const float16 big = (float16)(1e30f);
-    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(1e-30f)));
-    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(1e-30f)));
-    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(1e-30f)));
+    const float16 big = (float16)(HUGE);
+    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(TINY)));
+    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(TINY)));
+    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(TINY)));
     int stack_ref[BVH_STACK];
     float stack_t[BVH_STACK];
     int sp = 0;
@@ -223,11 +217,11 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
         --sp;
         /* the farthest lane's current hit: nothing beyond it matters */
         float reach = -INFINITY;
-        for (int k = 0; k < 16; ++k) if (active[k]) reach = fmax(reach, h.t[k]);
+        for (int k = 0; k < LANES; ++k) if (active[k]) reach = fmax(reach, h.t[k]);
         if (stack_t[sp] > reach) continue;
         int ref = stack_ref[sp];
         if (ref < 0) {
-            int code = -1 - ref, first = code >> 4, count = code & 15;
+            int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
                 float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
                 float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
@@ -239,8 +233,8 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
                 float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
                 float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
                 float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
-                int16 hit = active & isgreater(fabs(det), (float16)(1e-20f)) & isgreaterequal(u, (float16)(-1e-7f))
-                            & isgreaterequal(v, (float16)(-1e-7f)) & islessequal(u + v, (float16)(1.0f + 1e-7f))
+                int16 hit = active & isgreater(fabs(det), (float16)(DET_EPS)) & isgreaterequal(u, (float16)(-BARY_EPS))
+                            & isgreaterequal(v, (float16)(-BARY_EPS)) & islessequal(u + v, (float16)(1.0f + BARY_EPS))
                             & isgreater(t, (float16)(0.0f)) & isless(t, h.t);
                 h.t = select(h.t, t, hit);
                 h.u = select(h.u, u, hit);
@@ -328,11 +322,6 @@ inline float2 nb_sincos(float x) {
 
 /* ----------------------------------------------------------------------------- photometry */
 
-typedef struct { /* offsets index prof_data; mirrors photometry/profile.py:pack */
-    int kind, nt, np, theta, phi, cd, lut_t, n_lut_t, lut_p, n_lut_p, alias_p, alias_i, cos_theta, cell_p, pad2,
-        pad3;
-} ProfileHead;
-
 /* interval i with a[i] <= x < a[i+1], clamped to [0, n-2]: a uniform-bin lookup table gives
  * i or i - 1 (its bins are no wider than the narrowest interval), one compare settles it */
 inline int lut_interval(__global const float *a, int n, __global const float *lut, int n_lut, float inv_bin,
@@ -360,7 +349,7 @@ inline float table_at(ProfileHead h, float4 q, __global const float *data, float
     int np = h.np;
     float a = mix(cd[i * np + j], cd[i * np + j + 1], fp);
     float b = mix(cd[(i + 1) * np + j], cd[(i + 1) * np + j + 1], fp);
-    float inside = (theta >= th[0] - 1e-6f) && (theta <= th[h.nt - 1] + 1e-6f);
+    float inside = (theta >= th[0] - THETA_SLACK) && (theta <= th[h.nt - 1] + THETA_SLACK);
     *ci = i; *cj = j;
     return inside * mix(a, b, ft);
 }
@@ -396,7 +385,7 @@ inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
     if (h.kind == KIND_COSINE) {
         float n = param[p].x;
         float16 c = -dlz * rsqrt(dlx * dlx + dly * dly + dlz * dlz);
-        float16 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float16)(1e-30f)), (float16)(n));
+        float16 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float16)(TINY)), (float16)(n));
         return select((float16)(0.0f), lobe, isgreater(c, (float16)(0.0f)));
     }
     float16 theta = nb_atan2(sqrt(dlx * dlx + dly * dly), -dlz);
@@ -404,7 +393,7 @@ inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
     phi = select(phi, phi + 2.0f * NB_PI, isless(phi, (float16)(0.0f)));
     float16 out = (float16)(0.0f);
     float4 q = param[p];
-    for (int k = 0; k < 16; ++k) { /* the table's cells: one lookup per lane */
+    for (int k = 0; k < LANES; ++k) { /* the table's cells: one lookup per lane */
         int i, j;
         if (want[k]) out[k] = table_at(h, q, data, theta[k], phi[k], &i, &j);
     }
@@ -440,10 +429,10 @@ inline Packet16 toward_lamp16(float4 q, float16 px, float16 py, float16 pz, floa
     Packet16 r;
     float16 wx = q.x - px, wy = q.y - py, wz = q.z - pz;
     float16 len = sqrt(wx * wx + wy * wy + wz * wz);
-    float16 inv = 1.0f / fmax(len, (float16)(1e-30f));
+    float16 inv = 1.0f / fmax(len, (float16)(TINY));
     r.ox = px + lift * nx; r.oy = py + lift * ny; r.oz = pz + lift * nz;
     r.dx = wx * inv; r.dy = wy * inv; r.dz = wz * inv;
-    r.tmax = len * (1.0f - 1e-6f);
+    r.tmax = len * (1.0f - LAMP_GAP);
     return r;
 }
 

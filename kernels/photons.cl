@@ -10,24 +10,13 @@
  *
  * Hit records: D = 1 + diffuse_bounces slots per photon; slot = (a, b, 0, energy)
  * with prim = PRIM_FLOOR (a, b = x, y) or a triangle index (a, b = barycentrics u, v),
- * PRIM_SKY for an unused slot. Ledger per photon (quanta): emitted, absorbed,
- * escaped, outside, bounced, stored, direct (first diffuse hits not stored because the gather
- * computes direct light); then the numbers of floor and facade records.
+ * PRIM_SKY for an unused slot. Ledger per photon (LEDGER of nightbake/device/contract.py, column
+ * L_<NAME>), in quanta: emitted, absorbed, escaped, outside, bounced, stored, direct (first diffuse
+ * hits not stored because the gather computes direct light); then the numbers of floor and facade
+ * records.
  */
 #include "nightbake.h"
 #include <pyopencl-random123/philox.cl>
-
-#define DEFENSIVE 0.01f
-#define LEDGER 9
-#define L_EMITTED 0
-#define L_ABSORBED 1
-#define L_ESCAPED 2
-#define L_OUTSIDE 3
-#define L_BOUNCED 4
-#define L_STORED 5
-#define L_DIRECT 6   /* first diffuse hits left to the gather (store_direct = 0) */
-#define L_N_FLOOR 7  /* counts, not energies */
-#define L_N_FACADE 8
 
 /* Work item i of a launch → (lamp slot, photon index) through the launch's chunk table:
  * chunk c covers items [start[c], start[c+1]) = photons info[c].y ... of lamp info[c].x. */
@@ -145,7 +134,7 @@ __kernel void emit(int n, int n_chunks, __global const int *chunk_start, __globa
 inline float reach_exit(float3 o, float3 d, float2 c, float r) {
     float2 p = o.xy - c, v = d.xy;
     float a = dot(v, v);
-    if (a < 1e-24f) return NB_INF;
+    if (a < VERTICAL_EPS2) return NB_INF;
     float b = dot(p, v), cc = dot(p, p) - r * r;
     float disc = b * b - a * cc;
     return disc <= 0.0f ? 0.0f : fmax((-b + sqrt(disc)) / a, 0.0f);
@@ -170,26 +159,23 @@ inline float3 cosine_around(float3 n, float u1, float u2) { /* cosine-weighted, 
 
 inline long quanta(float e, double inv_q) { return (long)rint((double)e * inv_q); }
 
-#define SCENE_ARGS uint seed, float r_max, __global const float4 *nodes, __global const float4 *tris, int n_nodes, \
-                   __global const float4 *tri_normal, __global const float *albedo, float ax0, float ay0, \
-                   float atx, float aty, int aw, int ah, float floor_albedo, float facade_albedo, \
-                   float roof_albedo, float glass_ior, int specular_depth, int diffuse_bounces, \
-                   int store_direct
-#define SCENE_PASS seed, r_max, nodes, tris, n_nodes, tri_normal, albedo, ax0, ay0, atx, aty, aw, ah, floor_albedo, \
-                   facade_albedo, roof_albedo, glass_ior, specular_depth, diffuse_bounces, store_direct
+/* the scene's scalars in one struct (PhotonScene, nightbake/device/contract.py), its buffers beside it */
+#define SCENE_ARGS PhotonScene sc, __global const float4 *nodes, __global const float4 *tris, \
+                   __global const float4 *tri_normal, __global const float *albedo
+#define SCENE_PASS sc, nodes, tris, tri_normal, albedo
 
 /* Follow photon i (lamp l, index k) from o along d with energy w; writes its hit records and ledger. */
 inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, float2 centre, double inv_q,
                          __global const uint2 *lamp_key, SCENE_ARGS,
                          __global float4 *hit_a, __global int *hit_prim, __global long *ledger) {
-    const int D = 1 + diffuse_bounces;
-    long led[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    const int D = 1 + sc.diffuse_bounces;
+    long led[LEDGER] = {0};
     led[L_EMITTED] = quanta(w, inv_q);
     for (int s = 0; s < D; ++s) hit_prim[i * D + s] = PRIM_SKY;
     int rec = 0, spec = 0, bounce = 0;
     while (true) {
-        float t_exit = reach_exit(o, d, centre, r_max);
-        Hit h = closest_hit(nodes, tris, n_nodes, o, d, 0.0f, t_exit);
+        float t_exit = reach_exit(o, d, centre, sc.r_max);
+        Hit h = closest_hit(nodes, tris, sc.n_nodes, o, d, 0.0f, t_exit);
         if (h.prim == PRIM_SKY) { /* nothing within reach */
             led[d.z < 0.0f && t_exit < NB_INF ? L_OUTSIDE : L_ESCAPED] += quanta(w, inv_q);
             break;
@@ -202,8 +188,9 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
             n = (float3)(0.0f, 0.0f, 1.0f);
             mat = -1;
             hit_a[i * D + rec] = (float4)(p.x, p.y, 0.0f, w);
-            int ix = (int)floor((p.x - ax0) / atx), iy = (int)floor((p.y - ay0) / aty);
-            rho = (aw > 0 && ix >= 0 && iy >= 0 && ix < aw && iy < ah) ? albedo[iy * aw + ix] : floor_albedo;
+            int ix = (int)floor((p.x - sc.ax0) / sc.atx), iy = (int)floor((p.y - sc.ay0) / sc.aty);
+            rho = (sc.aw > 0 && ix >= 0 && iy >= 0 && ix < sc.aw && iy < sc.ah) ? albedo[iy * sc.aw + ix]
+                                                                            : sc.floor_albedo;
         } else {
             float4 nm = tri_normal[h.prim];
             n = nm.xyz;
@@ -213,25 +200,26 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
                 break;
             }
             if (mat == MAT_GLASS) {
-                float f = fresnel(dot(d, n), glass_ior);
+                float f = fresnel(dot(d, n), sc.glass_ior);
                 float kept = w * f;
                 led[L_ABSORBED] += quanta(w - kept, inv_q);
                 w = kept;
-                if (spec >= specular_depth) { led[L_ABSORBED] += quanta(w, inv_q); break; }
+                if (spec >= sc.specular_depth) { led[L_ABSORBED] += quanta(w, inv_q); break; }
                 d = d - 2.0f * dot(d, n) * n;
-                o = p + 1e-4f * n;
+                o = p + SPAWN_OFFSET * n;
                 ++spec;
                 continue;
             }
             hit_a[i * D + rec] = (float4)(h.u, h.v, 0.0f, w);
-            if (mat == MAT_ROOF && roof_albedo < 0.0f) {
-                int ix = (int)floor((p.x - ax0) / atx), iy = (int)floor((p.y - ay0) / aty);
-                rho = (aw > 0 && ix >= 0 && iy >= 0 && ix < aw && iy < ah) ? albedo[iy * aw + ix] : floor_albedo;
+            if (mat == MAT_ROOF && sc.roof_albedo < 0.0f) {
+                int ix = (int)floor((p.x - sc.ax0) / sc.atx), iy = (int)floor((p.y - sc.ay0) / sc.aty);
+                rho = (sc.aw > 0 && ix >= 0 && iy >= 0 && ix < sc.aw && iy < sc.ah) ? albedo[iy * sc.aw + ix]
+                                                                                : sc.floor_albedo;
             } else {
-                rho = mat == MAT_ROOF ? roof_albedo : facade_albedo;
+                rho = mat == MAT_ROOF ? sc.roof_albedo : sc.facade_albedo;
             }
         }
-        if (store_direct || spec > 0 || bounce > 0) {
+        if (sc.store_direct || spec > 0 || bounce > 0) {
             hit_prim[i * D + rec] = h.prim;
             led[L_STORED] += quanta(w, inv_q);
             led[h.prim == PRIM_FLOOR ? L_N_FLOOR : L_N_FACADE] += 1;
@@ -239,13 +227,13 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
         } else { /* direct light: the gather has it */
             led[L_DIRECT] += quanta(w, inv_q);
         }
-        if (bounce >= diffuse_bounces) break;
+        if (bounce >= sc.diffuse_bounces) break;
         /* diffuse bounce: Russian roulette on the reflectance keeps the energy of survivors */
-        float4 u = uniforms(seed, lamp_key[l], k, (uint)(1 + bounce));
+        float4 u = uniforms(sc.seed, lamp_key[l], k, (uint)(1 + bounce));
         if (u.z >= rho) break;
         led[L_BOUNCED] += quanta(w, inv_q);
         d = cosine_around(n, u.x, u.y);
-        o = p + 1e-4f * n;
+        o = p + SPAWN_OFFSET * n;
         ++bounce;
     }
     for (int c = 0; c < LEDGER; ++c) ledger[i * LEDGER + c] = led[c];
@@ -273,7 +261,7 @@ __kernel void emit_trace(int n, int n_chunks, __global const int *chunk_start, _
     if (i >= n) return;
     int2 id = photon_of(i, n_chunks, chunk_start, chunk_info);
     float4 o, d;
-    emit_photon(id.x, (uint)id.y, seed, LAMP_PASS, &o, &d);
+    emit_photon(id.x, (uint)id.y, sc.seed, LAMP_PASS, &o, &d);
     trace_photon(i, id.x, (uint)id.y, o.xyz, d.xyz, o.w, lamp_pos[id.x].xy, lamp_inv_q[id.x], lamp_key,
                  SCENE_PASS, hit_a, hit_prim, ledger);
 }
@@ -284,7 +272,7 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
 {
     int g = get_global_id(0);
     if (g >= n_groups) return;
-    long acc[LEDGER] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    long acc[LEDGER] = {0};
     for (int i = range[g].x; i < range[g].y; ++i)
         for (int c = 0; c < LEDGER; ++c) acc[c] += ledger[i * LEDGER + c];
     for (int c = 0; c < LEDGER; ++c) partial[g * LEDGER + c] = acc[c];
@@ -293,7 +281,8 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
 /* ------------------------------------------------------------------------------- floor
  * The floor texel grid is global: texel (i, j) has its centre at ((i + 0.5) t, (j + 0.5) t).
  * A floor hit is binned into the texel that holds it, with energy w / S; the spread pass then
- * gives every free texel u the sum of K(u - t) D_t over its footprint, K(d) = 1 - d²/r².
+ * gives every free texel u the sum of K(u - t) D_t over its footprint, K = splat_weight (from
+ * nightbake/device/contract.py): K(d) = max(0, 1 - d²/r²).
  * S_t = sum of K over the free texels around t, so each hit keeps exactly its energy on the
  * free floor (nothing leaks under the buildings); where no free texel is in reach (S = 0) the
  * texel keeps its own deposit. */
@@ -301,18 +290,18 @@ __kernel void reduce_ledger(int n_groups, __global const int2 *range, __global c
 /* 1 where the texel centre lies inside a building: the first surface straight above the floor is a
  * building's roof seen from below (a vertical ray would meet it from behind). Walls have no extent seen
  * from above; the other triangles over the region (region_tri[region_start[s] ..]) are tested in xy, the
- * lowest one above z = 1e-3 decides. One work-item: a 4 × 4 block of texels of a region. */
+ * lowest one above z = ABOVE_FLOOR decides. One work-item: a BLOCK × BLOCK block of texels of a region. */
 __kernel void floor_mask(int n_regions, int side, __global const int2 *region, float texel,
                          __global const int *region_start, __global const int *region_tri,
                          __global const float4 *tri_vert, __global const float4 *tri_normal, __global uchar *mask)
 {
     int bx = get_global_id(0), by = get_global_id(1), s = get_global_id(2);
-    if (4 * bx >= side || 4 * by >= side || n_regions <= s) return;
-    float x[16], y[16], zbest[16];
-    int up[16];
-    for (int k = 0; k < 16; ++k) {
-        x[k] = (region[s].x + 4 * bx + (k & 3) + 0.5f) * texel;
-        y[k] = (region[s].y + 4 * by + (k >> 2) + 0.5f) * texel;
+    if (BLOCK * bx >= side || BLOCK * by >= side || n_regions <= s) return;
+    float x[LANES], y[LANES], zbest[LANES];
+    int up[LANES];
+    for (int k = 0; k < LANES; ++k) {
+        x[k] = (region[s].x + BLOCK * bx + k % BLOCK + 0.5f) * texel;
+        y[k] = (region[s].y + BLOCK * by + k / BLOCK + 0.5f) * texel;
         zbest[k] = INFINITY;
         up[k] = 0;
     }
@@ -320,18 +309,18 @@ __kernel void floor_mask(int n_regions, int side, __global const int2 *region, f
         int t = region_tri[i];
         float3 v0 = tri_vert[3 * t].xyz, e1 = tri_vert[3 * t + 1].xyz, e2 = tri_vert[3 * t + 2].xyz;
         float det = e1.x * e2.y - e1.y * e2.x;
-        if (fabs(det) < 1e-12f) continue; /* vertical: no extent seen from above */
+        if (fabs(det) < XY_DET_EPS) continue; /* vertical: no extent seen from above */
         float inv = 1.0f / det, nz = tri_normal[t].z;
-        for (int k = 0; k < 16; ++k) {
+        for (int k = 0; k < LANES; ++k) {
             float px = x[k] - v0.x, py = y[k] - v0.y;
             float u = (px * e2.y - py * e2.x) * inv, v = (e1.x * py - e1.y * px) * inv;
-            if (u < -1e-7f || v < -1e-7f || u + v > 1.0f + 1e-7f) continue;
+            if (u < -BARY_EPS || v < -BARY_EPS || u + v > 1.0f + BARY_EPS) continue;
             float z = v0.z + u * e1.z + v * e2.z;
-            if (z > 1e-3f && z < zbest[k]) { zbest[k] = z; up[k] = nz > 0.0f; }
+            if (z > ABOVE_FLOOR && z < zbest[k]) { zbest[k] = z; up[k] = nz > 0.0f; }
         }
     }
-    for (int k = 0; k < 16; ++k) {
-        int gx = 4 * bx + (k & 3), gy = 4 * by + (k >> 2);
+    for (int k = 0; k < LANES; ++k) {
+        int gx = BLOCK * bx + k % BLOCK, gy = BLOCK * by + k / BLOCK;
         if (gx < side && gy < side) mask[((long)s * side + gy) * side + gx] = up[k];
     }
 }
@@ -347,7 +336,7 @@ __kernel void floor_normaliser(int n_regions, int side, int R, float kr2, __glob
     float sum = 0.0f;
     for (int dy = -R; dy <= R; ++dy)
         for (int dx = -R; dx <= R; ++dx) {
-            float k = fmax(0.0f, 1.0f - (dx * dx + dy * dy) * kr2);
+            float k = splat_weight(dx * dx + dy * dy, kr2);
             sum += m[(gy + R + dy) * side + gx + R + dx] ? 0.0f : k;
         }
     norm[((long)s * inner + gy) * inner + gx] = sum;
@@ -398,7 +387,7 @@ __kernel void spread_floor(int n_slots, int side, int R, float kr2, float inv_ar
             float dy2 = (float)((y - gy) * (y - gy));
             for (int x = max(gx - R, 0); x <= min(gx + R, side - 1); ++x) {
                 float dx = (float)(x - gx);
-                sum += fmax(0.0f, 1.0f - (dx * dx + dy2) * kr2) * row[x];
+                sum += splat_weight(dx * dx + dy2, kr2) * row[x];
             }
         }
     }
@@ -425,7 +414,7 @@ __kernel void facade_normaliser(long n_texels, __global const int *texel_atlas, 
     float sum = 0.0f;
     for (int v = max(y - R, 0); v <= min(y + R, H - 1); ++v)
         for (int u = max(x - R, 0); u <= min(x + R, W - 1); ++u) {
-            float k = fmax(0.0f, 1.0f - ((u - x) * (u - x) + (v - y) * (v - y)) * kr2);
+            float k = splat_weight((u - x) * (u - x) + (v - y) * (v - y), kr2);
             if (chart[atlas_offset[at] + (long)v * W + u] == c) sum += k;
         }
     norm[t] = sum;
@@ -472,7 +461,7 @@ __kernel void splat_facade(int n_rec, int D, int n_chunks, __global const int *c
     scale /= s;
     for (int y = max(cy - R, ry); y <= min(cy + R, ry + rh - 1); ++y)
         for (int x = max(cx - R, rx); x <= min(cx + R, rx + rw - 1); ++x) {
-            float k = fmax(0.0f, 1.0f - ((x - cx) * (x - cx) + (y - cy) * (y - cy)) * kr2);
+            float k = splat_weight((x - cx) * (x - cx) + (y - cy) * (y - cy), kr2);
             if (k > 0.0f && chart[off + (long)y * W + x] == c)
                 atom_add(&acc[start + (y - ry) * rw + (x - rx)], (long)rint(scale * k));
         }

@@ -14,42 +14,43 @@ __kernel void closest_hits(__global const float4 *nodes, __global const float4 *
     out[i] = (float4)(h.t, as_float(h.prim), h.u, h.v);
 }
 
-/* The same for coherent rays (neighbouring pixels): sixteen consecutive rays in one packet. */
+/* The same for coherent rays (neighbouring pixels): LANES consecutive rays in one packet. */
 __kernel void closest_hits16(__global const float4 *nodes, __global const float4 *tris, int n_nodes,
                              __global const float4 *origin, __global const float4 *dir, int n,
                              __global float4 *out)
 {
     int g = get_global_id(0);
-    if (16 * g >= n) return;
+    if (LANES * g >= n) return;
     Packet16 r;
     int16 active;
-    for (int k = 0; k < 16; ++k) {
-        int i = min(16 * g + k, n - 1);
+    for (int k = 0; k < LANES; ++k) {
+        int i = min(LANES * g + k, n - 1);
         float4 o = origin[i], d = dir[i];
         r.ox[k] = o.x; r.oy[k] = o.y; r.oz[k] = o.z; r.tmax[k] = o.w;
         r.dx[k] = d.x; r.dy[k] = d.y; r.dz[k] = d.z;
-        active[k] = 16 * g + k < n ? -1 : 0;
+        active[k] = LANES * g + k < n ? -1 : 0;
     }
     Hits16 h = closest16(nodes, tris, n_nodes, r, active);
-    for (int k = 0; k < 16 && 16 * g + k < n; ++k) out[16 * g + k] = (float4)(h.t[k], as_float(h.prim[k]), h.u[k], h.v[k]);
+    for (int k = 0; k < LANES && LANES * g + k < n; ++k)
+        out[LANES * g + k] = (float4)(h.t[k], as_float(h.prim[k]), h.u[k], h.v[k]);
 }
 
-/* Shadow rays: whether anything blocks each segment origin → origin + tmax · dir (sixteen consecutive
+/* Shadow rays: whether anything blocks each segment origin → origin + tmax · dir (LANES consecutive
  * rays, coherent, in one packet); out: 1 blocked, 0 free. */
 __kernel void any_hits16(__global const float4 *nodes, __global const float4 *tris, int n_nodes,
                          __global const float4 *origin, __global const float4 *dir, int n, __global uchar *out)
 {
     int g = get_global_id(0);
-    if (16 * g >= n) return;
+    if (LANES * g >= n) return;
     Packet16 r;
     int16 active;
-    for (int k = 0; k < 16; ++k) {
-        int i = min(16 * g + k, n - 1);
+    for (int k = 0; k < LANES; ++k) {
+        int i = min(LANES * g + k, n - 1);
         float4 o = origin[i], d = dir[i];
         r.ox[k] = o.x; r.oy[k] = o.y; r.oz[k] = o.z; r.tmax[k] = o.w;
         r.dx[k] = d.x; r.dy[k] = d.y; r.dz[k] = d.z;
-        active[k] = 16 * g + k < n ? -1 : 0;
+        active[k] = LANES * g + k < n ? -1 : 0;
     }
     int16 blocked = occluded16(nodes, tris, n_nodes, r, active);
-    for (int k = 0; k < 16 && 16 * g + k < n; ++k) out[16 * g + k] = blocked[k] ? 1 : 0;
+    for (int k = 0; k < LANES && LANES * g + k < n; ++k) out[LANES * g + k] = blocked[k] ? 1 : 0;
 }

@@ -11,6 +11,7 @@ from nightbake import pipeline
 from nightbake.stages.bake import aerial_map, lamp_illuminance
 from nightbake.config import load_scene
 from nightbake.stages.trace import gather_pattern
+from nightbake.tolerances import ABOVE_FLOOR
 
 from conftest import shared, write_scene
 
@@ -278,7 +279,7 @@ def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
     mask, _ = ws.tracer.masks.slot(-100, -60, side, normaliser=False)
     t = ws.trace_settings.floor_texel_m
     ix, iy = np.meshgrid(np.arange(side) - 100, np.arange(side) - 60)
-    o = np.stack([(ix.ravel() + 0.5) * t, (iy.ravel() + 0.5) * t, np.full(ix.size, 1e-3)], axis=1)
+    o = np.stack([(ix.ravel() + 0.5) * t, (iy.ravel() + 0.5) * t, np.full(ix.size, ABOVE_FLOOR)], axis=1)
     _, prim, _, _ = ws.device.closest_hits(o, np.tile([0.0, 0.0, 1.0], (len(o), 1)), np.float32(50.0))
     rays = ((prim >= 0) & (ws.prepared.buildings.normals[np.maximum(prim, 0), 2] > 0)).reshape(side, side)
     assert rays.sum() > 1000 and np.mean(mask.astype(bool) != rays) < 1e-3

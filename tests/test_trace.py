@@ -15,6 +15,8 @@ from nightbake.stages import trace
 from nightbake.stages.bake import lamp_illuminance
 from nightbake.config import load_scene
 from nightbake.core.geometry import GLASS
+from nightbake.device.contract import splat_weight
+from nightbake.tolerances import VERTICAL_EPS2
 
 from conftest import write_scene
 
@@ -31,7 +33,7 @@ def workspace(tmp_path, lamps, boxes=None, names=None, extra="", **overrides):
 def kernel_weights(settings):
     r = settings.splat_texels
     k = np.arange(-r, r + 1)
-    return np.maximum(0.0, 1.0 - (k[:, None] ** 2 + k[None, :] ** 2) * (settings.floor_texel_m / settings.splat_radius_m) ** 2)
+    return splat_weight(k[:, None] ** 2 + k[None, :] ** 2, (settings.floor_texel_m / settings.splat_radius_m) ** 2)
 
 
 def test_empty_floor_map_converges_to_the_aerial_pattern(tmp_path, sample_profile):
@@ -99,7 +101,7 @@ def reference_first_hits(tri, o, d, r_max, centre):
     a = (d[:, :2] ** 2).sum(1)
     b = (p[:, :2] * d[:, :2]).sum(1)
     c = (p[:, :2] ** 2).sum(1) - r_max**2
-    t_exit = np.where(a > 1e-24, (-b + np.sqrt(np.maximum(b * b - a * c, 0))) / np.maximum(a, 1e-300), np.inf)
+    t_exit = np.where(a > VERTICAL_EPS2, (-b + np.sqrt(np.maximum(b * b - a * c, 0))) / np.maximum(a, 1e-300), np.inf)
     t = np.minimum(t_bf, t_floor)
     kind = np.where(t > t_exit, -1, np.where(t_floor < t_bf, -2, idx))
     return kind, o + np.minimum(t, 1e9)[:, None] * d

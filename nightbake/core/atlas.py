@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings
+from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2
 
@@ -101,7 +102,7 @@ class AtlasSet:
             acc += np.where(good, wt * values[idx], 0.0)
             wsum += np.where(good, wt, 0.0)
         nearest = off + np.clip(np.round(fy), 0, h - 1).astype(np.int64) * w + np.clip(np.round(fx), 0, w - 1)
-        out[ok] = np.where(wsum > 1e-9, acc / np.maximum(wsum, 1e-12), values[nearest.astype(np.int64)])
+        out[ok] = np.where(wsum > WEIGHT_EPS, acc / np.maximum(wsum, DIV_EPS), values[nearest.astype(np.int64)])
         return out
 
 
@@ -149,7 +150,8 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
                                                b.triangles[:, 2] - b.triangles[:, 0]), axis=1)
     e1, e2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
     uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    texel_area = np.where(uv_area > 1e-9, world_area / np.maximum(uv_area, 1e-9), texel_m**2).astype(np.float32)
+    texel_area = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
+                          texel_m**2).astype(np.float32)
     owner = _rasterise(tri_uv, tri_atlas, widths_a, heights_a, offset)
     chart = np.where(owner >= 0, tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
     rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, chart, widths_a, heights_a, offset, chart_base)

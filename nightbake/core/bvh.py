@@ -14,10 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LEAF_SIZE = 4
+from nightbake.device.contract import BVH_DEPTH, LEAF_BITS
+
+LEAF_SIZE = 4     # at most 2^LEAF_BITS - 1
 SAH_BINS = 16     # centroid slabs the surface area heuristic weighs per node
 FAR = 1e30        # where empty 4-wide slots put their (point) boxes
-STACK_LIMIT = 64  # deepest binary tree the kernels' stack (BVH_STACK = 192) is sized for
 
 
 @dataclass(frozen=True)
@@ -53,14 +54,14 @@ def widen(tree: BVH) -> np.ndarray:
 
     Node k holds its up-to-four children as structure of arrays: rows 0-2 the box
     minima (x, y, z of the four children), rows 3-5 the maxima, row 6 the children as
-    int32 bits: an inner child's node index, or -1 - (first << 4 | count) for a leaf.
+    int32 bits: an inner child's node index, or -1 - (first << LEAF_BITS | count) for a leaf.
     Empty slots hold a point box far away (never hit). Each wide node takes the grandchildren
     of a binary inner node (the children themselves where they are leaves).
     """
     is_leaf = tree.count > 0
 
     def code(b: np.ndarray) -> np.ndarray:
-        return np.where(is_leaf[b], -1 - ((tree.child[b].astype(np.int64) << 4) | tree.count[b]), 0)
+        return np.where(is_leaf[b], -1 - ((tree.child[b].astype(np.int64) << LEAF_BITS) | tree.count[b]), 0)
 
     if is_leaf[0]:  # a single leaf: one wide node with one slot
         out = np.full((1, 7, 4), FAR, np.float32)
@@ -190,8 +191,8 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     child_all = child[:total].astype(np.int32)
     count_all = count[:total].astype(np.int32)
     lo, hi = _node_bounds(child_all, count_all, done[:, 0:3], done[:, 3:6], levels + [total])
-    if len(levels) > STACK_LIMIT:
-        raise RuntimeError(f"BVH depth {len(levels)} exceeds the kernel stack ({STACK_LIMIT})")
+    if len(levels) > BVH_DEPTH:
+        raise RuntimeError(f"BVH depth {len(levels)} exceeds the kernel stack ({BVH_DEPTH})")
     return BVH(lo, hi, child_all, count_all, np.ascontiguousarray(done[:, 9]).view(np.int32).copy(),
                depth=len(levels))
 

@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
+from nightbake.device.contract import MAT_GLASS as GLASS, MAT_ROOF as ROOF, MAT_UNDERSIDE as UNDERSIDE
+from nightbake.device.contract import MAT_WALL as WALL
 from nightbake.errors import NightbakeError
+from nightbake.tolerances import (COURTYARD_OVERLAP_M, COURTYARD_STEP_M, DIV_EPS, MIN_AREA_M2, REPEAT_DECIMALS,
+                                  TOUCH_M)
 
-WALL, ROOF, GLASS, UNDERSIDE = 0, 1, 2, 3
 EXTERIOR, INTERIOR = 0, 1
-MIN_AREA_M2 = 1e-8  # triangles smaller than this cannot be hit and are dropped
-TOUCH_M = 0.01      # footprints closer than this belong to the same block
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,7 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     dropped = int((~keep).sum())
     tri, n, area2, part = tri[keep], n[keep], area2[keep], part[keep]
     # a triangle given twice is one surface: light gathered on both copies would count it twice
-    r = np.round(tri, 5)
+    r = np.round(tri, REPEAT_DECIMALS)
     order = np.lexsort((r[..., 2], r[..., 1], r[..., 0]), axis=-1)  # corners in one order, whatever the winding
     _, first = np.unique(np.take_along_axis(r, order[..., None], axis=1).reshape(len(r), 9), axis=0,
                          return_index=True)
@@ -200,13 +201,13 @@ def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, bl
         courtyards = shapely.union_all(holes)
         sel = np.flatnonzero(vertical & (block == b))
         n_xy = normals[sel, :2]
-        n_xy = n_xy / np.maximum(np.linalg.norm(n_xy, axis=1, keepdims=True), 1e-12)
+        n_xy = n_xy / np.maximum(np.linalg.norm(n_xy, axis=1, keepdims=True), DIV_EPS)
         # the wall's footprint segment, a step outward: does it run along a courtyard?
         xy = tri[sel, :, :2]
         along = np.stack([-n_xy[:, 1], n_xy[:, 0]], axis=1)
         s_ = np.einsum("kvi,ki->kv", xy, along)
         ends = np.stack([xy[np.arange(len(sel)), s_.argmin(axis=1)], xy[np.arange(len(sel)), s_.argmax(axis=1)]], 1)
-        probe = shapely.linestrings(ends + 0.05 * n_xy[:, None, :])
-        runs = shapely.length(shapely.intersection(probe, courtyards)) > 1e-3
+        probe = shapely.linestrings(ends + COURTYARD_STEP_M * n_xy[:, None, :])
+        runs = shapely.length(shapely.intersection(probe, courtyards)) > COURTYARD_OVERLAP_M
         side[sel[runs]] = INTERIOR
     return side

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nightbake.tolerances import LATTICE_EPS, SNAP_EPS, TEXEL_REL_EPS
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -36,8 +38,8 @@ class Grid:
         y0 = math.floor(ymin / a) * a
         x1 = math.ceil(xmax / a) * a
         y1 = math.ceil(ymax / a) * a
-        return cls(x0, y0, texel, max(1, math.ceil((x1 - x0) / texel - 1e-9)),
-                   max(1, math.ceil((y1 - y0) / texel - 1e-9)))
+        return cls(x0, y0, texel, max(1, math.ceil((x1 - x0) / texel - SNAP_EPS)),
+                   max(1, math.ceil((y1 - y0) / texel - SNAP_EPS)))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -75,13 +77,13 @@ class Grid:
 
     def lattice_offset(self, other: Grid) -> tuple[int, int] | None:
         """(columns, rows) from ``other``'s corner to this grid's when both share the texel and its
-        lattice (to 1e-6 texel), else None."""
+        lattice (to LATTICE_EPS texel), else None."""
         t = other.texel
-        if abs(self.texel - t) > 1e-12 * t or self.texel_y != self.texel or other.texel_y != t:
+        if abs(self.texel - t) > TEXEL_REL_EPS * t or self.texel_y != self.texel or other.texel_y != t:
             return None
         fc, fr = (self.x0 - other.x0) / t, (self.y0 - other.y0) / t
         c, r = round(fc), round(fr)
-        return (c, r) if abs(fc - c) < 1e-6 and abs(fr - r) < 1e-6 else None
+        return (c, r) if abs(fc - c) < LATTICE_EPS and abs(fr - r) < LATTICE_EPS else None
 
     @classmethod
     def from_transform(cls, t: dict) -> Grid:

@@ -19,8 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TILE = 16        # texels along a tile side (a multiple of the kernels' 4 × 4 blocks)
-MAX_EDGES = 5    # a triangle clipped by two parallel planes keeps at most five sides
+from nightbake.device.contract import MAX_EDGES, SHADOW_TILE as TILE
+from nightbake.tolerances import EDGE_EPS, POLY_AREA_EPS, SHADOW_REL_FAR, SLAB_EPS
+
 CELL_M = 32.0    # cell of the triangle grid that finds the triangles near a lamp
 
 
@@ -98,11 +99,11 @@ def clip_slab(tri: np.ndarray, s: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
         out[:, 3 * e] = a
         ok[:, 3 * e] = (sa >= lo) & (sa <= hi)
         ds = sb - sa
-        safe = np.where(np.abs(ds) > 1e-300, ds, 1.0)
+        safe = np.where(np.abs(ds) > SLAB_EPS, ds, 1.0)
         cand = []
         for bound in (lo, hi):
             t = (bound - sa) / safe
-            cross = (np.abs(ds) > 1e-300) & (t > 0) & (t < 1)
+            cross = (np.abs(ds) > SLAB_EPS) & (t > 0) & (t < 1)
             cand.append((np.where(cross, t, 2.0), cross))
         (t1, c1), (t2, c2) = cand
         first = t1 <= t2
@@ -114,7 +115,7 @@ def clip_slab(tri: np.ndarray, s: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
 
 
 def shadow_polygons(tri: np.ndarray, lamp: np.ndarray, normal: np.ndarray, offset: np.ndarray,
-                    to_2d: np.ndarray, rel_far: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+                    to_2d: np.ndarray, rel_far: float = SHADOW_REL_FAR) -> tuple[np.ndarray, np.ndarray]:
     """Shadows of triangles from point lamps on planes, as half-planes in the planes' 2-D frames.
 
     Per pair k: triangle ``tri[k]`` (3, 3), lamp ``lamp[k]`` (3,), plane n·X = offset with unit
@@ -153,13 +154,13 @@ def shadow_polygons(tri: np.ndarray, lamp: np.ndarray, normal: np.ndarray, offse
     sign = np.where(area >= 0, 1.0, -1.0)[:, None]
     a, b = -(y1 - y0) * sign, (x1 - x0) * sign
     norm = np.hypot(a, b)
-    good = valid & (norm > 1e-12)
+    good = valid & (norm > EDGE_EPS)
     a, b = np.where(good, a / np.where(good, norm, 1), 0.0), np.where(good, b / np.where(good, norm, 1), 0.0)
     c = np.where(good, -(a * x0 + b * y0), 1.0)
     edges = np.stack([a, b, c, np.zeros_like(a)], axis=-1).astype(np.float32)
     pv = np.where(valid[..., None], p, np.nan)
     box = np.concatenate([np.nanmin(pv, axis=1), np.nanmax(pv, axis=1)], axis=1)
-    big = np.abs(area) > 1e-9
+    big = np.abs(area) > POLY_AREA_EPS
     return edges[big], box[big], idx[big]
 
 

@@ -15,11 +15,11 @@ from functools import cached_property
 import numpy as np
 
 from nightbake.core.atlas import AtlasSet
+from nightbake.device.contract import BLOCK
 from nightbake.device.runtime import runtime
 from nightbake.core.geometry import Buildings
 from nightbake.core.lamps import Lamps
-
-BLOCK = 4  # texels along a block side (the kernels' sixteen lanes)
+from nightbake.tolerances import UV_DET_EPS
 
 
 def ranks(sizes: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ def uv_inverse(a: AtlasSet) -> np.ndarray:
         uv = a.tri_uv.astype(np.float64)
         e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
         det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
-        ok = np.abs(det) > 1e-12
+        ok = np.abs(det) > UV_DET_EPS
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
         out[:n, 0] = np.stack([e2[:, 1] * inv, -e2[:, 0] * inv, -e1[:, 1] * inv, e1[:, 0] * inv], axis=1)
         out[:n, 1, :2] = uv[:, 0]

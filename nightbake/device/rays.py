@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from nightbake.core.bvh import BVH
+from nightbake.device.contract import LANES, PRIM_FLOOR, PRIM_SKY
 from nightbake.device.runtime import runtime
+from nightbake.tolerances import FLOOR_EPS
 
-PRIM_SKY, PRIM_FLOOR = -1, -2
-FLOOR_EPS = 1e-4  # the floor sits this far below z = 0 in the kernels: buildings' undersides win ties
+# the hit codes and the floor's offset, for the callers that read hits
+__all__ = ["BATCH", "FLOOR_EPS", "PRIM_FLOOR", "PRIM_SKY", "DeviceScene"]
 BATCH = 1 << 20
 
 
@@ -33,16 +35,16 @@ class DeviceScene:
 
         ``prim`` is the original triangle index, ``PRIM_FLOOR`` for the floor z = 0 or
         ``PRIM_SKY`` when nothing is hit before ``tmax``. ``coherent`` rays (neighbours in the
-        array travel alike: a camera's pixels in tiles) are traced sixteen to a packet.
+        array travel alike: a camera's pixels in tiles) are traced LANES to a packet.
         """
-        name, per = ("closest_hits16", 16) if coherent else ("closest_hits", 1)
+        name, per = ("closest_hits16", LANES) if coherent else ("closest_hits", 1)
         out = self._run(name, per, origin, direction, tmax, (4,), np.float32)
         return out[:, 0], out[:, 1].view(np.int32), out[:, 2], out[:, 3]
 
     def occluded(self, origin: np.ndarray, direction: np.ndarray, tmax: np.ndarray | float) -> np.ndarray:
         """(n,) bool: whether a triangle lies on each segment origin + t · direction, 0 < t < tmax
-        (shadow rays, coherent: sixteen neighbours to a packet). The floor blocks nothing."""
-        return self._run("any_hits16", 16, origin, direction, tmax, (), np.uint8).astype(bool)
+        (shadow rays, coherent: LANES neighbours to a packet). The floor blocks nothing."""
+        return self._run("any_hits16", LANES, origin, direction, tmax, (), np.uint8).astype(bool)
 
     def _run(self, name: str, per: int, origin, direction, tmax, shape: tuple, dtype) -> np.ndarray:
         n = len(origin)

@@ -2,7 +2,10 @@
 
 Kernels live in ``kernels/*.cl`` beside a shared header ``nightbake.h``; this
 module is the one place that knows where they are (source checkout or
-installed package). The device is PoCL's CPU device unless
+installed package). Every build gets the host-kernel contract
+(nightbake/device/contract.py): its constants as ``-D`` defines, its structs
+declared ahead of the source. What the compiler says about a build comes back
+as a :class:`KernelBuildWarning`. The device is PoCL's CPU device unless
 ``NIGHTBAKE_CL_DEVICE`` names another (a substring of the device name).
 """
 
@@ -11,11 +14,12 @@ from __future__ import annotations
 import os
 import warnings
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, cached_property
 from pathlib import Path
 
 import numpy as np
 
+from nightbake.device import contract
 from nightbake.errors import NightbakeError
 
 
@@ -37,6 +41,10 @@ class KernelBuildError(NightbakeError):
     """A kernel failed to compile; carries the options and the build log."""
 
 
+class KernelBuildWarning(UserWarning):
+    """The OpenCL compiler had something to say about a kernel that built."""
+
+
 @dataclass
 class CLRuntime:
     context: object
@@ -56,25 +64,51 @@ class CLRuntime:
 
     def program(self, name: str, defines: dict[str, int | float] | None = None):
         """Build ``kernels/<name>.cl`` once per set of defines and keep the program."""
+        key = (name, tuple(sorted((defines or {}).items())))
+        if key not in self._programs:
+            source = (kernel_dir() / f"{name}.cl").read_text(encoding="utf-8")
+            self._programs[key] = self.build(name, source, defines)
+        return self._programs[key]
+
+    def build(self, name: str, source: str, defines: dict[str, int | float] | None = None):
+        """Build OpenCL C ``source`` under the host-kernel contract: its structs declared ahead of the
+        source, its constants and ``defines`` as ``-D`` options. What the compiler says about a build
+        that succeeds comes back as a :class:`KernelBuildWarning` naming the program."""
         import pyopencl as cl
 
-        from nightbake.device.contract import defines as shared
+        merged = {**contract.defines(), **(defines or {})}
+        options = ["-I", str(kernel_dir()), "-I", str(Path(cl.__file__).parent / "cl"), "-cl-std=CL1.2"] \
+            + [f"-D{k}={contract.c_literal(v)}" for k, v in sorted(merged.items())]
+        # the source keeps its own file name and line numbers in the compiler's messages
+        text = self.preamble + f'#line 1 "{name}.cl"\n' + source
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", cl.CompilerWarning)  # pyopencl's notice of a log, shown below
+                program = cl.Program(self.context, text).build(options=options)
+        except cl.RuntimeError as e:
+            raise KernelBuildError(f"building {name}.cl with {' '.join(options)} failed:\n{e}",
+                                   kernel_dir() / f"{name}.cl") from None
+        log = program.get_build_info(self.device, cl.program_build_info.LOG).strip()
+        if log:
+            warnings.warn(f"{name}.cl: the OpenCL compiler says:\n{log}", KernelBuildWarning, stacklevel=2)
+        return program
 
-        defines = dict(sorted({**shared(), **(defines or {})}.items()))
-        key = (name, tuple(defines.items()))
-        if key not in self._programs:
-            src = (kernel_dir() / f"{name}.cl").read_text(encoding="utf-8")
-            import pyopencl
-            options = ["-I", str(kernel_dir()), "-I", str(Path(pyopencl.__file__).parent / "cl"),
-                       "-cl-std=CL1.2"] + [f"-D{k}={v}" for k, v in defines.items()]
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    self._programs[key] = cl.Program(self.context, src).build(options=options)
-            except cl.RuntimeError as e:
-                raise KernelBuildError(f"building {name}.cl with {' '.join(options)} failed:\n{e}",
-                                       kernel_dir() / f"{name}.cl") from None
-        return self._programs[key]
+    @cached_property
+    def preamble(self) -> str:
+        """What every source starts with: the C declarations of the contract's structs, made by pyopencl
+        from their dtypes with the layout the device gives them (a dtype that layout would pad is an
+        error: the dtype is the definition), and the splat kernel."""
+        from pyopencl.tools import get_or_register_dtype, match_dtype_to_c_struct
+
+        decls = []
+        for name, dtype in contract.STRUCTS.items():
+            matched, decl = match_dtype_to_c_struct(self.device, name, dtype, self.context)
+            if matched != dtype:
+                raise KernelBuildError(f"struct {name}: the device lays it out as {matched}, not as {dtype}; "
+                                       "add the padding to its dtype in nightbake/device/contract.py")
+            get_or_register_dtype(name, dtype)
+            decls.append(decl)
+        return "".join(decls) + contract.SPLAT_WEIGHT_C
 
     def launch(self, kernel, global_size: tuple[int, ...], *args, local: tuple[int, ...] | None = None) -> None:
         """Enqueue ``kernel`` over at least ``global_size`` work-items (kernels check their bounds).

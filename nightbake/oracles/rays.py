@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from nightbake.core.bvh import BVH
+from nightbake.tolerances import DET_EPS, TINY
 
 
 def closest_hit_reference(bvh: BVH, triangles: np.ndarray, o: np.ndarray, d: np.ndarray,
                           tmax: float = np.inf) -> tuple[float, int]:
     """Plain-python BVH traversal of one ray (tests): (t, triangle index or -1); floor not included."""
     tri = np.asarray(triangles, np.float64)
-    inv = 1.0 / np.where(np.abs(d) > 1e-30, d, 1e-30)
+    inv = 1.0 / np.where(np.abs(d) > TINY, d, TINY)
     best_t, best = tmax, -1
     stack = [0]
     while stack:
@@ -38,7 +39,7 @@ def ray_triangle(o: np.ndarray, d: np.ndarray, t: np.ndarray) -> float | None:
     e1, e2 = t[1] - t[0], t[2] - t[0]
     p = np.cross(d, e2)
     det = e1 @ p
-    if abs(det) < 1e-20:
+    if abs(det) < DET_EPS:
         return None
     s = o - t[0]
     u = (s @ p) / det
@@ -58,7 +59,7 @@ def brute_force_hits(triangles: np.ndarray, o: np.ndarray, d: np.ndarray) -> tup
     e1, e2 = (tri[:, 1] - tri[:, 0])[None], (tri[:, 2] - tri[:, 0])[None]
     p = np.cross(d, e2)
     det = (e1 * p).sum(-1)
-    ok = np.abs(det) > 1e-20
+    ok = np.abs(det) > DET_EPS
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
     s = o - tri[None, :, 0]
     u = (s * p).sum(-1) * inv

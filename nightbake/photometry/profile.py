@@ -25,10 +25,9 @@ from functools import cached_property
 
 import numpy as np
 
-ISOTROPIC, COSINE, TABLE = 0, 1, 2
-# share of emitted directions drawn uniformly over the sphere: the sampling pdf stays positive
-# everywhere, so estimates that divide by it (E[1/pdf] = 4π) have bounded variance
-DEFENSIVE = 0.01
+from nightbake.device.contract import DEFENSIVE, PROFILE_HEAD
+from nightbake.device.contract import KIND_COSINE as COSINE, KIND_ISOTROPIC as ISOTROPIC, KIND_TABLE as TABLE
+from nightbake.tolerances import PLANE_DECIMALS, PLANE_EPS_DEG, THETA_SLACK_F64
 
 
 @dataclass(frozen=True)
@@ -251,7 +250,7 @@ def _bilinear(th: np.ndarray, ph: np.ndarray, cd: np.ndarray, theta: np.ndarray,
     fp = np.clip((phi - ph[j]) / (ph[j + 1] - ph[j]), 0.0, 1.0)
     v = ((1 - ft) * ((1 - fp) * cd[i, j] + fp * cd[i, j + 1])
          + ft * ((1 - fp) * cd[i + 1, j] + fp * cd[i + 1, j + 1]))
-    inside = (theta >= th[0] - 1e-12) & (theta <= th[-1] + 1e-12)
+    inside = (theta >= th[0] - THETA_SLACK_F64) & (theta <= th[-1] + THETA_SLACK_F64)
     return np.where(inside, v, 0.0)
 
 
@@ -271,10 +270,10 @@ def unfold_planes(phi_deg: np.ndarray, candela: np.ndarray, symmetry: str) -> tu
         angles, cols = angles + [np.mod(-a, 360.0) for a in angles], cols + cols
     if symmetry in ("c90", "quadrant"):
         angles, cols = angles + [np.mod(180.0 - a, 360.0) for a in angles], cols + cols
-    a = np.round(np.array(angles), 9)
+    a = np.round(np.array(angles), PLANE_DECIMALS)
     order = np.lexsort((np.array(cols), a))
     a, c = a[order], np.array(cols)[order]
-    keep = np.concatenate([[True], np.diff(a) > 1e-7])
+    keep = np.concatenate([[True], np.diff(a) > PLANE_EPS_DEG])
     a, c = a[keep], c[keep]
     if a[0] != 0.0:
         raise ValueError(f"the C-planes do not unfold to one at 0° (first is {a[0]:g}°)")
@@ -304,9 +303,6 @@ def from_table(name: str, theta_deg: np.ndarray, phi_deg: np.ndarray, candela: n
     return Profile(TABLE, name, theta=theta, phi=phi, candela=cd / flux, meta=meta)
 
 
-HEAD_INTS = 16  # ProfileHead in kernels/nightbake.h
-
-
 LUT_MAX = 1 << 16
 
 
@@ -322,9 +318,10 @@ def _interval_lut(a: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Kernel layout of a list of profiles (``ProfileHead`` in kernels/nightbake.h).
+    """Kernel layout of a list of profiles.
 
-    Returns ``head`` (P, 16) int32 offsets and counts, ``param`` (P, 4) float32
+    Returns ``head`` (P,) ``PROFILE_HEAD`` (nightbake/device/contract.py): kind, counts and offsets
+    into ``data``; ``param`` (P, 4) float32
     (cosine exponent, θ-LUT bins per radian, φ-LUT bins per radian, 0) and
     ``data`` float32 holding, per table profile: θ, φ (radians), candela
     (cd/lm, nθ×nφ row-major), the θ and φ interval LUTs, the alias table
@@ -332,25 +329,28 @@ def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.
     cells' probabilities ((nθ-1)×(nφ-1)).
     """
     n = max(len(profiles), 1)
-    head = np.zeros((n, HEAD_INTS), np.int32)
+    head = np.zeros(n, PROFILE_HEAD)
     param = np.zeros((n, 4), np.float32)
     chunks: list[np.ndarray] = []
     offset = 0
     for p, prof in enumerate(profiles):
-        head[p, 0] = prof.kind
+        head["kind"][p] = prof.kind
         param[p, 0] = prof.exponent
         if prof.kind != TABLE:
             continue
         t = prof.table
         lut_t, inv_t = _interval_lut(prof.theta)
         lut_p, inv_p = _interval_lut(prof.phi)
-        parts = [prof.theta, prof.phi, prof.candela.ravel(), lut_t, lut_p, t.alias_prob, t.alias.astype(np.float64),
-                 np.cos(prof.theta), t.cell_prob.ravel()]
-        offs = offset + np.concatenate([[0], np.cumsum([len(x) for x in parts])])
-        head[p, 1:14] = (len(prof.theta), len(prof.phi), offs[0], offs[1], offs[2], offs[3], len(lut_t),
-                         offs[4], len(lut_p), offs[5], offs[6], offs[7], offs[8])
+        # each part of the data and the head's field that holds where it starts
+        parts = {"theta": prof.theta, "phi": prof.phi, "cd": prof.candela.ravel(), "lut_t": lut_t, "lut_p": lut_p,
+                 "alias_p": t.alias_prob, "alias_i": t.alias.astype(np.float64), "cos_theta": np.cos(prof.theta),
+                 "cell_p": t.cell_prob.ravel()}
+        offs = offset + np.concatenate([[0], np.cumsum([len(x) for x in parts.values()])])
+        sizes = {"nt": len(prof.theta), "np": len(prof.phi), "n_lut_t": len(lut_t), "n_lut_p": len(lut_p)}
+        for name, value in {**dict(zip(parts, offs)), **sizes}.items():
+            head[name][p] = value
         param[p, 1:3] = (inv_t, inv_p)
-        chunks += [x.astype(np.float32) for x in parts]
+        chunks += [x.astype(np.float32) for x in parts.values()]
         offset = int(offs[-1])
     data = np.concatenate(chunks) if chunks else np.zeros(1, np.float32)
     return head, param, data

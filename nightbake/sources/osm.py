@@ -25,6 +25,7 @@ import numpy as np
 from nightbake.config import scene_toml
 from nightbake.errors import NightbakeError
 from nightbake.core.imageio import atomic_path, write_png, write_text
+from nightbake.tolerances import TOUCH_M
 
 STOREY_M = 3.0
 DEFAULT_HEIGHT_M = 9.0     # a building with no height and no levels: three storeys
@@ -241,7 +242,7 @@ def building_solids(data: OsmData) -> tuple[list, int]:
 
 
 def block_groups(polys: list) -> np.ndarray:
-    """Block index of each footprint: footprints that touch (within 1 cm) form a block."""
+    """Block index of each footprint: footprints that touch (within TOUCH_M) form a block."""
     import shapely
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -249,7 +250,7 @@ def block_groups(polys: list) -> np.ndarray:
     if not polys:
         return np.zeros(0, np.int64)
     tree = shapely.STRtree(polys)
-    a, b = tree.query(polys, predicate="dwithin", distance=0.01)
+    a, b = tree.query(polys, predicate="dwithin", distance=TOUCH_M)
     return connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(polys),) * 2), directed=False)[1]
 
 

@@ -20,13 +20,14 @@ from collections.abc import Callable
 
 import numpy as np
 
+from nightbake.device.contract import AERIAL_TILE as TILE, BLOCK, LANES
 from nightbake.device.runtime import runtime
 from nightbake.device.facades import FacadeTexels
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import pack
 from nightbake.core.raster import Grid
+from nightbake.tolerances import MIN_LAMP_HEIGHT
 
-TILE = 16          # work-group side; lamps are binned in squares of TILE texels
 BAND_ROWS = 1024   # rows per kernel launch (progress, bounded launches); a multiple of TILE
 
 
@@ -86,7 +87,7 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
             bufs = [rt.to_device(a) for a in (bin_start.astype(np.int32), pos,
                                               lamps.rotation[idx].astype(np.float32).ravel(),
                                               lamps.profile_index[idx].astype(np.int32))]
-            kernel = rt.kernel("aerial", "aerial", {"TILE": TILE, "KIND": int(kind)})
+            kernel = rt.kernel("aerial", "aerial", {"KIND": int(kind)})
             kernel(rt.queue, (math.ceil(width / TILE), math.ceil(band / TILE) * TILE), (1, TILE),
                    np.int32(width), np.int32(band), np.float32(grid.x0), np.float32(grid.y0), np.int32(col0),
                    np.int32(row0), np.float32(grid.texel), np.float32(r_max), np.int32(bins_x), np.int32(bins_y),
@@ -146,9 +147,9 @@ def _texel_in_blocks(texels: FacadeTexels, rows: np.ndarray) -> np.ndarray:
     """(T,) bool: the texels of the given blocks that their chart owns."""
     a = texels.atlases
     blk = texels.blocks[0][rows]
-    k = np.repeat(np.arange(len(blk)), 16)
-    x = blk[k, 1] + np.tile(np.arange(16) % 4, len(blk))
-    y = blk[k, 2] + np.tile(np.arange(16) // 4, len(blk))
+    k = np.repeat(np.arange(len(blk)), LANES)
+    x = blk[k, 1] + np.tile(np.arange(LANES) % BLOCK, len(blk))
+    y = blk[k, 2] + np.tile(np.arange(LANES) // BLOCK, len(blk))
     at, rx, ry, rw, rh = (a.chart_rect[blk[k, 0], j].astype(np.int64) for j in range(5))
     ok = (x < rx + rw) & (y < ry + rh)
     t = a.offset[at[ok]] + y[ok] * a.width[at[ok]] + x[ok]
@@ -176,5 +177,5 @@ def facade_factor(z: np.ndarray, lamp_height: float) -> np.ndarray:
     Linear from 1 at the floor to 0 at twice the typical lamp height: walls
     are lit most near the lamps' level and fade above them.
     """
-    h = max(float(lamp_height), 1e-3)
+    h = max(float(lamp_height), MIN_LAMP_HEIGHT)
     return np.clip(1.0 - np.asarray(z, np.float64) / (2.0 * h), 0.0, 1.0)

@@ -17,6 +17,7 @@ import numpy as np
 
 from nightbake.errors import NightbakeError
 from nightbake.core.raster import Grid
+from nightbake.tolerances import SNAP_EPS
 
 SOURCES = ("aerial", "photons", "total")
 
@@ -49,7 +50,7 @@ def window_grid(window: tuple[float, float, float, float], texel: float, origin:
         raise NightbakeError(f"--window {window}: need finite xmin < xmax and ymin < ymax")
     if not (math.isfinite(texel) and texel > 0):
         raise NightbakeError(f"--texel {texel}: must be a positive number of metres")
-    w, h = math.ceil((xmax - xmin) / texel - 1e-9), math.ceil((ymax - ymin) / texel - 1e-9)
+    w, h = math.ceil((xmax - xmin) / texel - SNAP_EPS), math.ceil((ymax - ymin) / texel - SNAP_EPS)
     if w * h > 1 << 28:
         raise NightbakeError(f"--window at --texel {texel} is {w}×{h} texels; choose a coarser texel")
     return Grid(xmin - origin[0], ymin - origin[1], texel, w, h)

@@ -36,9 +36,11 @@ from nightbake.core.geometry import GLASS, Buildings
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
 from nightbake.core.raster import Grid
-from nightbake.core.shadows import MAX_EDGES, TILE as SHADOW_TILE, Receivers, TriangleGrid, bin_tiles, shadow_polygons
+from nightbake.core.shadows import Receivers, TriangleGrid, bin_tiles, shadow_polygons
+from nightbake.device.contract import (BLOCK, FLOOR_SLOTS, LANES, LEDGER, LEDGER_ENERGIES, MAX_EDGES, PHOTON_SCENE,
+                                       SHADOW_TILE, struct)
+from nightbake.tolerances import MIN_QUANTUM
 
-LEDGER = ("emitted", "absorbed", "escaped", "outside", "bounced", "stored", "direct")  # + 2 counts in the kernel
 LEDGER_GROUP = 4096      # photons per partial sum of the ledger on the device
 CHUNK = 1 << 20          # photons of one lamp traced together; fixed, so results never depend on it
 BATCH_PHOTONS = 1 << 21  # photons per kernel launch (several lamps share a launch)
@@ -228,7 +230,7 @@ class FloorMasks:
         start = np.concatenate([[0], np.cumsum([len(k) for k in near])]).astype(np.int32)
         tri = np.concatenate(near + [np.zeros(1, np.int64)]).astype(np.int32)
         mask = rt.empty((n, side, side), np.uint8)
-        blocks = -(-side // 4)
+        blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
                   rt.to_device(regions), np.float32(self.texel), rt.to_device(start), rt.to_device(tri),
                   self.tr.texels.bufs[0], self.tr.tri_normal, mask)
@@ -327,12 +329,13 @@ class PhotonTracer:
                            self.texels.chart_rect, norm]
         self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
         self.edge_pattern = rt.to_device(gather_pattern(max(settings.gather_edge, 1)))
-        if albedo is not None:
-            img, g = albedo
-            self.albedo = (rt.to_device(img.astype(np.float32)), g.x0, g.y0, g.texel, g.texel_y, g.width, g.height)
-        else:
-            self.albedo = (rt.to_device(np.zeros(1, np.float32)), 0.0, 0.0, 1.0, 1.0, 0, 0)
-        self.materials = (floor_albedo, facade_albedo, roof_albedo, glass_ior)
+        img, g = albedo if albedo is not None else (np.zeros(1), Grid(0.0, 0.0, 1.0, 0, 0))  # none: floor_albedo
+        self.albedo = rt.to_device(img.astype(np.float32))
+        # the fields of PhotonScene (nightbake/device/contract.py) but store_direct, which each launch sets
+        self.scene = dict(seed=settings.seed, r_max=settings.r_max_m, n_nodes=device.n_nodes, ax0=g.x0, ay0=g.y0,
+                          atx=g.texel, aty=g.texel_y, aw=g.width, ah=g.height, floor_albedo=floor_albedo,
+                          facade_albedo=facade_albedo, roof_albedo=roof_albedo, glass_ior=glass_ior,
+                          specular_depth=settings.specular_depth, diffuse_bounces=settings.diffuse_bounces)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
         self.masks = FloorMasks(self)
         self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
@@ -421,7 +424,7 @@ class PhotonTracer:
         floor = np.zeros((nl, side, side), np.float32)
         facades = [(np.zeros(0, np.int64), np.zeros(0, np.float32))] * nl  # per lamp: flat texels, lux
         gathered = np.zeros((nl, 2))
-        ledger = np.zeros((nl, len(LEDGER)))
+        ledger = np.zeros((nl, len(LEDGER_ENERGIES)))
         counts = np.zeros((nl, 2), np.int64)
         if gather is not None:
             floor += gather[0].result()
@@ -435,7 +438,7 @@ class PhotonTracer:
         for i, (idx, val) in enumerate(facades):
             grid = Grid(float(origin[i, 0]), float(origin[i, 1]), s.floor_texel_m, side, side)
             stats = {"estimator": s.direct, "photons": int(s.photons) if photons is not None else 0,
-                     **{name: float(v) for name, v in zip(LEDGER, ledger[i])},
+                     **{name: float(v) for name, v in zip(LEDGER_ENERGIES, ledger[i])},
                      "floor": float(floor[i].sum(dtype=np.float64) * area),
                      "facades": self.texels.flux(idx, val) if photons is not None else float(gathered[i, 1]),
                      "gathered_floor": float(gathered[i, 0]), "gathered_facades": float(gathered[i, 1]),
@@ -472,13 +475,13 @@ class PhotonTracer:
         poly = [np.zeros((1, MAX_EDGES, 4), np.float32), np.zeros(2, np.int32), np.zeros(1, np.int32)] \
             if shadows is None else [shadows.edges, shadows.tile_start, shadows.tile_poly]
         out, edge = rt.empty((nl, side, side), np.float32), rt.empty((nl, side, side), np.uint8)
-        floor_args = [np.int32(nl), np.int32(side), np.float32(s.floor_texel_m), np.float32(s.r_max_m),
-                      rt.to_device(slot_idx.astype(np.int32)), self.tri_normal, np.float32(self.z_top),
-                      rt.to_device(state), np.int32(raster), *(rt.to_device(a) for a in poly),
-                      np.int32(-(-side // SHADOW_TILE))]
+        slots = struct(FLOOR_SLOTS, n_slots=nl, side=side, texel=s.floor_texel_m, r_max=s.r_max_m, z_top=self.z_top,
+                       raster=raster, tiles_x=-(-side // SHADOW_TILE))
+        floor_args = [slots, rt.to_device(slot_idx.astype(np.int32)), self.tri_normal, rt.to_device(state),
+                      *(rt.to_device(a) for a in poly)]
         lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
         bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
-        blocks = -(-side // 4)
+        blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), *floor_args, *lamp_args,
                   np.int32(s.gather_samples), self.pattern, np.int32(s.gather_edge), *bvh, out, edge)
         if s.gather_edge:
@@ -494,7 +497,7 @@ class PhotonTracer:
         lamp = np.repeat(np.arange(len(lamps)), [len(r) for r in rows])
         blk = tx.blocks[0][np.concatenate(rows + [np.zeros(0, np.int64)])]
         n = len(blk)
-        out, edge = rt.empty((max(16 * n, 1),), np.float32), rt.empty((max(16 * n, 1),), np.uint8)
+        out, edge = rt.empty((max(LANES * n, 1),), np.float32), rt.empty((max(LANES * n, 1),), np.uint8)
         if n:
             blocks = rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32))
             lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
@@ -503,21 +506,21 @@ class PhotonTracer:
                       np.float32(s.facade_texel_m), *lamp_args, np.int32(s.gather_samples), self.pattern,
                       np.int32(s.gather_edge), *bvh, self.tri_normal, *tx.bufs, out, edge)
             if s.gather_edge:
-                rt.launch(rt.kernel("gather", "gather_facade_edges"), (16 * n,), np.int32(n), blocks,
+                rt.launch(rt.kernel("gather", "gather_facade_edges"), (LANES * n,), np.int32(n), blocks,
                           np.float32(s.r_max_m), *lamp_args, np.int32(s.gather_edge), self.edge_pattern, *bvh,
                           self.tri_normal, *tx.bufs, out, edge)
         idx = tx.block_texels(blk).ravel()
 
         def per_lamp(val: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-            lit = np.flatnonzero(val[:16 * n] > 0)  # only texels the chart owns carry light
-            cut = np.searchsorted(np.repeat(lamp, 16)[lit], np.arange(len(lamps) + 1))
+            lit = np.flatnonzero(val[:LANES * n] > 0)  # only texels the chart owns carry light
+            cut = np.searchsorted(np.repeat(lamp, LANES)[lit], np.arange(len(lamps) + 1))
             return [(idx[lit[cut[i]:cut[i + 1]]], val[lit[cut[i]:cut[i + 1]]]) for i in range(len(lamps))]
 
-        return rt.fetch(out, (max(16 * n, 1),), np.float32, per_lamp)
+        return rt.fetch(out, (max(LANES * n, 1),), np.float32, per_lamp)
 
     def _photons(self, lamps: Lamps, slot_idx: np.ndarray, layout: FacadeLayout, store_direct: bool):
         """Photon maps of the lamps: floor (n, side, side) and facades (layout.size,) float32 lux, the
-        ledger (n, len(LEDGER)) lm and the photons stored on floor and facades (n, 2)."""
+        ledger (n, len(LEDGER_ENERGIES)) lm and the photons stored on floor and facades (n, 2)."""
         rt, s, n_ph = self.rt, self.s, self.s.photons
         nl = len(lamps)
         D = 1 + s.diffuse_bounces
@@ -525,7 +528,7 @@ class PhotonTracer:
         floor_area = s.floor_texel_m**2
         facade_area = 0.5 * s.facade_texel_m**2  # xatlas charts stretch a little; stay on the safe side
         w_max = lamps.flux / n_ph * self.max_weight_ratio(lamps)
-        q = np.maximum(n_ph * D * w_max / min(floor_area, facade_area) / HEADROOM, 1e-300)
+        q = np.maximum(n_ph * D * w_max / min(floor_area, facade_area) / HEADROOM, MIN_QUANTUM)
         lamp_bufs, prof_bufs = self._lamp_args(lamps), self._profile_args(lamps)
         inv_q = rt.to_device((1.0 / q).astype(np.float64))
 
@@ -537,7 +540,7 @@ class PhotonTracer:
         floor_acc = rt.zeros((nl, side, side), np.int64)
         facade_acc = rt.zeros((max(layout.size, 1),), np.int64)
 
-        n_led = len(LEDGER) + 2
+        n_led = len(LEDGER)
         ledger_sum = np.zeros((nl, n_led), np.int64)
         k_trace = rt.kernel("photons", "emit_trace")
         k_bin, k_facade = rt.kernel("photons", "bin_floor"), rt.kernel("photons", "splat_facade")
@@ -586,8 +589,8 @@ class PhotonTracer:
                                              np.float32(1.0 / floor_area), mask, norm, energy, lux)
         floor_lux = rt.from_device(lux, (nl, side, side), np.float32)
         facade = rt.from_device(facade_acc, (max(layout.size, 1),), np.int64) * layout.lamp_of_texel(q)
-        return (floor_lux, facade.astype(np.float32), ledger_sum[:, :len(LEDGER)] * q[:, None],
-                ledger_sum[:, len(LEDGER):len(LEDGER) + 2])
+        n_e = len(LEDGER_ENERGIES)
+        return floor_lux, facade.astype(np.float32), ledger_sum[:, :n_e] * q[:, None], ledger_sum[:, n_e:]
 
     def _lamp_args(self, lamps: Lamps) -> list:
         """The lamp buffers of kernels/photons.cl: position and flux, rotation, profile, RNG key, 1/N."""
@@ -606,13 +609,8 @@ class PhotonTracer:
 
     def _scene_args(self, store_direct: bool = True) -> list:
         """SCENE_ARGS of kernels/photons.cl; ``store_direct`` off leaves first diffuse hits to the gather."""
-        s = self.s
-        alb, ax0, ay0, atx, aty, aw, ah = self.albedo
-        fa, fca, ra, ior = self.materials
-        return [np.uint32(s.seed), np.float32(s.r_max_m), self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes),
-                self.tri_normal, alb, np.float32(ax0), np.float32(ay0), np.float32(atx), np.float32(aty),
-                np.int32(aw), np.int32(ah), np.float32(fa), np.float32(fca), np.float32(ra), np.float32(ior),
-                np.int32(s.specular_depth), np.int32(s.diffuse_bounces), np.int32(store_direct)]
+        scene = struct(PHOTON_SCENE, **self.scene, store_direct=store_direct)
+        return [scene, self.dev.nodes, self.dev.tris, self.tri_normal, self.albedo]
 
     # ------------------------------------------------------------------ single steps (tests, checks)
     def emitted_rays(self, lamps: Lamps, lamp: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -638,12 +636,12 @@ class PhotonTracer:
         d4 = np.zeros((n, 4), np.float32)
         o4[:, :3], o4[:, 3], d4[:, :3] = origin, energy, direction
         hit_a, hit_prim = rt.empty((n * D, 4), np.float32), rt.empty((n * D,), np.int32)
-        ledger = rt.empty((n, len(LEDGER) + 2), np.int64)
-        q = max(float(np.abs(energy).max()) * D / HEADROOM * n, 1e-300)
+        ledger = rt.empty((n, len(LEDGER)), np.int64)
+        q = max(float(np.abs(energy).max()) * D / HEADROOM * n, MIN_QUANTUM)
         pos = np.array([[centre[0], centre[1], 0.0, 0.0]], np.float32)
         rt.launch(rt.kernel("photons", "trace"), (n,), np.int32(n), *self._single_chunk(), rt.to_device(o4), rt.to_device(d4),
             rt.to_device(pos), rt.to_device(np.array([1.0 / q])), rt.to_device(np.zeros((1, 2), np.uint32)),
             *self._scene_args(), hit_a, hit_prim, ledger)
-        led = rt.from_device(ledger, (n, len(LEDGER) + 2), np.int64).sum(axis=0)
+        led = rt.from_device(ledger, (n, len(LEDGER)), np.int64).sum(axis=0)
         return (rt.from_device(hit_a, (n, D, 4), np.float32), rt.from_device(hit_prim, (n, D), np.int32),
-                {name: float(v * q) for name, v in zip(LEDGER, led)})
+                {name: float(v * q) for name, v in zip(LEDGER_ENERGIES, led)})

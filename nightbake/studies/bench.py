@@ -17,6 +17,7 @@ import numpy as np
 
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
+from nightbake.tolerances import LAMP_GAP, TINY
 
 
 def _print(reporter: Callable[[str], None], row: list, widths: list[int]) -> None:
@@ -139,7 +140,7 @@ def embree_floor_bins(triangles: np.ndarray, o: np.ndarray, d: np.ndarray, w: np
     TriangleMesh(scene, triangles.astype(np.float32))
     t0 = time.perf_counter()
     res = scene.run(o.astype(np.float32), d.astype(np.float32), output=1)
-    t_floor = np.where(d[:, 2] < 0, -o[:, 2] / np.minimum(d[:, 2], -1e-30), np.inf)
+    t_floor = np.where(d[:, 2] < 0, -o[:, 2] / np.minimum(d[:, 2], -TINY), np.inf)
     floor = (res["geomID"] < 0) | (res["tfar"] > t_floor)
     floor &= np.isfinite(t_floor) & (t_floor * np.hypot(d[:, 0], d[:, 1]) <= r_max)
     p = o[floor, :2] + t_floor[floor, None] * d[floor, :2]
@@ -265,7 +266,7 @@ def embree_floor_gather(triangles: np.ndarray, lamps: Lamps, r_max: float, texel
         d = q - o
         length = np.linalg.norm(d, axis=1)
         d /= length[:, None]
-        hit = scene.run(o.astype(np.float32), d.astype(np.float32), dists=(length * (1 - 1e-6)).astype(np.float32),
+        hit = scene.run(o.astype(np.float32), d.astype(np.float32), dists=(length * (1 - LAMP_GAP)).astype(np.float32),
                         query="OCCLUDED")
         return len(px), float((e * (hit < 0)).sum() * texel * texel)
 
@@ -390,7 +391,7 @@ def bench_rays(say: Callable[[str], None] = print, quick: bool = False) -> list[
     pts = np.tile(pts, (reps, 1))
     wv = lamp - pts
     length = np.linalg.norm(wv, axis=1)
-    cases["shadow rays (any hit, packets)"] = (pts, wv / length[:, None], length * (1 - 1e-6), "any", True)
+    cases["shadow rays (any hit, packets)"] = (pts, wv / length[:, None], length * (1 - LAMP_GAP), "any", True)
     have_embree = _have_embree(say)
     scene = embree_scene(tri) if have_embree else None
     widths = [38, 10, 16, 16, 10]
