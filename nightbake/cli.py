@@ -58,6 +58,10 @@ def command(name: str | None = None) -> Callable:
                                            "picture")
                     err.print(f"[bold red]error:[/bold red] {escape(str(e))}", soft_wrap=True)
                     raise typer.Exit(e.exit_code) from None
+                except KeyboardInterrupt:  # every file is written under a temporary name: nothing is torn
+                    err.print("[bold red]interrupted:[/bold red] what was finished is kept; run the command "
+                              "again to go on", soft_wrap=True)
+                    raise typer.Exit(130) from None
                 finally:
                     _held.pop()
 

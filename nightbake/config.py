@@ -373,6 +373,13 @@ def _cross_checks(scene: Scene, file: Path, text: str) -> None:
     if scene.photons.splat_radius_m >= scene.aerial.r_max_m:
         raise NightbakeError("[photons] splat_radius_m must be smaller than [aerial] r_max_m", file,
                              _line_of(text, "photons", "splat_radius_m"))
+    from nightbake.photometry import resolve_profile
+
+    try:  # lamps with an empty profile cell use it: a bad one is this file's error, not the CSV's
+        resolve_profile(scene.lamps.default_profile, scene.lamps.file.parent)
+    except NightbakeError as e:
+        raise NightbakeError(f"[lamps] default_profile: {e.message}", file,
+                             _line_of(text, "lamps", "default_profile")) from None
 
 
 def _line_of(text: str, table: str | None, key: str | None) -> int | None:

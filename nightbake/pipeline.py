@@ -59,6 +59,7 @@ def run_preprocess(ws: Workspace) -> None:
                                   atlases=prepared.atlases.n_atlases, atlas_texels=prepared.atlases.n_texels,
                                   bvh_nodes=0 if prepared.bvh is None else prepared.bvh.n_nodes)
         ws.invalidate("prepared")
+        ws.prune_facades()
 
     def albedo() -> None:
         image, grid = preprocess.floor_reflectance(s)
@@ -115,9 +116,10 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
     cam = load_camera(camera_file, s.origin)
     camera_sha = ws.files.sha256(Path(camera_file), "camera")
     close = cam.position[2] < s.compose.close_height_m and not aerial_only
+    traced: list[str] = []
     if not aerial_only:
         if close and trace:
-            ws.light.ensure_traced(close_lamps(ws, cam))
+            traced = ws.light.ensure_traced(close_lamps(ws, cam))["traced_lamps"]
         else:
             ws.light.update()
     name = view_name(ws, cam, Path(camera_file), aerial_only)
@@ -153,7 +155,7 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
         m.views[name] = ViewRecord(ws.files.rel(Path(camera_file)), bool(close), sources, f"views/{name}.png")
 
     made = ws.run_product(f"view:{name}", key, names, render)
-    _record(ws, f"compose:{name}", made, t0)
+    _record(ws, f"compose:{name}", made or bool(traced), t0, traced_lamps=traced)
     return png
 
 

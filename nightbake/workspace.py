@@ -35,6 +35,7 @@ DEPENDS = {
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
 }
+FACADE_MAPS = ("L_facade", "L_facade_remaining", "I_facade")  # outputs NAME_A, one per facade atlas A
 STAGE_OF = {"prepared": "preprocess", "floor_albedo": "preprocess", "lamp_grid": "preprocess", "L": "bake",
             "L_facade": "bake"}  # and the light state's maps: improve
 
@@ -186,6 +187,16 @@ class Workspace:
 
     def facade_names(self, prefix: str) -> list[str]:
         return [f"{prefix}_{a}" for a in range(self.prepared.atlases.n_atlases)]
+
+    def prune_facades(self) -> None:
+        """Delete the facade maps of atlases the prepared geometry no longer has (a building removed):
+        they must not outlive it."""
+        n = self.prepared.atlases.n_atlases
+        for name in list(self.manifest.outputs):
+            prefix, _, k = name.rpartition("_")
+            if prefix in FACADE_MAPS and k.isdigit() and int(k) >= n:
+                self.manifest.output_path(name).unlink(missing_ok=True)
+                self.manifest.forget_output(name)
 
     def save_facades(self, prefix: str, folder: str, flat: np.ndarray, **info) -> None:
         """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr``."""

@@ -110,3 +110,14 @@ def cli(*args):
     from nightbake.cli import app
 
     return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def raw_exr(path: Path, a: np.ndarray) -> Path:
+    """Write (H, W, C) float32 pixels as an EXR as they are (non-finite included: a hostile input)."""
+    import OpenImageIO as oiio
+
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], oiio.FLOAT))
+    out.write_image(np.ascontiguousarray(a, np.float32))
+    out.close()
+    return path

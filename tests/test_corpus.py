@@ -24,7 +24,7 @@ import pytest
 from nightbake.config import TABLES
 from nightbake.photometry.write import street_luminaire_ies
 
-from conftest import cli, ldt_text, write_boxes, write_camera
+from conftest import cli, ldt_text, raw_exr, write_boxes, write_camera
 
 LAMPS = "id,x,y,z,flux_lm,profile\nL1,0,0,8,1000,isotropic\nL2,10,3,6,2000,street.ies\nL3,-8,-4,7,1500,lamp.ldt\n"
 TABLES_TEXT = {
@@ -288,7 +288,7 @@ def file_cases() -> list[Case]:
     for how, data in {"float EXR of NaN": np.full((4, 4, 3), np.nan, np.float32),
                       "float EXR of inf": np.full((4, 4, 3), np.inf, np.float32)}.items():
         def breaks(s, data=data):
-            _raw_exr(s / "ortho.exr", data)  # (nightbake's own writer refuses non-finite pixels)
+            raw_exr(s / "ortho.exr", data)  # (nightbake's own writer refuses non-finite pixels)
             key_set("floor", "orthophoto", '"ortho.exr"')(s)
         cases.append(Case(f"ortho: {how}", breaks, ("preprocess", "{s}"), "ortho.exr"))
     cases += [Case("ortho: PNG header claims 60000 × 60000", write("ortho.png", _png_header(60000, 60000)),
@@ -296,15 +296,6 @@ def file_cases() -> list[Case]:
               Case("night photo all dark", write("night.png", _png(np.zeros((16, 16, 3), np.uint8))), ("run", "{s}"),
                    "night.png")]
     return cases
-
-
-def _raw_exr(path: Path, a: np.ndarray) -> None:
-    import OpenImageIO as oiio
-
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], oiio.FLOAT))
-    out.write_image(a)
-    out.close()
 
 
 def _png(a: np.ndarray) -> bytes:

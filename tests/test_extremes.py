@@ -16,7 +16,7 @@ from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import cosine, isotropic
 from nightbake.core.raster import Grid
 
-from conftest import write_camera, write_scene
+from conftest import raw_exr, write_camera, write_scene
 
 BOX = [(4.0, -5.0, 12.0, 5.0, 10.0)]
 
@@ -263,7 +263,7 @@ def test_non_finite_input_is_a_clear_error(tmp_path):
                                        '[floor]\northophoto = "bad.exr"\nbounds = [0.0, 0.0, 1.0, 1.0]\n')
     bad = np.full((4, 4, 3), 0.5, np.float32)
     bad[2, 1, 0] = np.inf
-    write_exr(folder / "bad.exr", bad)
+    raw_exr(folder / "bad.exr", bad)
     ws = pipeline.Workspace(load_scene(folder), tmp_path / "o2")
     with pytest.raises(NightbakeError, match="row 2, column 1"):
         pipeline.run_preprocess(ws)

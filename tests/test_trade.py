@@ -43,3 +43,31 @@ def test_cells_ignore_buildings():
     a[:4, :4] = np.nan
     c = cells(a, 4)
     assert np.isnan(c[0, 0]) and (c[1] == 1).all()
+
+
+def test_study_scene_keeps_the_lamps_of_any_valid_csv(tmp_path):
+    """Columns in any order, quoted cells, profile files outside the CSV's folder."""
+    from nightbake.config import load_scene
+    from nightbake.core.lamps import load_lamps
+    from nightbake.photometry.write import street_luminaire_ies
+    from nightbake.studies.trade import study_scene
+
+    (tmp_path / "profiles").mkdir()
+    (tmp_path / "profiles" / "s.ies").write_text(street_luminaire_ies("S", 5000.0, 0.8))
+    scene_dir = tmp_path / "scene"
+    scene_dir.mkdir()
+    (scene_dir / "lamps.csv").write_text('flux_lm,"id",x,y,z,profile\n'
+                                         '5000,"A",0,0,8,../profiles/s.ies\n'
+                                         '"4000",B,10,0,8,isotropic\n'
+                                         '3000,"C, the corner",20,0,8,"../profiles/s.ies"\n')
+    (scene_dir / "scene.toml").write_text('[scene]\nname = "t"\norigin = [0.0, 0.0]\n[lamps]\nfile = "lamps.csv"\n')
+    user = load_scene(scene_dir)
+    study = load_scene(study_scene(user, ["A", "C, the corner"], tmp_path / "study"))
+    want = load_lamps(user.lamps.file, user.origin, user.lamps.default_profile)
+    got = load_lamps(study.lamps.file, study.origin, study.lamps.default_profile)
+    assert got.ids == ("A", "C, the corner")
+    keep = [want.index_of(i) for i in got.ids]
+    np.testing.assert_array_equal(got.position, want.position[keep])
+    np.testing.assert_array_equal(got.flux, want.flux[keep])
+    for a, b in zip(got.profile_index, want.profile_index[keep]):
+        assert got.profiles[a].meta.get("path") == want.profiles[b].meta.get("path") is not None

@@ -20,6 +20,7 @@ import numpy as np
 from nightbake.core import budget
 from nightbake.core.raster import Grid
 from nightbake.core.shadows import TriangleGrid
+from nightbake.device.contract import BLOCK
 from nightbake.device.facades import FacadeTexels
 from nightbake.device.runtime import runtime
 
@@ -64,7 +65,7 @@ class FloorMasks:
         start = np.concatenate([[0], np.cumsum([len(k) for k in near])]).astype(np.int32)
         tri = np.concatenate(near + [np.zeros(1, np.int64)]).astype(np.int32)
         mask = rt.empty((n, side, side), np.uint8)
-        blocks = -(-side // 4)
+        blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
                   rt.to_device(np.asarray(corners, np.int32)), np.float32(texel),
                   clt.make_float2(*origin), rt.to_device(start), rt.to_device(tri),

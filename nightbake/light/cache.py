@@ -134,6 +134,9 @@ class PhotonCache:
         if facade_pages is not None:
             for a in range(self.atlases.n_atlases):
                 write_exr(self.dir / f"facade_{a}.exr", self.atlases.image(facade_pages, a), attributes={"units": "lux"})
+            for p in self.dir.glob("facade_*.exr"):  # atlases the geometry no longer has
+                if not p.stem[7:].isdigit() or int(p.stem[7:]) >= self.atlases.n_atlases:
+                    p.unlink()
 
     # ------------------------------------------------------------------ internals
     def _page(self, page: int) -> np.ndarray:

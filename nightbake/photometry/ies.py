@@ -124,7 +124,8 @@ def read_ies(path: Path) -> Profile:
     neg = np.flatnonzero(cd < 0)
     if len(neg):
         raise NightbakeError(f"negative candela value {cd[neg[0]]:g}", path, cd_lines[neg[0]])
-    table = cd.reshape(int(n_h), int(n_v)).T * multiplier * factor  # (nθ, nφ_file)
+    with np.errstate(over="ignore"):  # an overflow to inf is refused with the table's other faults
+        table = cd.reshape(int(n_h), int(n_v)).T * multiplier * factor  # (nθ, nφ_file)
     phi, full = unfold_horizontal(h, table, path, h_lines[0])
     declared = None if lumens < 0 else float(n_lamps * lumens)
     meta = {"format": f"IES LM-63-{edition}", "path": str(path), "keywords": keywords,

@@ -133,7 +133,8 @@ def read_ldt(path: Path, lamp_set: int = 1) -> Profile:
     # the stored planes, by index into the C-angle list
     first = {0: 0, 1: 0, 2: 0, 3: 3 * mc // 4, 4: 0}[isym]
     plane_idx = (first + np.arange(stored)) % mc
-    table = values.reshape(stored, ng).T * (chosen["flux_lm"] / 1000.0) * conversion  # (nγ, planes)
+    with np.errstate(over="ignore"):  # an overflow to inf is refused with the table's other faults
+        table = values.reshape(stored, ng).T * (chosen["flux_lm"] / 1000.0) * conversion  # (nγ, planes)
     try:
         phi, full = unfold_planes(c_angles[plane_idx], table, SYMMETRY[isym])
     except ValueError as e:

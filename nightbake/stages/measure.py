@@ -18,6 +18,7 @@ import numpy as np
 from nightbake.core import budget
 from nightbake.errors import NightbakeError
 from nightbake.core.raster import Grid
+from nightbake.tolerances import SNAP_EPS
 
 SOURCES = ("aerial", "photons", "total")
 
@@ -53,7 +54,7 @@ def window_grid(window: tuple[float, float, float, float], texel: float, origin:
     w, h = (xmax - xmin) / texel, (ymax - ymin) / texel  # floats: the check comes before any integer
     budget.require(w * h, "texels", f"--window {' '.join(f'{v:g}' for v in window)} at --texel {texel:g}",
                    budget.BYTES_PER_WINDOW_TEXEL, "choose a coarser --texel or a smaller --window")
-    return Grid(xmin - origin[0], ymin - origin[1], texel, math.ceil(w - 1e-9), math.ceil(h - 1e-9))
+    return Grid(xmin - origin[0], ymin - origin[1], texel, math.ceil(w - SNAP_EPS), math.ceil(h - SNAP_EPS))
 
 
 def sample_floor_map(image: np.ndarray, map_grid: Grid, grid: Grid) -> np.ndarray:

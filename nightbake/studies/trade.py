@@ -152,14 +152,22 @@ def facade_nrmse(values: np.ndarray, ref: np.ndarray, visible: np.ndarray) -> fl
 
 def study_scene(scene: Scene, lamp_ids: list[str], folder: Path) -> Path:
     """The scene with only the studied lamps (absolute paths), so E_total is theirs alone."""
-    from nightbake.core.lamps import load_lamps
-
     folder = folder.resolve()
     folder.mkdir(parents=True, exist_ok=True)
-    src = scene.lamps.file.read_text(encoding="utf-8-sig").splitlines()
     keep = set(lamp_ids)
-    lines = [src[0]] + [ln for ln in src[1:] if ln.split(",")[0].strip() in keep]
-    (folder / "lamps.csv").write_text("\n".join(lines) + "\n")
+    with open(scene.lamps.file, encoding="utf-8-sig", newline="") as f:
+        reader = csv.DictReader(f)
+        header = [h.strip() for h in reader.fieldnames or []]
+        rows = [{k.strip(): v.strip() for k, v in r.items()} for r in reader]
+    rows = [r for r in rows if r.get("id") in keep]
+    for r in rows:  # profile files are relative to the CSV: make them absolute
+        name, sep, lamp_set = r.get("profile", "").partition("#")
+        if Path(name).suffix.lower() in (".ies", ".ldt"):
+            r["profile"] = str((scene.lamps.file.parent / name).resolve()) + sep + lamp_set
+    with atomic_path(folder / "lamps.csv") as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, header)
+        w.writeheader()
+        w.writerows(rows)
     params = scene.parameters()
     params["lamps"]["file"] = str(folder / "lamps.csv")
     params["compose"]["cameras"] = []
@@ -170,13 +178,6 @@ def study_scene(scene: Scene, lamp_ids: list[str], folder: Path) -> Path:
     spec = params["lamps"]["default_profile"]
     if (scene.root / spec).exists():
         params["lamps"]["default_profile"] = str((scene.root / spec).resolve())
-    # profile paths in the CSV are relative to it: copy the lamps' files beside it
-    lamps = load_lamps(scene.lamps.file, scene.origin, scene.lamps.default_profile)
-    for p in lamps.profiles:
-        if "path" in p.meta:
-            rel = Path(p.meta["path"]).relative_to(scene.lamps.file.parent)
-            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
-            (folder / rel).write_bytes(Path(p.meta["path"]).read_bytes())
     write_text(folder / "scene.toml", scene_toml(params))
     return folder / "scene.toml"
 

@@ -1,0 +1,208 @@
+"""Staleness: after each edit of a scene the outputs equal a fresh run's into an empty folder, and only
+the work that depends on the edit is redone (the manifest's stage records say which).
+
+The scene: lamps A (its own IES file), B and C (one shared IES file) among three buildings, one of them
+glass (so photons are traced besides the gathered direct light), and a far lamp D that no close camera
+needs; a close street camera and a high one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nightbake.core.imageio import read_exr, read_image
+from nightbake.photometry.write import street_luminaire_ies
+from nightbake.store.manifest import Manifest
+
+from conftest import cli, ies_text, write_camera, write_scene
+
+BOXES = [(4.0, 4.0, 10.0, 10.0, 12.0), (-10.0, 4.0, -4.0, 10.0, 9.0), (4.0, -14.0, 10.0, -8.0, 15.0)]
+NAMES = ["b/0", "b/1", "b/glass"]
+EXTRA = """[aerial]
+r_max_m = 20.0
+
+[photons]
+per_lamp = 20000
+
+[cache]
+capacity_lamps = 16
+
+[compose]
+cameras = ["street.json", "high.json"]
+"""
+
+
+def lamps(**a) -> list[dict]:
+    """A, B, C near the street camera, D far away; ``a`` overrides A's columns."""
+    rows = [dict(id="A", x=0.0, y=0.0, z=8.0, flux_lm=6000.0, profile="a.ies", dimming=1.0),
+            dict(id="B", x=12.0, y=0.0, z=8.0, flux_lm=5000.0, profile="shared.ies", dimming=1.0),
+            dict(id="C", x=-12.0, y=0.0, z=8.0, flux_lm=5000.0, profile="shared.ies", dimming=1.0),
+            dict(id="D", x=60.0, y=0.0, z=8.0, flux_lm=5000.0, profile="isotropic", dimming=1.0)]
+    rows[0].update(a)
+    return rows
+
+
+# A's profile, and the file that replaces it: another distribution (a change of lumens alone is a flux)
+A_IES = street_luminaire_ies("A", 6000.0, 0.85)
+A_IES_NEW = ies_text([0.0, 30.0, 60.0, 90.0], [0.0], [[900.0, 800.0, 300.0, 0.0]], lumens=3000.0)
+
+
+def make_scene(folder: Path, rows: list[dict], boxes=BOXES, names=NAMES, a_ies: str = A_IES) -> Path:
+    scene = write_scene(folder, rows, boxes=boxes, names=names, extra=EXTRA)
+    (folder / "a.ies").write_text(a_ies)
+    (folder / "shared.ies").write_text(street_luminaire_ies("SHARED", 5000.0, 0.8))
+    write_camera(folder / "street.json", position=[0, -15, 1.7], look_at=[0, 0, 2], width=48, height=32)
+    write_camera(folder / "high.json", position=[0, -60, 80], look_at=[0, 0, 0], width=48, height=32)
+    return scene
+
+
+def nightbake(*args) -> None:
+    r = cli(*args, "--quiet")
+    assert r.exit_code == 0, r.output
+
+
+def products(out: Path) -> dict[str, tuple[Path, str]]:
+    """Every output the manifest records: name → (path, sha256)."""
+    m = Manifest(out)
+    return {name: (m.output_path(name), rec.sha256) for name, rec in m.outputs.items()}
+
+
+def assert_same_outputs(out: Path, fresh: Path, rtol: float = 0.0) -> None:
+    """The outputs of ``out`` equal those of ``fresh``: byte for byte, or within ``rtol`` of the largest
+    value of each map (PNG views within one level)."""
+    a, b = products(out), products(fresh)
+    assert sorted(a) == sorted(b)
+    for name, (path, sha) in a.items():
+        if sha == b[name][1]:
+            continue
+        assert rtol > 0, f"{name}: {path.name} differs from a fresh run's"
+        if path.suffix == ".exr":
+            x, y = read_exr(path), read_exr(b[name][0])
+            scale = max(float(np.nanmax(np.abs(y))), 1e-30)
+            np.testing.assert_allclose(x, y, rtol=0, atol=rtol * scale, err_msg=name)
+        elif path.suffix == ".png":
+            d = np.rint(255 * np.abs(read_image(path) - read_image(b[name][0])))
+            assert d.max() <= 1, f"{name}: differs by {d.max()} levels"
+        else:
+            pytest.fail(f"{name}: {path.name} differs from a fresh run's")
+
+
+def fresh_run(scene: Path, tmp: Path, tag: str) -> Path:
+    out = tmp / f"fresh-{tag}"
+    nightbake("run", scene, "--out", out)
+    return out
+
+
+def stage(out: Path, name: str):
+    return Manifest(out).stages[name]
+
+
+def test_every_edit_gives_a_fresh_runs_outputs_and_redoes_only_its_work(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]  # D is far from the street
+
+    # one lamp's flux ×2: nothing preprocessed, nothing traced, A's cached maps rescaled
+    make_scene(folder, lamps(flux_lm=12000.0))
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").status == "skipped"
+    t = stage(out, "trace").detail
+    assert t["traced_lamps"] == [] and t["rescaled"] == 1
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "flux"))
+
+    # one lamp moved 5 m: the lamp grid is remade (not the geometry), only A is traced
+    make_scene(folder, lamps(flux_lm=12000.0, x=5.0))
+    nightbake("run", scene, "--out", out)
+    made = stage(out, "preprocess").detail["made"]
+    assert made == {"prepared": False, "lamp_grid": True}
+    assert stage(out, "trace").detail["traced_lamps"] == ["A"]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "moved"))
+
+    # A's profile file replaced in place: only A is traced
+    make_scene(folder, lamps(flux_lm=12000.0, x=5.0), a_ies=A_IES_NEW)
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").status == "skipped"
+    assert stage(out, "trace").detail["traced_lamps"] == ["A"]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "profile"))
+
+    # one building removed from the mesh: the geometry is remade and every close lamp traced again
+    make_scene(folder, lamps(flux_lm=12000.0, x=5.0), boxes=BOXES[::2], names=NAMES[::2], a_ies=A_IES_NEW)
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").detail["made"]["prepared"] is True
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "building"))
+
+    # a [photons] setting changed: every close lamp traced again, the geometry kept
+    scene.write_text(scene.read_text().replace("per_lamp = 20000", "per_lamp = 20000\ngather_samples = 9"))
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").status == "skipped"
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    fresh = fresh_run(scene, tmp_path, "setting")
+    assert_same_outputs(out, fresh)
+
+    # a one-off override keeps the cache: the default compose after it traces nothing
+    nightbake("trace", scene, "--out", out, "--photons", "5000", "--lamps", "A,B,C")
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    nightbake("compose", scene, "--out", out, "--camera", folder / "street.json")
+    nightbake("compose", scene, "--out", out, "--camera", folder / "high.json")
+    assert stage(out, "compose:street").detail["traced_lamps"] == []
+    assert_same_outputs(out, fresh)
+
+
+def test_dimming_rescales_the_cache_to_a_fresh_trace(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    make_scene(folder, lamps(dimming=0.37))
+    nightbake("run", scene, "--out", out)
+    t = stage(out, "trace").detail
+    assert t["traced_lamps"] == [] and t["rescaled"] == 1
+    # maps are linear in flux: rescaled maps equal traced ones to float32 precision
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "dimmed"), rtol=1e-6)
+
+
+def test_improved_maps_do_not_depend_on_the_order_lamps_were_traced(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    one, two = tmp_path / "one", tmp_path / "two"
+    nightbake("trace", scene, "--out", one, "--lamps", "A,B,C,D")
+    nightbake("trace", scene, "--out", two, "--lamps", "D")
+    nightbake("trace", scene, "--out", two, "--lamps", "C,A")
+    nightbake("trace", scene, "--out", two, "--lamps", "B")
+    a, b = products(one), products(two)
+    improved = [n for n in a if n.startswith(("I_", "L_remaining"))]
+    assert "I_floor" in improved and any(n.startswith("I_facade") for n in improved)
+    for name in improved:
+        assert a[name][1] == b[name][1], name
+
+
+def test_an_interrupted_cache_page_is_traced_again(tmp_path):
+    """A floor page torn by a kill (its hash no longer the manifest's) is dropped and its lamps traced."""
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    page = next((out / "cache").glob("floor_page_*.exr"))
+    page.write_bytes(page.read_bytes()[:100])
+    nightbake("run", scene, "--out", out)
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "torn"))
+
+
+def test_removing_every_building_leaves_no_stale_facade_maps(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    assert any(n.startswith("I_facade") for n in products(out))
+    scene.write_text(scene.read_text().replace('[buildings]\nmesh = "buildings.glb"\n', ""))
+    nightbake("run", scene, "--out", out)
+    assert not any("facade" in n for n in products(out))
+    assert not list(out.rglob("facade_*.exr"))
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "bare"))
