@@ -96,9 +96,10 @@ def run_trace(ws: Workspace, lamp_ids: list[str]) -> dict:
         raise NightbakeError(f"no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     t0 = time.perf_counter()
     summary = ws.light.ensure_traced(lamp_ids)
-    _record(ws, "trace", bool(summary["traced"]), t0, **summary)
     if not summary["traced"]:
-        ws.report.info(f"[dim]{'':<10} the {summary['requested']} lamps needed are in the cache[/dim]")
+        rescaled = f", {summary['rescaled']} rescaled to their new flux" if summary["rescaled"] else ""
+        ws.report.info(f"[dim]{'':<10} the {summary['requested']} lamps needed are in the cache{rescaled}[/dim]")
+    _record(ws, "trace", bool(summary["traced"] or summary["improved"]), t0, **summary)
     return summary
 
 
