@@ -12,6 +12,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test]"
+	# the Khronos glTF-Validator for the export tests, where npm exists (they skip without it)
+	if command -v npm >/dev/null; then npm install --silent --prefix $(VENV)/node gltf-validator@2.0.0-dev.3.10 || true; fi
 	touch $(STAMP)
 
 sample_city/scene.toml: nightbake/sources/samplecity.py nightbake/photometry/write.py | $(STAMP)
@@ -20,7 +22,8 @@ sample_city/scene.toml: nightbake/sources/samplecity.py nightbake/photometry/wri
 demo: $(STAMP) sample_city/scene.toml
 	$(BIN)/nightbake run sample_city --out $(OUT)
 	$(BIN)/nightbake compose sample_city --out $(OUT) --camera sample_city/cameras/street.json --aerial-only
-	@echo "views: $(OUT)/views/"
+	$(BIN)/nightbake export sample_city --out $(OUT) --format glb --format geotiff
+	@echo "views: $(OUT)/views/, exports: $(OUT)/export/"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

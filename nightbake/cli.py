@@ -127,6 +127,19 @@ def bake(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: Set
 
 
 @command()
+def export(scene: SceneArg, out: OutOpt = None,
+           fmt: Annotated[list[str], typer.Option("--format", "-f", help="glb (the scene with lightmaps on "
+                                                  "TEXCOORD_1) or geotiff (floor lux maps); repeat for both")] = ["glb"],
+           quiet: QuietOpt = False, sets: SetOpt = None) -> None:
+    """Export the baked light to OUT/export: a glb with lightmaps, or a GeoTIFF of the floor lux maps."""
+    from nightbake import pipeline
+
+    ws = _workspace(scene, out, quiet, sets=sets)
+    for f in fmt:
+        pipeline.run_export(ws, f)
+
+
+@command()
 def trace(scene: SceneArg, out: OutOpt = None,
           lamps: Annotated[Optional[str], typer.Option("--lamps", help="Lamp ids, comma-separated")] = None,
           camera: Annotated[Optional[Path], typer.Option("--camera", help="Trace the lamps in the grid cells "

@@ -54,6 +54,8 @@ class SceneTable:
                                       "Absent, or farther than 100 km from the data: the centre of the lamps "
                                       "(else of [floor] bounds, else of the buildings), rounded to 100 m",
                                 unit="m", ge=-MAX_COORD_M, le=MAX_COORD_M)
+    crs: str | None = param(None, "Coordinate reference system of the world coordinates, e.g. `\"EPSG:32633\"` "
+                                  "(GeoTIFF exports carry it)")
 
 
 @dataclass(frozen=True)

@@ -273,3 +273,39 @@ def run_all(ws: Workspace, cameras: list[Path] | None = None) -> RunResult:
     run_improve(ws)
     views = [run_compose(ws, c) for c in cams]
     return RunResult(views)
+
+
+# ----------------------------------------------------------------------------- export
+
+EXPORT_FORMATS = ("glb", "geotiff")
+
+
+def run_export(ws: Workspace, fmt: str = "glb") -> Path:
+    """The baked light where users use it (``OUT/export``): ``glb`` (buildings, floor, lamps and lightmaps
+    on TEXCOORD_1) or ``geotiff`` (the floor maps E_total, L and I as float32 lux bands)."""
+    from nightbake.exports.geotiff import write_geotiff
+    from nightbake.exports.gltf import write_glb
+    from nightbake.stages.export import baked
+
+    if fmt not in EXPORT_FORMATS:
+        raise NightbakeError(f"--format {fmt!r}: choose one of {', '.join(EXPORT_FORMATS)}")
+    t0 = time.perf_counter()
+    run_preprocess(ws)
+    run_bake(ws)
+    ws.light.update()
+    folder = ws.out / "export"
+    light = view_lighting(ws.light, close=True)  # every computed lamp, cached ones at full resolution
+    grid = ws.aerial_lighting(remaining=True).grid
+    floor_lux = light.floor_grid(grid).astype(np.float32)
+    if fmt == "geotiff":
+        xs, ys = grid.centres()
+        X, Y = (a.ravel() for a in np.meshgrid(xs, ys))
+        bands = {"E_total": floor_lux, "L": ws.aerial_lighting(remaining=False).floor(X, Y).reshape(grid.shape),
+                 "I": light.improved.floor_lux(X, Y).reshape(grid.shape)}
+        path = write_geotiff(folder / "city_floor_lux.tif", bands, grid, ws.scene.origin, ws.scene.scene.crs,
+                             ws.scene.path)
+    else:
+        path = write_glb(baked(ws, light, grid, floor_lux), folder, "city")
+    _record(ws, f"export:{fmt}", True, t0)
+    ws.report.info(f"export written: {path}")
+    return path

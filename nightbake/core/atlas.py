@@ -17,7 +17,7 @@ import numpy as np
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
-PADDING = 2
+PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 
 
 @dataclass(frozen=True)

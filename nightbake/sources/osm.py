@@ -410,7 +410,7 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
     for name, cam in cams.items():
         write_text(out / "cameras" / f"{name}.json", json.dumps(cam, indent=2) + "\n")
     name = re.sub(r"[^A-Za-z0-9_-]+", "_", Path(path).name.split(".")[0]) or "osm"
-    tables = {"scene": {"name": name, "origin": [round(float(v), 1) for v in origin]}}
+    tables = {"scene": {"name": name, "origin": [round(float(v), 1) for v in origin], "crs": f"EPSG:{data.epsg}"}}
     if solids:
         tables["buildings"] = {"mesh": "buildings.glb", "facade_albedo": 0.35}
     tables.update(lamps={"file": "lamps.csv", "default_profile": "profiles/street.ies"},

@@ -246,6 +246,7 @@ SCENE_TOML = """\
 [scene]
 name = "sample_city"
 origin = [{ox:.1f}, {oy:.1f}]
+crs = "EPSG:32631"  # UTM zone 31 N: the coordinates are Barcelona-like
 
 [buildings]
 mesh = "buildings.glb"

@@ -1,0 +1,203 @@
+"""Exports: seamless lightmaps, the glTF scene, the GeoTIFF lux maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from nightbake.core.atlas import build_atlases
+from nightbake.core.geometry import load_buildings
+from nightbake.exports.lightmaps import GUTTER, decode, dilate, encode
+
+from conftest import write_boxes
+
+
+def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """What an engine reads: bilinear with clamp-to-edge, texel centres at half-integers."""
+    h, w = image.shape
+    fx, fy = x - 0.5, y - 0.5
+    x0, y0 = np.floor(fx).astype(int), np.floor(fy).astype(int)
+    ax, ay = fx - x0, fy - y0
+    out = 0.0
+    for dx, dy, wt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+        out = out + wt * image[np.clip(y0 + dy, 0, h - 1), np.clip(x0 + dx, 0, w - 1)]
+    return out
+
+
+def test_bilinear_lookups_just_outside_every_chart_read_that_chart(tmp_path):
+    # an L-shaped block and a courtyard ring: many charts of many shapes
+    boxes = [(0, 0, 30, 8, 12), (0, 8, 8, 30, 9), (40, 0, 70, 4, 15), (40, 26, 70, 30, 15), (40, 4, 44, 26, 15),
+             (66, 4, 70, 26, 15)]
+    b = load_buildings(write_boxes(tmp_path / "b.glb", boxes), np.zeros(2))
+    at = build_atlases(b, 0.5)
+    value = (at.chart + 1).astype(np.float64)  # each chart its own constant
+    value[at.chart < 0] = 0.0
+    checked = 0
+    for a in range(at.n_atlases):
+        chart = at.image(at.chart, a)
+        # every chart owns its gutter: grown by GUTTER texels, no two charts meet
+        grown = sum(ndimage.binary_dilation(chart == c, np.ones((3, 3)), GUTTER).astype(int)
+                    for c in np.unique(chart[chart >= 0]))
+        assert grown.max() == 1
+        img = dilate(at.image(value, a), chart >= 0)
+        for t in np.flatnonzero(at.tri_atlas == a):
+            uv = at.tri_uv[t].astype(np.float64)
+            for k in range(3):
+                p, q, r = uv[k], uv[(k + 1) % 3], uv[(k + 2) % 3]
+                d = q - p
+                n = np.array([d[1], -d[0]]) / max(np.hypot(*d), 1e-12)
+                if np.dot(n, r - p) > 0:
+                    n = -n  # outward, away from the third corner
+                s = np.linspace(0.05, 0.95, 7)[:, None]
+                pts = p + s * d + 0.5 * n
+                got = bilinear(img, pts[:, 0], pts[:, 1])
+                np.testing.assert_allclose(got, at.tri_chart[t] + 1.0, rtol=1e-12)  # the weights sum to 1 ± ulp
+                checked += len(pts)
+    assert checked > 1000
+
+
+def test_lightmap_encoding_round_trips_to_8_bits():
+    lux = np.array([[0.0, 0.01, 0.5], [3.0, 40.0, 100.0]])
+    back = decode(encode(lux, 100.0), 100.0)
+    # sRGB's steepest step is at the top: 1/255 of the range, relatively finer in the dark
+    np.testing.assert_allclose(back, lux, atol=100.0 * (1 - (254 / 255) ** 2.4), rtol=0.02)
+    assert encode(lux, 100.0)[1, 2, 0] == 255 and encode(lux, 100.0)[0, 0, 0] == 0
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """The staleness scene (three buildings, one glass; four lamps, two IES files), run and exported."""
+    from test_staleness import lamps, make_scene, nightbake
+
+    tmp = tmp_path_factory.mktemp("export")
+    scene = make_scene(tmp / "scene", lamps())
+    scene.write_text(scene.read_text().replace('name = "test"', 'name = "test"\ncrs = "EPSG:32633"'))
+    out = tmp / "out"
+    nightbake("run", scene, "--out", out)
+    nightbake("export", scene, "--out", out, "--format", "glb", "--format", "geotiff")
+    return scene, out
+
+
+def glb_image(doc, blob: bytes, index: int) -> np.ndarray:
+    """Decode image ``index`` of a glb (PNG inside its binary chunk)."""
+    import OpenImageIO as oiio
+
+    bv = doc.bufferViews[doc.images[index].bufferView]
+    data = np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8)
+    buf = oiio.ImageBuf(oiio.ImageSpec(1, 1, 1, oiio.UINT8))
+    inp = oiio.ImageInput.open("mem.png", oiio.ImageSpec(), oiio.IOMemReader(data)) if hasattr(oiio, "IOMemReader") \
+        else None
+    if inp is None:  # older OpenImageIO: through a file
+        import tempfile
+        from pathlib import Path
+
+        with tempfile.TemporaryDirectory() as d:
+            (Path(d) / "i.png").write_bytes(data.tobytes())
+            buf = oiio.ImageBuf(str(Path(d) / "i.png"))
+            return np.asarray(buf.get_pixels(oiio.UINT8))
+    px = inp.read_image(0, 0, 0, 3, oiio.UINT8)
+    inp.close()
+    return np.asarray(px)
+
+
+def accessor(doc, blob: bytes, index: int) -> np.ndarray:
+    a = doc.accessors[index]
+    bv = doc.bufferViews[a.bufferView]
+    n = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[a.type]
+    dtype = np.uint32 if a.componentType == 5125 else np.float32
+    return np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], dtype).reshape(a.count, n)
+
+
+def test_glb_lightmaps_read_back_through_texcoord_1(exported):
+    import pygltflib
+
+    from nightbake.config import load_scene
+    from nightbake.core.imageio import read_exr
+    from nightbake.exports.lightmaps import decode
+    from nightbake.light.lighting import view_lighting
+    from nightbake.workspace import Workspace
+
+    scene, out = exported
+    doc = pygltflib.GLTF2().load(str(out / "export" / "city.glb"))
+    blob = doc.binary_blob()
+    ws = Workspace(load_scene(scene), out)
+    at, b = ws.prepared.atlases, ws.prepared.buildings
+    light = view_lighting(ws.light, close=True)
+    root = doc.nodes[doc.scenes[0].nodes[0]]
+    assert root.translation == [ws.scene.origin[0], 0.0, -ws.scene.origin[1]]
+    checked = 0
+    for mesh in doc.meshes:
+        if mesh.name.startswith("floor"):
+            continue
+        for prim in mesh.primitives:
+            lm = doc.materials[prim.material].extras["lightmap"]
+            image = glb_image(doc, blob, doc.textures[lm["index"]].source)
+            hdr = read_exr(out / "export" / lm["hdr"])
+            pos = accessor(doc, blob, prim.attributes.POSITION).reshape(-1, 3, 3)
+            uv1 = accessor(doc, blob, prim.attributes.TEXCOORD_1).reshape(-1, 3, 2)
+            for t in range(0, len(pos), max(1, len(pos) // 5)):
+                c = uv1[t].mean(axis=0) * [hdr.shape[1], hdr.shape[0]]
+                x, y = int(c[0]), int(c[1])
+                # the barycentre in the local frame, and the triangle there: E_total at that texel
+                p_local = np.array([pos[t, :, 0].mean(), -pos[t, :, 2].mean(), pos[t, :, 1].mean()])
+                k = np.argmin(np.abs(b.triangles.mean(axis=1) - p_local).sum(axis=1))
+                a = at.tri_atlas[k]
+                flat = at.offset[a] + y * at.width[a] + x
+                if at.owner[flat] < 0:
+                    continue  # a thin triangle whose barycentre lies in another's texel
+                tri, uv, p = at.texel_points(np.array([flat]), b.triangles)
+                want = light.surface(tri, uv[:, 0], uv[:, 1], p)[0]
+                assert hdr[y, x] == pytest.approx(want, rel=1e-6, abs=1e-9)
+                assert decode(image[y, x], lm["scale_lux"]) == pytest.approx(want, rel=0.03,
+                                                                             abs=lm["scale_lux"] * 0.01)
+                checked += 1
+    assert checked >= 10
+
+
+def test_glb_passes_the_khronos_validator(exported):
+    from nightbake.exports.gltf import validator_report
+
+    report = validator_report(exported[1] / "export" / "city.glb")
+    if report is None:
+        pytest.skip("node or the gltf-validator package is absent (make test installs it where npm exists)")
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    assert report["issues"]["numWarnings"] == 0, report["issues"]["messages"][:5]
+    info = report["info"]
+    assert info["totalVertexCount"] > 0 and info["hasTextures"]
+
+
+def test_glb_lamps_are_punctual_lights_in_candela(exported):
+    import pygltflib
+
+    doc = pygltflib.GLTF2().load(str(exported[1] / "export" / "city.glb"))
+    lights = doc.extensions["KHR_lights_punctual"]["lights"]
+    by = {li["name"]: li for li in lights}
+    assert sorted(by) == ["A", "B", "C", "D"]
+    assert by["D"]["type"] == "point"  # isotropic: 5000 lm / 4π sr
+    assert by["D"]["intensity"] == pytest.approx(5000 / (4 * np.pi), rel=1e-9)
+    assert by["B"]["type"] == "spot" and 0 < by["B"]["spot"]["outerConeAngle"] <= np.pi / 2
+    ies = doc.extensions["EXT_lights_ies"]["lights"]
+    assert all((exported[1] / "export" / x["uri"]).is_file() for x in ies)
+
+
+def test_geotiff_has_the_crs_the_transform_and_the_floor_lux(exported):
+    rasterio = pytest.importorskip("rasterio")
+
+    from nightbake.config import load_scene
+    from nightbake.core.imageio import read_exr
+    from nightbake.workspace import Workspace
+
+    scene, out = exported
+    ws = Workspace(load_scene(scene), out)
+    g = ws.aerial_lighting(remaining=False).grid
+    with rasterio.open(out / "export" / "city_floor_lux.tif") as src:
+        assert src.crs.to_epsg() == 32633
+        ox, oy = ws.scene.origin
+        assert src.transform.a == g.texel and src.transform.e == -g.texel_y
+        assert (src.transform.c, src.transform.f) == (ox + g.x0, oy + g.y1)
+        assert src.descriptions == ("E_total", "L", "I")
+        e, lmap = src.read(1)[::-1], src.read(2)[::-1]
+    np.testing.assert_array_equal(lmap, read_exr(ws.manifest.output_path("L")))
+    tile = read_exr(out / "export" / "lightmaps" / "floor_0_0.exr")
+    np.testing.assert_array_equal(e[:tile.shape[0], :tile.shape[1]], tile)
