@@ -129,7 +129,8 @@ def bake(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: Set
 @command()
 def export(scene: SceneArg, out: OutOpt = None,
            fmt: Annotated[list[str], typer.Option("--format", "-f", help="glb (the scene with lightmaps on "
-                                                  "TEXCOORD_1) or geotiff (floor lux maps); repeat for both")] = ["glb"],
+                                                  "TEXCOORD_1), gltf (the same as .gltf + .bin) or geotiff (floor "
+                                                  "lux maps); repeat for several")] = ["glb"],
            quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Export the baked light to OUT/export: a glb with lightmaps, or a GeoTIFF of the floor lux maps."""
     from nightbake import pipeline

@@ -277,12 +277,12 @@ def run_all(ws: Workspace, cameras: list[Path] | None = None) -> RunResult:
 
 # ----------------------------------------------------------------------------- export
 
-EXPORT_FORMATS = ("glb", "geotiff")
+EXPORT_FORMATS = ("glb", "gltf", "geotiff")
 
 
 def run_export(ws: Workspace, fmt: str = "glb") -> Path:
     """The baked light where users use it (``OUT/export``): ``glb`` (buildings, floor, lamps and lightmaps
-    on TEXCOORD_1) or ``geotiff`` (the floor maps E_total, L and I as float32 lux bands)."""
+    on TEXCOORD_1; ``gltf``: the same as .gltf + .bin) or ``geotiff`` (the floor maps E_total, L and I as float32 lux bands)."""
     from nightbake.exports.geotiff import write_geotiff
     from nightbake.exports.gltf import write_glb
     from nightbake.stages.export import baked
@@ -305,7 +305,7 @@ def run_export(ws: Workspace, fmt: str = "glb") -> Path:
         path = write_geotiff(folder / "city_floor_lux.tif", bands, grid, ws.scene.origin, ws.scene.scene.crs,
                              ws.scene.path)
     else:
-        path = write_glb(baked(ws, light, grid, floor_lux), folder, "city")
+        path = write_glb(baked(ws, light, grid, floor_lux), folder, "city", f".{fmt}")
     _record(ws, f"export:{fmt}", True, t0)
     ws.report.info(f"export written: {path}")
     return path

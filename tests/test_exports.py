@@ -75,30 +75,17 @@ def exported(tmp_path_factory):
     scene.write_text(scene.read_text().replace('name = "test"', 'name = "test"\ncrs = "EPSG:32633"'))
     out = tmp / "out"
     nightbake("run", scene, "--out", out)
-    nightbake("export", scene, "--out", out, "--format", "glb", "--format", "geotiff")
+    nightbake("export", scene, "--out", out, "--format", "glb", "--format", "gltf", "--format", "geotiff")
     return scene, out
 
 
-def glb_image(doc, blob: bytes, index: int) -> np.ndarray:
-    """Decode image ``index`` of a glb (PNG inside its binary chunk)."""
-    import OpenImageIO as oiio
+def glb_image(doc, blob: bytes, index: int, tmp) -> np.ndarray:
+    """Decode image ``index`` of a glb (PNG inside its binary chunk) as (H, W, 3) uint8."""
+    from nightbake.core.imageio import read_image
 
     bv = doc.bufferViews[doc.images[index].bufferView]
-    data = np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8)
-    buf = oiio.ImageBuf(oiio.ImageSpec(1, 1, 1, oiio.UINT8))
-    inp = oiio.ImageInput.open("mem.png", oiio.ImageSpec(), oiio.IOMemReader(data)) if hasattr(oiio, "IOMemReader") \
-        else None
-    if inp is None:  # older OpenImageIO: through a file
-        import tempfile
-        from pathlib import Path
-
-        with tempfile.TemporaryDirectory() as d:
-            (Path(d) / "i.png").write_bytes(data.tobytes())
-            buf = oiio.ImageBuf(str(Path(d) / "i.png"))
-            return np.asarray(buf.get_pixels(oiio.UINT8))
-    px = inp.read_image(0, 0, 0, 3, oiio.UINT8)
-    inp.close()
-    return np.asarray(px)
+    (tmp / "i.png").write_bytes(blob[bv.byteOffset:bv.byteOffset + bv.byteLength])
+    return np.rint(255 * read_image(tmp / "i.png")).astype(np.uint8)
 
 
 def accessor(doc, blob: bytes, index: int) -> np.ndarray:
@@ -109,7 +96,7 @@ def accessor(doc, blob: bytes, index: int) -> np.ndarray:
     return np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], dtype).reshape(a.count, n)
 
 
-def test_glb_lightmaps_read_back_through_texcoord_1(exported):
+def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
     import pygltflib
 
     from nightbake.config import load_scene
@@ -132,7 +119,7 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported):
             continue
         for prim in mesh.primitives:
             lm = doc.materials[prim.material].extras["lightmap"]
-            image = glb_image(doc, blob, doc.textures[lm["index"]].source)
+            image = glb_image(doc, blob, doc.textures[lm["index"]].source, tmp_path)
             hdr = read_exr(out / "export" / lm["hdr"])
             pos = accessor(doc, blob, prim.attributes.POSITION).reshape(-1, 3, 3)
             uv1 = accessor(doc, blob, prim.attributes.TEXCOORD_1).reshape(-1, 3, 2)
@@ -155,10 +142,11 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported):
     assert checked >= 10
 
 
-def test_glb_passes_the_khronos_validator(exported):
+@pytest.mark.parametrize("name", ["city.glb", "city.gltf"])
+def test_glb_passes_the_khronos_validator(exported, name):
     from nightbake.exports.gltf import validator_report
 
-    report = validator_report(exported[1] / "export" / "city.glb")
+    report = validator_report(exported[1] / "export" / name)
     if report is None:
         pytest.skip("node or the gltf-validator package is absent (make test installs it where npm exists)")
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]

@@ -119,6 +119,15 @@ class _Writer:
         return len(self.doc.nodes) - 1
 
     def save(self, path: Path) -> None:
+        """One .glb, or (``path`` ending in .gltf) the JSON and its buffer as a .bin file beside it."""
+        if path.suffix == ".gltf":
+            bin_path = path.with_suffix(".bin")
+            with atomic_path(bin_path) as tmp:
+                tmp.write_bytes(bytes(self.blob))
+            self.doc.buffers.append(self.g.Buffer(byteLength=len(self.blob), uri=bin_path.name))
+            with atomic_path(path) as tmp:
+                self.doc.save_json(str(tmp))
+            return
         self.doc.buffers.append(self.g.Buffer(byteLength=len(self.blob)))
         self.doc.set_binary_blob(bytes(self.blob))
         with atomic_path(path) as tmp:
@@ -131,8 +140,9 @@ def _png_bytes(rgb8: np.ndarray) -> bytes:
         return (Path(d) / "t.png").read_bytes()
 
 
-def write_glb(b: Baked, folder: Path, name: str = "city") -> Path:
-    """``folder/NAME.glb`` and its HDR lightmaps ``folder/lightmaps/*.exr`` and profiles ``folder/profiles``."""
+def write_glb(b: Baked, folder: Path, name: str = "city", suffix: str = ".glb") -> Path:
+    """``folder/NAME.glb`` (or ``.gltf`` with ``NAME.bin``), its HDR lightmaps ``folder/lightmaps/*.exr``
+    and profiles ``folder/profiles``."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "lightmaps").mkdir(exist_ok=True)
     w = _Writer()
@@ -144,7 +154,7 @@ def write_glb(b: Baked, folder: Path, name: str = "city") -> Path:
     w.doc.scenes.append(w.g.Scene(nodes=[root]))
     used = ["KHR_lights_punctual"] + (["EXT_lights_ies"] if any(lp["ies"] for lp in b.lamps) else [])
     w.doc.extensionsUsed = used
-    path = folder / f"{name}.glb"
+    path = folder / f"{name}{suffix}"
     w.save(path)
     return path
 
