@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
-def baked(ws, light, grid, floor_lux: np.ndarray):
-    """What the glTF export reads: geometry, E_total per facade texel and floor texel, lamps."""
-    from nightbake.core.geometry import GLASS, ROOF, WALL
-    from nightbake.exports.gltf import Baked
+from nightbake.core.geometry import GLASS, ROOF, WALL
+from nightbake.exports.gltf import Baked
 
+
+def baked(ws, light, grid, floor_lux: np.ndarray) -> Baked:
+    """What the glTF export reads (``ws``: the Workspace; ``light``: its TotalLighting; ``grid``: the floor
+    grid of ``floor_lux`` (H, W) lux): geometry, E_total per facade texel, floor reflectance, lamps."""
     b, at, s = ws.prepared.buildings, ws.prepared.atlases, ws.scene
     facade = np.zeros(at.n_texels, np.float32)
     owned = np.flatnonzero(at.owner >= 0)
