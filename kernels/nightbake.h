@@ -133,16 +133,47 @@ typedef struct {
     float16 tmax;         /* segment lengths: hits at 0 < t < tmax count */
 } Packet16;
 
+/* 1/d per lane, a huge number of d's sign where d is (nearly) 0: slab tests stay finite. */
+inline float16 inverse16(float16 d) {
+    return select(1.0f / d, copysign((float16)(HUGE), d), isless(fabs(d), (float16)(TINY)));
+}
+
+/* Entry and exit distances of each lane through a box (clamped to [0, tmax]); it is crossed where tn ≤ tf. */
+inline void slab16(Packet16 r, float lx, float ly, float lz, float hx, float hy, float hz, float16 ix,
+                   float16 iy, float16 iz, float16 tmax, float16 *tn, float16 *tf) {
+    float16 ax = (lx - r.ox) * ix, bx = (hx - r.ox) * ix;
+    float16 ay = (ly - r.oy) * iy, by = (hy - r.oy) * iy;
+    float16 az = (lz - r.oz) * iz, bz = (hz - r.oz) * iz;
+    *tn = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), (float16)(0.0f)));
+    *tf = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), tmax));
+}
+
+/* Möller–Trumbore for sixteen rays against one triangle (tri: v0, e1, e2): the lanes that hit it
+ * at 0 < t < tmax, with t and the barycentrics u, v. */
+inline int16 triangle16(Packet16 r, __global const float4 *tri, float16 tmax, float16 *t, float16 *u,
+                        float16 *v) {
+    float4 v0 = tri[0], e1 = tri[1], e2 = tri[2];
+    float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
+    float16 pz = r.dx * e2.y - r.dy * e2.x;
+    float16 det = e1.x * px + e1.y * py + e1.z * pz;
+    float16 inv = 1.0f / det;
+    float16 sx = r.ox - v0.x, sy = r.oy - v0.y, sz = r.oz - v0.z;
+    *u = (sx * px + sy * py + sz * pz) * inv;
+    float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
+    *v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
+    *t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
+    return isgreater(fabs(det), (float16)(DET_EPS)) & isgreaterequal(*u, (float16)(-BARY_EPS))
+           & isgreaterequal(*v, (float16)(-BARY_EPS)) & islessequal(*u + *v, (float16)(1.0f + BARY_EPS))
+           & isgreater(*t, (float16)(0.0f)) & isless(*t, tmax);
+}
+
 /* Which lanes of ``active`` have a triangle on their segment (any-hit, early exit per lane:
  * a lane stops once blocked, the packet once every lane is). */
 inline int16 occluded16(__global const float4 *nodes, __global const float4 *tris, int n_nodes, Packet16 r,
                         int16 active) {
     int16 blocked = (int16)(0);
     if (n_nodes == 0 || !any(active)) return blocked;
-    const float16 big = (float16)(HUGE);
-    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(TINY)));
-    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(TINY)));
-    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(TINY)));
+    float16 ix = inverse16(r.dx), iy = inverse16(r.dy), iz = inverse16(r.dz);
     int16 live = active;
     int stack[BVH_STACK];
     int sp = 0;
@@ -152,19 +183,8 @@ inline int16 occluded16(__global const float4 *nodes, __global const float4 *tri
         if (ref < 0) { /* a leaf: -1 - (first << LEAF_BITS | count) */
             int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
-                float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
-                float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
-                float16 pz = r.dx * e2.y - r.dy * e2.x;
-                float16 det = e1.x * px + e1.y * py + e1.z * pz;
-                float16 inv = 1.0f / det;
-                float16 sx = r.ox - v0.x, sy = r.oy - v0.y, sz = r.oz - v0.z;
-                float16 u = (sx * px + sy * py + sz * pz) * inv;
-                float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
-                float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
-                float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
-                int16 h = isgreater(fabs(det), (float16)(DET_EPS)) & isgreaterequal(u, (float16)(-BARY_EPS))
-                          & isgreaterequal(v, (float16)(-BARY_EPS)) & islessequal(u + v, (float16)(1.0f + BARY_EPS))
-                          & isgreater(t, (float16)(0.0f)) & isless(t, r.tmax);
+                float16 t, u, v;
+                int16 h = triangle16(r, tris + 3 * k, r.tmax, &t, &u, &v);
                 blocked |= h & live;
                 live &= ~h;
             }
@@ -175,11 +195,8 @@ inline int16 occluded16(__global const float4 *nodes, __global const float4 *tri
         float4 lox = nd[0], loy = nd[1], loz = nd[2], hix = nd[3], hiy = nd[4], hiz = nd[5];
         int4 child = as_int4(nd[6]);
         for (int c = 3; c >= 0; --c) {
-            float16 ax = (lox[c] - r.ox) * ix, bx = (hix[c] - r.ox) * ix;
-            float16 ay = (loy[c] - r.oy) * iy, by = (hiy[c] - r.oy) * iy;
-            float16 az = (loz[c] - r.oz) * iz, bz = (hiz[c] - r.oz) * iz;
-            float16 tn = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), (float16)(0.0f)));
-            float16 tf = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), r.tmax));
+            float16 tn, tf;
+            slab16(r, lox[c], loy[c], loz[c], hix[c], hiy[c], hiz[c], ix, iy, iz, r.tmax, &tn, &tf);
             if (any(live & islessequal(tn, tf)) && sp < BVH_STACK) stack[sp++] = child[c];
         }
     }
@@ -205,10 +222,7 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
     h.t = select(h.t, tf, floor_hit);
     h.prim = select(h.prim, (int16)(PRIM_FLOOR), floor_hit);
     if (n_nodes == 0 || !any(active)) return h;
-    const float16 big = (float16)(HUGE);
-    float16 ix = select(1.0f / r.dx, copysign(big, r.dx), isless(fabs(r.dx), (float16)(TINY)));
-    float16 iy = select(1.0f / r.dy, copysign(big, r.dy), isless(fabs(r.dy), (float16)(TINY)));
-    float16 iz = select(1.0f / r.dz, copysign(big, r.dz), isless(fabs(r.dz), (float16)(TINY)));
+    float16 ix = inverse16(r.dx), iy = inverse16(r.dy), iz = inverse16(r.dz);
     int stack_ref[BVH_STACK];
     float stack_t[BVH_STACK];
     int sp = 0;
@@ -223,23 +237,12 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
         if (ref < 0) {
             int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
-                float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
-                float16 px = r.dy * e2.z - r.dz * e2.y, py = r.dz * e2.x - r.dx * e2.z;
-                float16 pz = r.dx * e2.y - r.dy * e2.x;
-                float16 det = e1.x * px + e1.y * py + e1.z * pz;
-                float16 inv = 1.0f / det;
-                float16 sx = r.ox - v0.x, sy = r.oy - v0.y, sz = r.oz - v0.z;
-                float16 u = (sx * px + sy * py + sz * pz) * inv;
-                float16 qx = sy * e1.z - sz * e1.y, qy = sz * e1.x - sx * e1.z, qz = sx * e1.y - sy * e1.x;
-                float16 v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv;
-                float16 t = (e2.x * qx + e2.y * qy + e2.z * qz) * inv;
-                int16 hit = active & isgreater(fabs(det), (float16)(DET_EPS)) & isgreaterequal(u, (float16)(-BARY_EPS))
-                            & isgreaterequal(v, (float16)(-BARY_EPS)) & islessequal(u + v, (float16)(1.0f + BARY_EPS))
-                            & isgreater(t, (float16)(0.0f)) & isless(t, h.t);
+                float16 t, u, v;
+                int16 hit = active & triangle16(r, tris + 3 * k, h.t, &t, &u, &v);
                 h.t = select(h.t, t, hit);
                 h.u = select(h.u, u, hit);
                 h.v = select(h.v, v, hit);
-                h.prim = select(h.prim, (int16)(as_int(v0.w)), hit);
+                h.prim = select(h.prim, (int16)(as_int(tris[3 * k].w)), hit);
             }
             continue;
         }
@@ -249,11 +252,8 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
         float kt[4];
         int kr[4], m = 0;
         for (int c = 0; c < 4; ++c) {
-            float16 ax = (lox[c] - r.ox) * ix, bx = (hix[c] - r.ox) * ix;
-            float16 ay = (loy[c] - r.oy) * iy, by = (hiy[c] - r.oy) * iy;
-            float16 az = (loz[c] - r.oz) * iz, bz = (hiz[c] - r.oz) * iz;
-            float16 tn = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), (float16)(0.0f)));
-            float16 tx = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), h.t));
+            float16 tn, tx;
+            slab16(r, lox[c], loy[c], loz[c], hix[c], hiy[c], hiz[c], ix, iy, iz, h.t, &tn, &tx);
             int16 in = active & islessequal(tn, tx);
             if (!any(in)) continue;
             float16 entry = select((float16)(INFINITY), tn, in);
