@@ -301,7 +301,8 @@ def run_export(ws: Workspace, fmt: str = "glb") -> Path:
         xs, ys = grid.centres()
         X, Y = (a.ravel() for a in np.meshgrid(xs, ys))
         bands = {"E_total": floor_lux, "L": ws.aerial_lighting(remaining=False).floor(X, Y).reshape(grid.shape),
-                 "I": light.improved.floor_lux(X, Y).reshape(grid.shape)}
+                 # I of every computed lamp (the view's lighting keeps the cached ones apart)
+                 "I": ws.light.improved_maps(list(ws.light.computed())).floor_lux(X, Y).reshape(grid.shape)}
         path = write_geotiff(folder / "city_floor_lux.tif", bands, grid, ws.scene.origin, ws.scene.scene.crs,
                              ws.scene.path)
     else:

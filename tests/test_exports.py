@@ -185,7 +185,9 @@ def test_geotiff_has_the_crs_the_transform_and_the_floor_lux(exported):
         assert src.transform.a == g.texel and src.transform.e == -g.texel_y
         assert (src.transform.c, src.transform.f) == (ox + g.x0, oy + g.y1)
         assert src.descriptions == ("E_total", "L", "I")
-        e, lmap = src.read(1)[::-1], src.read(2)[::-1]
+        e, lmap, imap = src.read(1)[::-1], src.read(2)[::-1], src.read(3)[::-1]
+    # I holds the traced lamps A, B, C, though all three sit in the cache
+    assert imap.max() > 0.1 * lmap.max()
     np.testing.assert_array_equal(lmap, read_exr(ws.manifest.output_path("L")))
     tile = read_exr(out / "export" / "lightmaps" / "floor_0_0.exr")
     np.testing.assert_array_equal(e[:tile.shape[0], :tile.shape[1]], tile)
