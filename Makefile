@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    := out/sample_city
 
-.PHONY: demo test bench pictures neukolln clean
+.PHONY: demo test bench pictures neukolln viewer clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,7 +22,7 @@ sample_city/scene.toml: nightbake/sources/samplecity.py nightbake/photometry/wri
 demo: $(STAMP) sample_city/scene.toml
 	$(BIN)/nightbake run sample_city --out $(OUT)
 	$(BIN)/nightbake compose sample_city --out $(OUT) --camera sample_city/cameras/street.json --aerial-only
-	$(BIN)/nightbake export sample_city --out $(OUT) --format glb --format geotiff
+	$(BIN)/nightbake export sample_city --out $(OUT) --format html --format geotiff  # html: the glb and its page
 	@echo "views: $(OUT)/views/, exports: $(OUT)/export/"
 
 test: $(STAMP)
@@ -46,9 +46,18 @@ pictures: demo
 	$(BIN)/nightbake compose sample_city --out $(OUT)-photons --camera sample_city/cameras/crossing.json \
 	  --set photons.direct=photons
 	cp $(OUT)-photons/views/crossing.png $(OUT)/views/crossing-photons.png
-	for v in aerial street street-L crossing crossing-photons; do \
+	$(BIN)/nightbake render-glb $(OUT)/export/city.glb --camera sample_city/cameras/aerial.json \
+	  --out $(OUT)/views/aerial-glb.png
+	for v in aerial aerial-glb street street-L crossing crossing-photons; do \
 	  $(BIN)/oiiotool $(OUT)/views/$$v.png --resize 960x540 --compression jpeg:88 -o sample_city/pictures/$$v.jpg; \
 	done
+
+# the browser view's script, committed: three.js and nightbake/exports/web/viewer.js bundled (needs npm)
+viewer: $(STAMP)
+	npm install --silent --prefix $(VENV)/web three@0.187.0 esbuild@0.28.2
+	NODE_PATH=$(VENV)/web/node_modules $(VENV)/web/node_modules/.bin/esbuild nightbake/exports/web/viewer.js \
+	  --bundle --minify --format=iife --global-name=nightbakeViewer --legal-comments=eof \
+	  --outfile=nightbake/exports/web/nightbake-viewer.js
 
 # the README's Neukölln picture, from the OpenStreetMap extract in ../shared/data
 neukolln: $(STAMP)

@@ -129,15 +129,41 @@ def bake(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: Set
 @command()
 def export(scene: SceneArg, out: OutOpt = None,
            fmt: Annotated[list[str], typer.Option("--format", "-f", help="glb (the scene with lightmaps on "
-                                                  "TEXCOORD_1), gltf (the same as .gltf + .bin) or geotiff (floor "
-                                                  "lux maps); repeat for several")] = ["glb"],
+                                                  "TEXCOORD_1), gltf (the same as .gltf + .bin), geotiff (floor "
+                                                  "lux maps) or html (the glb and a page showing it in a "
+                                                  "browser); repeat for several")] = ["glb"],
            quiet: QuietOpt = False, sets: SetOpt = None) -> None:
-    """Export the baked light to OUT/export: a glb with lightmaps, or a GeoTIFF of the floor lux maps."""
+    """Export the baked light to OUT/export: a glb with lightmaps, a GeoTIFF of the floor lux maps, a web page."""
     from nightbake import pipeline
 
     ws = _workspace(scene, out, quiet, sets=sets)
-    for f in fmt:
+    for f in dict.fromkeys(fmt):
+        if f == "glb" and "html" in fmt:
+            continue  # the page's export writes the glb
         pipeline.run_export(ws, f)
+
+
+@command("render-glb")
+def render_glb(glb: Annotated[Path, typer.Argument(help="A .glb that `nightbake export` wrote")],
+               camera: Annotated[Path, typer.Option("--camera", help="Camera file (world coordinates)")],
+               out: Annotated[Optional[Path], typer.Option("--out", help="PNG to write (an EXR of cd/m² "
+                                                           "beside it); default GLB-CAMERA.png beside the glb")] = None,
+               quiet: QuietOpt = False) -> None:
+    """Render an exported glb as an engine shows it (unlit surfaces lit by their lightmaps): a check of the export."""
+    from nightbake.config import load_camera
+    from nightbake.core.files import check_file
+    from nightbake.core.imageio import write_exr, write_png
+    from nightbake.exports.readback import load_glb, render
+    from nightbake.stages.compose import tone_map
+
+    scene = load_glb(check_file(glb))
+    cam = load_camera(camera, scene.origin)
+    png = out or glb.with_name(f"{glb.stem}-{camera.stem}.png")
+    image = render(scene, cam)
+    write_exr(png.with_suffix(".exr"), image, attributes={"units": "cd/m2"})
+    write_png(png, tone_map(image, cam.exposure))
+    if not quiet:
+        err.print(f"rendered from the glb: {png}")
 
 
 @command()

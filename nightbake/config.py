@@ -72,9 +72,14 @@ class BuildingsTable:
 @dataclass(frozen=True)
 class LampsTable:
     file: Path = param(doc="Lamps CSV: header `id,x,y,z,flux_lm`, optional `profile`, `azimuth_deg`, "
-                           "`tilt_deg`, `dimming`")
+                           "`tilt_deg`, `dimming`, `spectrum`")
     default_profile: str = param("isotropic", "Profile of lamps whose `profile` cell is empty: "
                                               "`isotropic`, `cosine:N` or an .ies/.ldt path")
+    default_spectrum: str = param("neutral", "Spectrum of lamps whose `spectrum` cell is empty: `neutral` (grey), "
+                                             "a preset (`hps`, `lps`, `metal-halide`, `led-3000k`, ...) or an SPD "
+                                             ".csv path")
+    white_point: str = param("led-4000k", "The spectrum views and exported lightmaps are white-balanced to "
+                                          "(its light looks white); `D65` for none")
 
 
 @dataclass(frozen=True)
@@ -260,7 +265,7 @@ def _with_origin(scene: Scene, line: int | None) -> Scene:
     from nightbake.core.lamps import load_lamps
 
     given = scene.scene.origin
-    p = load_lamps(scene.lamps.file, np.zeros(2), scene.lamps.default_profile).position
+    p = load_lamps(scene.lamps.file, np.zeros(2), scene.lamps.default_profile, scene.lamps.default_spectrum).position
     if len(p):
         what, box = "lamps", np.r_[p[:, :2].min(axis=0), p[:, :2].max(axis=0)]
     elif scene.floor.bounds is not None:
@@ -382,6 +387,13 @@ def _cross_checks(scene: Scene, file: Path, text: str) -> None:
     except NightbakeError as e:
         raise NightbakeError(f"[lamps] default_profile: {e.message}", file,
                              _line_of(text, "lamps", "default_profile")) from None
+    from nightbake.photometry.spectra import check_spectrum
+
+    for key in ("default_spectrum", "white_point"):
+        try:
+            check_spectrum(getattr(scene.lamps, key), scene.lamps.file.parent)
+        except NightbakeError as e:
+            raise NightbakeError(f"[lamps] {key}: {e.message}", file, _line_of(text, "lamps", key)) from None
 
 
 def _line_of(text: str, table: str | None, key: str | None) -> int | None:

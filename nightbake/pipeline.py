@@ -19,7 +19,7 @@ from nightbake.config import Camera, load_camera
 from nightbake.core.imageio import atomic_path, write_png
 from nightbake.core.raster import Grid
 from nightbake.errors import NightbakeError
-from nightbake.light.lighting import view_lighting
+from nightbake.light.lighting import tinted, view_colour, view_lighting
 from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
 from nightbake.store.manifest import StageRecord, ViewRecord
@@ -124,9 +124,9 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
         else:
             ws.light.update()
     name = view_name(ws, cam, Path(camera_file), aerial_only)
-    light_names = (["L"] + ws.facade_names("L_facade") if aerial_only else
-                   ["L_remaining", "I_floor", "I_coverage"] + ws.facade_names("I_facade")
-                   + ws.facade_names("L_facade_remaining"))
+    light_names = ws.aerial_names(remaining=not aerial_only)
+    if not aerial_only:
+        light_names += ["I_floor", "I_coverage"] + ws.facade_names("I_facade")
     state = None
     if close:
         st = ws.light
@@ -134,16 +134,16 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
     key = K.digest({"camera": camera_sha, "compose": m.parameters["compose"],
                     "materials": [m.parameters.get(t) for t in ("floor", "buildings")],
                     "maps": m.output_hashes(["prepared", "floor_albedo"] + light_names), "cached": state,
-                    "aerial_only": aerial_only})
+                    "aerial_only": aerial_only, "tints": {sp: t.tolist() for sp, t in ws.tints.items()}})
     names = [f"view:{name}:exr", f"view:{name}:png"]
     png = ws.out / "views" / f"{name}.png"
 
     def render() -> None:
         if aerial_only:
-            light = ws.aerial_lighting(remaining=False)
+            light = tinted(ws.tints, lambda sp: ws.aerial_lighting(remaining=False, spectrum=sp))
             sources = {"aerial": list(ws.lamps.ids), "improved": [], "cached": []}
         else:
-            light = view_lighting(ws.light, close)
+            light = view_colour(ws.light, close)
             cached = set(ws.light.cached_lamps()) if close else set()
             computed = ws.light.computed()
             sources = {"aerial": [i for i in ws.lamps.ids if i not in computed],
@@ -249,8 +249,9 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
 def render_view(ws: Workspace, cam: Camera, light) -> np.ndarray:
     b = ws.prepared.buildings
     c = ws.scene.compose
+    tints = np.array([ws.tints[sp] for sp in ws.lamps.spectra]).reshape(-1, 3)
     return compose.render(cam, ws.device, b.normals, b.material, ws.materials(), light, ws.lamps.position,
-                          c.sky_cd_m2, c.ambient_lux)
+                          tints, c.sky_cd_m2, c.ambient_lux)
 
 
 @dataclass(frozen=True)
@@ -277,14 +278,16 @@ def run_all(ws: Workspace, cameras: list[Path] | None = None) -> RunResult:
 
 # ----------------------------------------------------------------------------- export
 
-EXPORT_FORMATS = ("glb", "gltf", "geotiff")
+EXPORT_FORMATS = ("glb", "gltf", "geotiff", "html")
 
 
 def run_export(ws: Workspace, fmt: str = "glb") -> Path:
     """The baked light where users use it (``OUT/export``): ``glb`` (buildings, floor, lamps and lightmaps
-    on TEXCOORD_1; ``gltf``: the same as .gltf + .bin) or ``geotiff`` (the floor maps E_total, L and I as float32 lux bands)."""
+    on TEXCOORD_1; ``gltf``: the same as .gltf + .bin), ``geotiff`` (the floor maps E_total, L and I as
+    float32 lux bands) or ``html`` (the glb and a page that shows it in a browser)."""
     from nightbake.exports.geotiff import write_geotiff
     from nightbake.exports.gltf import write_glb
+    from nightbake.exports.html import write_page
     from nightbake.stages.export import baked
 
     if fmt not in EXPORT_FORMATS:
@@ -293,20 +296,23 @@ def run_export(ws: Workspace, fmt: str = "glb") -> Path:
     run_preprocess(ws)
     run_bake(ws)
     ws.light.update()
-    folder = ws.out / "export"
-    light = view_lighting(ws.light, close=True)  # every computed lamp, cached ones at full resolution
-    grid = ws.aerial_lighting(remaining=True).grid
-    floor_lux = light.floor_grid(grid).astype(np.float32)
-    if fmt == "geotiff":
+    folder, grid = ws.out / "export", ws.aerial_grid()
+    if fmt == "geotiff":  # photopic lux; every computed lamp, the cached ones at full resolution
         xs, ys = grid.centres()
         X, Y = (a.ravel() for a in np.meshgrid(xs, ys))
-        bands = {"E_total": floor_lux, "L": ws.aerial_lighting(remaining=False).floor(X, Y).reshape(grid.shape),
+        bands = {"E_total": view_lighting(ws.light, close=True).floor_grid(grid).astype(np.float32),
+                 "L": ws.aerial_lighting(remaining=False).floor(X, Y).reshape(grid.shape),
                  # I of every computed lamp (the view's lighting keeps the cached ones apart)
                  "I": ws.light.improved_maps(list(ws.light.computed())).floor_lux(X, Y).reshape(grid.shape)}
         path = write_geotiff(folder / "city_floor_lux.tif", bands, grid, ws.scene.origin, ws.scene.scene.crs,
                              ws.scene.path)
     else:
-        path = write_glb(baked(ws, light, grid, floor_lux), folder, "city", f".{fmt}")
+        path = write_glb(baked(ws, view_colour(ws.light, close=True), grid), folder, "city",
+                         ".gltf" if fmt == "gltf" else ".glb")
+        if fmt == "html":
+            cams = [load_camera(c, ws.scene.origin) for c in ws.scene.compose.cameras]
+            exposure = float(np.median([c.exposure for c in cams])) if cams else 0.3
+            path = write_page(folder, path.name, ws.scene.scene.name, exposure)
     _record(ws, f"export:{fmt}", True, t0)
     ws.report.info(f"export written: {path}")
     return path

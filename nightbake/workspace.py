@@ -30,7 +30,7 @@ from nightbake.store.manifest import AerialRecord, Manifest
 
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
-    "lamps": ("domain_key", "light"),
+    "lamps": ("domain_key", "light", "tints"),
     "prepared": ("device", "facade_texels", "floor_masks", "has_glass", "light"),
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
@@ -63,7 +63,16 @@ class Workspace:
     # ------------------------------------------------------------------ inputs
     @cached_property
     def lamps(self) -> Lamps:
-        return load_lamps(self.scene.lamps.file, self.scene.origin, self.scene.lamps.default_profile)
+        t = self.scene.lamps
+        return load_lamps(t.file, self.scene.origin, t.default_profile, t.default_spectrum)
+
+    @cached_property
+    def tints(self) -> dict[str, np.ndarray]:
+        """Canonical spectrum → (3,) linear Rec.709 tint (luminance 1) of every spectrum the lamps use."""
+        from nightbake.photometry import spectra
+
+        white = spectra.check_spectrum(self.scene.lamps.white_point, self.scene.lamps.file.parent)
+        return {sp: spectra.tint(sp, white) for sp in dict.fromkeys(self.lamps.spectra)}
 
     def record_inputs(self) -> None:
         """Hash every input file of the scene into the manifest (by path relative to the scene)."""
@@ -77,6 +86,7 @@ class Workspace:
             files.append(("night_photo", s.night.photo))
         files += [("profile", Path(p.meta["path"])) for p in self.lamps.profiles
                   if p.kind == TABLE and "path" in p.meta]
+        files += [("spectrum", Path(sp)) for sp in self.spectra if sp.endswith(".csv")]
         for role, path in files:
             self.files.sha256(path, role)
 
@@ -159,7 +169,8 @@ class Workspace:
         """The file of an output that must exist (else: which command makes it)."""
         p = self.manifest.output_path(name)
         if p is None or not p.is_file():
-            stage = STAGE_OF.get(name.rsplit("_", 1)[0] if name.startswith("L_facade_") else name, "improve")
+            base = name.partition(":")[0]
+            stage = STAGE_OF.get(base.rsplit("_", 1)[0] if base.startswith("L_facade_") else base, "improve")
             raise NightbakeError(f"{name} is missing: run `nightbake {stage}` first", self.out)
         return p
 
@@ -194,7 +205,7 @@ class Workspace:
         n = self.prepared.atlases.n_atlases
         for name in list(self.manifest.outputs):
             prefix, _, k = name.rpartition("_")
-            if prefix in FACADE_MAPS and k.isdigit() and int(k) >= n:
+            if prefix.partition(":")[0] in FACADE_MAPS and k.isdigit() and int(k) >= n:
                 self.manifest.output_path(name).unlink(missing_ok=True)
                 self.manifest.forget_output(name)
 
@@ -212,17 +223,52 @@ class Workspace:
             out[a.offset[k]:a.offset[k + 1]] = self.load(name).ravel()
         return out
 
+    @property
+    def spectra(self) -> list[str]:
+        """The distinct spectra of the lamps, in order of first use."""
+        return list(dict.fromkeys(self.lamps.spectra))
+
     def update_aerial(self, name: str, lamps: Lamps, facade: bool = False) -> bool:
         """Bring an aerial map (``L``/``L_remaining``, or with ``facade`` its twin) to exactly what a whole
-        bake of ``lamps`` gives: re-baked only around the lamps that came, went or changed since it was
-        made. Returns whether it was written."""
+        bake of ``lamps`` gives — and, where the scene's lamps have several spectra, the map of each
+        spectrum's lamps (``NAME:SLUG``), which views tint. Returns whether anything was written."""
+        from nightbake.photometry.spectra import slug
+
+        wrote = self._update_aerial(name, lamps, facade)
+        groups = {slug(sp): sp for sp in self.spectra} if len(self.spectra) > 1 else {}
+        for g, sp in groups.items():
+            rows = [k for k, lamp_sp in enumerate(lamps.spectra) if lamp_sp == sp]
+            wrote |= self._update_aerial(f"{name}:{g}", lamps.subset(rows), facade)
+        m = self.manifest
+        for old in [n for n in m.aerial if n.startswith(name + ":") and n.partition(":")[2] not in groups]:
+            del m.aerial[old]  # a spectrum no lamp has any more
+            for out in [o for o in m.outputs if o == old or o.startswith(old + "_")]:
+                m.output_path(out).unlink(missing_ok=True)
+                m.forget_output(out)
+        return wrote
+
+    def aerial_names(self, remaining: bool) -> list[str]:
+        """The outputs holding L (``remaining``: of the lamps never computed): the map, its facade twin, and
+        their per-spectrum maps."""
+        floor, facade = ("L_remaining", "L_facade_remaining") if remaining else ("L", "L_facade")
+
+        def base(n: str) -> str:
+            b = n.partition(":")[0]
+            return b.rpartition("_")[0] if b[-1].isdigit() else b
+        return sorted(n for n in self.manifest.outputs if base(n) in (floor, facade))
+
+    def _update_aerial(self, name: str, lamps: Lamps, facade: bool) -> bool:
+        """One aerial map, re-baked only around the lamps that came, went or changed since it was made."""
         from nightbake.stages import bake
 
         s, m = self.scene, self.manifest
         r_max, grid = s.aerial.r_max_m, self.aerial_grid()
+        base_name, _, group = name.partition(":")
+        stem = {"L": "aerial_L", "L_remaining": "aerial_L_remaining", "L_facade": "aerial_facades",
+                "L_facade_remaining": "aerial_facades_remaining"}[base_name] + (f"_{group}" if group else "")
         if facade:
             base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
-            names, folder = self.facade_names(name), {"L_facade": "aerial_facades"}.get(name, "aerial_facades_remaining")
+            names, folder = self.facade_names(name), stem
         else:
             base = K.digest({"grid": grid.transform(), "r_max": r_max})
             names = [name]
@@ -245,19 +291,22 @@ class Workspace:
                     L = bake.aerial_map(lamps, grid, r_max, progress=lambda d, t: up(d))
             else:
                 L = bake.rebake_near(self.load(name), grid, lamps, points, r_max)
-            self.save_exr(name, {"L": "aerial_L.exr"}.get(name, "aerial_L_remaining.exr"), L, "lux", grid,
-                          lamps=len(lamps))
+            self.save_exr(name, f"{stem}.exr", L, "lux", grid, lamps=len(lamps))
         m.aerial[name] = AerialRecord(base, now)
         m.save()
         return True
 
-    def aerial_lighting(self, remaining: bool = True) -> AerialLighting:
-        """L and the facade light of the lamps never computed (``remaining``), or of every lamp."""
+    def aerial_lighting(self, remaining: bool = True, spectrum: str | None = None) -> AerialLighting:
+        """L and the facade light of the lamps never computed (``remaining``), or of every lamp; of the
+        lamps of one ``spectrum`` only, where the scene has several."""
+        from nightbake.photometry.spectra import slug
+
         b = self.prepared.buildings
-        L = self.load("L_remaining" if remaining else "L")
+        group = f":{slug(spectrum)}" if spectrum is not None and len(self.spectra) > 1 else ""
+        L = self.load(("L_remaining" if remaining else "L") + group)
         facades = None
         if self.unoccluded_facades:
-            facades = self.load_facades("L_facade_remaining" if remaining else "L_facade")
+            facades = self.load_facades(("L_facade_remaining" if remaining else "L_facade") + group)
         return AerialLighting(L, self.aerial_grid(), self.typical_lamp_height(), b.triangles, b.normals, facades,
                               self.prepared.atlases)
 

@@ -50,8 +50,8 @@ def write_scene(folder: Path, lamps: list[dict], *, boxes: list[tuple] | None = 
                 extra: str = "", origin=(0.0, 0.0), mesh_name: str = "buildings.glb") -> Path:
     """A scene folder with lamps (dicts of CSV columns, world coordinates) and optional boxes."""
     folder.mkdir(parents=True, exist_ok=True)
-    cols = ["id", "x", "y", "z", "flux_lm"] + [c for c in ("profile", "azimuth_deg", "tilt_deg", "dimming")
-                                              if any(c in lp for lp in lamps)]
+    optional = ("profile", "azimuth_deg", "tilt_deg", "dimming", "spectrum")
+    cols = ["id", "x", "y", "z", "flux_lm"] + [c for c in optional if any(c in lp for lp in lamps)]
     rows = [",".join(cols)] + [",".join(str(lp.get(c, "")) for c in cols) for lp in lamps]
     (folder / "lamps.csv").write_text("\n".join(rows) + "\n")
     text = f'[scene]\nname = "test"\norigin = [{origin[0]}, {origin[1]}]\n\n[lamps]\nfile = "lamps.csv"\n'

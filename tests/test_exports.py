@@ -59,23 +59,29 @@ def test_bilinear_lookups_just_outside_every_chart_read_that_chart(tmp_path):
 
 def test_lightmap_encoding_round_trips_to_8_bits():
     lux = np.array([[0.0, 0.01, 0.5], [3.0, 40.0, 100.0]])
-    back = decode(encode(lux, 100.0), 100.0)
-    # sRGB's steepest step is at the top: 1/255 of the range, relatively finer in the dark
-    np.testing.assert_allclose(back, lux, atol=100.0 * (1 - (254 / 255) ** 2.4), rtol=0.02)
+    rgb = np.stack([lux, lux[::-1, ::-1], 0.5 * lux], axis=-1)
+    for e in (rgb, lux):
+        back = decode(encode(e, 100.0), 100.0)
+        # sRGB's steepest step is at the top: 1/255 of the range, relatively finer in the dark
+        want = e if e.ndim == 3 else np.repeat(e[..., None], 3, -1)
+        np.testing.assert_allclose(back, want, atol=100.0 * (1 - (254 / 255) ** 2.4), rtol=0.02)
     assert encode(lux, 100.0)[1, 2, 0] == 255 and encode(lux, 100.0)[0, 0, 0] == 0
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """The staleness scene (three buildings, one glass; four lamps, two IES files), run and exported."""
+    """The staleness scene (three buildings, one glass; four lamps, two IES files, A and C sodium), run and
+    exported."""
     from test_staleness import lamps, make_scene, nightbake
 
     tmp = tmp_path_factory.mktemp("export")
-    scene = make_scene(tmp / "scene", lamps())
+    rows = [{**lp, "spectrum": "hps" if lp["id"] in "AC" else "led-4000k"} for lp in lamps()]
+    scene = make_scene(tmp / "scene", rows)
     scene.write_text(scene.read_text().replace('name = "test"', 'name = "test"\ncrs = "EPSG:32633"'))
     out = tmp / "out"
     nightbake("run", scene, "--out", out)
-    nightbake("export", scene, "--out", out, "--format", "glb", "--format", "gltf", "--format", "geotiff")
+    nightbake("export", scene, "--out", out, "--format", "glb", "--format", "gltf", "--format", "geotiff",
+              "--format", "html")
     return scene, out
 
 
@@ -102,7 +108,7 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
     from nightbake.config import load_scene
     from nightbake.core.imageio import read_exr
     from nightbake.exports.lightmaps import decode
-    from nightbake.light.lighting import view_lighting
+    from nightbake.light.lighting import view_colour
     from nightbake.workspace import Workspace
 
     scene, out = exported
@@ -110,10 +116,10 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
     blob = doc.binary_blob()
     ws = Workspace(load_scene(scene), out)
     at, b = ws.prepared.atlases, ws.prepared.buildings
-    light = view_lighting(ws.light, close=True)
+    light = view_colour(ws.light, close=True)
     root = doc.nodes[doc.scenes[0].nodes[0]]
     assert root.translation == [ws.scene.origin[0], 0.0, -ws.scene.origin[1]]
-    checked = 0
+    checked = coloured = 0
     for mesh in doc.meshes:
         if mesh.name.startswith("floor"):
             continue
@@ -135,11 +141,12 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
                     continue  # a thin triangle whose barycentre lies in another's texel
                 tri, uv, p = at.texel_points(np.array([flat]), b.triangles)
                 want = light.surface(tri, uv[:, 0], uv[:, 1], p)[0]
-                assert hdr[y, x] == pytest.approx(want, rel=1e-6, abs=1e-9)
-                assert decode(image[y, x], lm["scale_lux"]) == pytest.approx(want, rel=0.03,
-                                                                             abs=lm["scale_lux"] * 0.01)
+                np.testing.assert_allclose(hdr[y, x], want, rtol=1e-6, atol=1e-9)
+                np.testing.assert_allclose(decode(image[y, x], lm["scale_lux"]), want, rtol=0.03,
+                                           atol=lm["scale_lux"] * 0.01)
+                coloured += float(np.ptp(want) > 0.1 * want.max())
                 checked += 1
-    assert checked >= 10
+    assert checked >= 10 and coloured >= 3  # sodium and LED light differ in colour
 
 
 @pytest.mark.parametrize("name", ["city.glb", "city.gltf"])
@@ -162,8 +169,16 @@ def test_glb_lamps_are_punctual_lights_in_candela(exported):
     lights = doc.extensions["KHR_lights_punctual"]["lights"]
     by = {li["name"]: li for li in lights}
     assert sorted(by) == ["A", "B", "C", "D"]
-    assert by["D"]["type"] == "point"  # isotropic: 5000 lm / 4π sr
+    assert by["D"]["type"] == "point"  # isotropic: 5000 lm / 4π sr, LED light: white at the 4000 K white point
+    np.testing.assert_allclose(by["D"]["color"], 1.0, rtol=1e-9)
     assert by["D"]["intensity"] == pytest.approx(5000 / (4 * np.pi), rel=1e-9)
+    # sodium: orange, its largest component 1, the candela kept in the luminance of intensity × colour
+    from nightbake.core.imageio import LUMA
+
+    c = np.array(by["A"]["color"])
+    assert c.max() == 1.0 and c[0] > c[1] > c[2]
+    assert by["A"]["intensity"] * LUMA @ c == pytest.approx(by["C"]["intensity"] * LUMA @ np.array(by["C"]["color"])
+                                                            * by["A"]["intensity"] / by["C"]["intensity"])
     assert by["B"]["type"] == "spot" and 0 < by["B"]["spot"]["outerConeAngle"] <= np.pi / 2
     ies = doc.extensions["EXT_lights_ies"]["lights"]
     assert all((exported[1] / "export" / x["uri"]).is_file() for x in ies)
@@ -189,5 +204,52 @@ def test_geotiff_has_the_crs_the_transform_and_the_floor_lux(exported):
     # I holds the traced lamps A, B, C, though all three sit in the cache
     assert imap.max() > 0.1 * lmap.max()
     np.testing.assert_array_equal(lmap, read_exr(ws.manifest.output_path("L")))
-    tile = read_exr(out / "export" / "lightmaps" / "floor_0_0.exr")
-    np.testing.assert_array_equal(e[:tile.shape[0], :tile.shape[1]], tile)
+    tile = read_exr(out / "export" / "lightmaps" / "floor_0_0.exr")  # linear Rec.709, luminance = E_total
+    from nightbake.core.imageio import LUMA
+
+    np.testing.assert_allclose(e[:tile.shape[0], :tile.shape[1]], tile @ LUMA, rtol=1e-5, atol=1e-6)
+
+
+def test_html_page_shows_the_glb_beside_it_with_nothing_from_the_network(exported):
+    import re
+    import shutil
+    import subprocess
+
+    folder = exported[1] / "export"
+    page = (folder / "city.html").read_text()
+    scripts = re.findall(r'<script src="([^"]+)"', page)
+    assert scripts == ["nightbake-viewer.js"] and (folder / scripts[0]).stat().st_size > 100_000
+    assert 'nightbakeViewer.start("city.glb")' in page and (folder / "city.glb").is_file()
+    assert 'id="exposure" type="range"' in page
+    assert not re.search(r"(src|href)=\"(https?:)?//", page)  # nothing loaded from elsewhere
+    bundle = (folder / scripts[0]).read_text()
+    assert "OrbitControls" in bundle or "orbit" in bundle.lower()
+    assert not re.search(r"import\(|fetch\([\"']https?:", bundle)
+    if shutil.which("node"):  # the bundle parses as a classic script
+        r = subprocess.run(["node", "--check", str(folder / scripts[0])], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+
+
+def test_the_glb_read_back_renders_the_composed_view(exported, tmp_path):
+    """An engine's view of the glb (lightmaps on TEXCOORD_1, unlit) against compose's view of the output
+    folder, from the street camera, on the diffuse surfaces both see."""
+    from conftest import cli
+    from nightbake.config import load_scene
+    from nightbake.core.imageio import LUMA, read_exr
+    from nightbake.exports.readback import load_glb
+
+    scene, out = exported
+    png = tmp_path / "street.png"
+    r = cli("render-glb", out / "export" / "city.glb", "--camera", scene.parent / "street.json", "--out", png)
+    assert r.exit_code == 0, r.output
+    glb = read_exr(png.with_suffix(".exr")) @ LUMA
+    view = read_exr(out / "views" / "street.exr") @ LUMA
+    g = load_glb(out / "export" / "city.glb")
+    assert g.lamps.shape == (4, 3)
+    np.testing.assert_array_equal(g.origin, load_scene(scene).origin)
+    lit = (view > 0.05 * np.percentile(view, 99)) & (view < 1e3) & (glb < 1e3)
+    rel = np.abs(glb[lit] - view[lit]) / view[lit]
+    assert lit.sum() > 200
+    print(f"{lit.sum()} pixels; glb/view relative difference median {np.median(rel):.4f}, "
+          f"75th percentile {np.percentile(rel, 75):.4f}")
+    assert np.median(rel) < 0.03 and np.percentile(rel, 75) < 0.1

@@ -193,3 +193,16 @@ def test_neukolln(tmp_path):
     assert sorted(v.name for v in result.views) == ["aerial.png", "street.png"]
     m = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert len(m["views"]["street"]["sources"]["cached"]) > 0
+
+
+@pytest.mark.parametrize("tags, spectrum", [
+    ({"light:method": "high_pressure_sodium"}, "hps"), ({"light:method": "LED"}, "led-4000k"),
+    ({"light:method": "LED", "light:colour": "warm white"}, "led-3000k"), ({"lamp_type": "gas"}, "incandescent"),
+    ({"light:method": "low_pressure_sodium"}, "lps"), ({"light:colour": "orange"}, "hps"),
+    ({"light:method": "metal-halide", "light:colour": "white"}, "metal-halide"), ({}, ""), ({"light:method": "?"}, ""),
+])
+def test_lamp_tags_name_a_spectrum(tags, spectrum):
+    from nightbake.photometry.spectra import PRESETS
+    from nightbake.sources.osm import lamp_spectrum
+
+    assert lamp_spectrum(tags) == spectrum and (spectrum == "" or spectrum in PRESETS)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from nightbake.errors import NightbakeError
-from nightbake.core.imageio import read_image, srgb_to_linear
-from nightbake.stages.preprocess import REC709, match_histograms, rgb3
+from nightbake.core.imageio import LUMA, read_image, srgb_to_linear
+from nightbake.stages.preprocess import match_histograms, rgb3
 
 from conftest import shared
 
@@ -23,7 +23,7 @@ def test_matched_cdf_equals_bright_target_cdf():
     target = rng.beta(5, 2, (90, 110, 3)) * np.array([1.0, 0.6, 0.25])
     target[:30] = 0.004  # a dark sky that must not count
     out = match_histograms(source, target, dark_threshold=0.02)
-    keep = srgb_to_linear(target) @ REC709 >= 0.02
+    keep = srgb_to_linear(target) @ LUMA >= 0.02
     for c in range(3):
         # continuous source: the CDFs agree to the resolution of the samples
         assert ks_distance(out[..., c], target[..., c][keep]) < 2.0 / keep.sum() + 1.0 / source[..., c].size + 1e-3
@@ -44,7 +44,7 @@ def test_real_orthophoto_to_real_night_photo():
     ortho = rgb3(read_image(shared("orthophoto/neon-osbs-029-10cm.tif")))
     night = rgb3(read_image(shared("night/DSC00983.JPG")))
     out = match_histograms(ortho, night, 0.02)
-    keep = srgb_to_linear(night) @ REC709 >= 0.02
+    keep = srgb_to_linear(night) @ LUMA >= 0.02
     for c in range(3):
         # 8-bit sources have ties: the CDF can only be matched up to the largest tie
         _, counts = np.unique(ortho[..., c], return_counts=True)

@@ -154,6 +154,44 @@ def test_every_edit_gives_a_fresh_runs_outputs_and_redoes_only_its_work(tmp_path
     assert_same_outputs(out, fresh)
 
 
+def test_a_lamp_colour_edit_recolours_the_views_and_traces_nothing(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    before = products(out)
+
+    # A becomes a sodium lamp: its light is tinted, the maps (lux) stay, nothing is traced again
+    make_scene(folder, lamps(spectrum="hps"))
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").status == "skipped"
+    assert stage(out, "trace").detail["traced_lamps"] == []
+    now = products(out)
+    assert now["view:street:png"][1] != before["view:street:png"][1]
+    assert now["I_floor"][1] == before["I_floor"][1] and now["L"][1] == before["L"][1]
+    assert "L_remaining:hps" in now and "L_remaining:neutral" in now
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "hps"))
+
+    # A's colour from an SPD file, then the file edited in place
+    spd = folder / "a.csv"
+    wl = np.arange(380.0, 781.0, 5.0)
+    spd.write_text("wavelength_nm,power\n" + "".join(f"{w:g},{1.0 + (w > 600)}\n" for w in wl))
+    make_scene(folder, lamps(spectrum="a.csv"))
+    nightbake("run", scene, "--out", out)
+    reddish = products(out)["view:street:png"][1]
+    spd.write_text("wavelength_nm,power\n" + "".join(f"{w:g},{1.0 + (w < 480)}\n" for w in wl))
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "trace").detail["traced_lamps"] == []
+    assert products(out)["view:street:png"][1] != reddish
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "spd"))
+
+    # one spectrum again: the per-spectrum maps go, the outputs are a fresh run's
+    make_scene(folder, lamps())
+    nightbake("run", scene, "--out", out)
+    assert not any(":" in name for name in products(out) if name.startswith("L"))
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "grey"))
+
+
 def test_dimming_rescales_the_cache_to_a_fresh_trace(tmp_path):
     folder = tmp_path / "scene"
     scene = make_scene(folder, lamps())

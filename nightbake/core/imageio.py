@@ -157,6 +157,9 @@ def srgb_to_linear(v: np.ndarray) -> np.ndarray:
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
 
 
+LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec.709 linear RGB → luminance Y
+
+
 def linear_to_srgb(v: np.ndarray) -> np.ndarray:
     v = np.clip(np.asarray(v, np.float64), 0.0, 1.0)
     return np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)

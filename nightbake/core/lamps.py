@@ -1,12 +1,13 @@
 """The lamps table: positions, flux, photometry and orientation of every lamp.
 
 CSV columns: ``id,x,y,z,flux_lm`` (required), ``profile``, ``azimuth_deg``,
-``tilt_deg``, ``dimming`` (optional). ``x, y`` are world coordinates, ``z`` the
+``tilt_deg``, ``dimming``, ``spectrum`` (optional). ``x, y`` are world coordinates, ``z`` the
 mounting height above the floor. ``flux_lm`` is the luminaire's output; an empty
 cell keeps a photometric file's own integrated output (times the IES TILT factor
 at the lamp's tilt, when the file has a TILT table). ``dimming`` (default 1)
 multiplies the output: a dimming scheme is one column, and since every map is
-linear in flux, trying one rescales the computed lamps instead of tracing them.
+linear in flux, trying one rescales the computed lamps instead of tracing them. ``spectrum`` names the
+lamp's light (:mod:`nightbake.photometry.spectra`): it tints views and exports, never the lux maps.
 """
 
 from __future__ import annotations
@@ -25,12 +26,13 @@ from nightbake.core.files import read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
+from nightbake.photometry.spectra import NEUTRAL, check_spectrum
 
 REQUIRED = ("id", "x", "y", "z", "flux_lm")
 # what float32 maps can carry: E = Φ I/Φ cos θ / d² stays far below 3e38 lux at these limits
 Z_RANGE_M = (1e-4, 1e5)
 MAX_FLUX_LM = 1e12     # a thousand of the brightest searchlights ever built
-OPTIONAL = ("profile", "azimuth_deg", "tilt_deg", "dimming")
+OPTIONAL = ("profile", "azimuth_deg", "tilt_deg", "dimming", "spectrum")
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,7 @@ class Lamps:
     profiles: tuple[Profile, ...]
     azimuth_deg: np.ndarray    # (n,) float64
     tilt_deg: np.ndarray       # (n,) float64
+    spectrum: tuple[str, ...] = ()  # (n,) canonical spectrum specs (spectra.check_spectrum); () all neutral
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -80,7 +83,13 @@ class Lamps:
     def subset(self, idx: np.ndarray) -> Lamps:
         idx = np.asarray(idx, dtype=np.int64)
         return Lamps(tuple(self.ids[i] for i in idx), self.position[idx], self.flux[idx],
-                     self.profile_index[idx], self.profiles, self.azimuth_deg[idx], self.tilt_deg[idx])
+                     self.profile_index[idx], self.profiles, self.azimuth_deg[idx], self.tilt_deg[idx],
+                     tuple(self.spectra[i] for i in idx))
+
+    @property
+    def spectra(self) -> tuple[str, ...]:
+        """(n,) each lamp's canonical spectrum spec."""
+        return self.spectrum or (NEUTRAL,) * len(self)
 
     @staticmethod
     def empty() -> Lamps:
@@ -101,7 +110,7 @@ def _csv_rows(text: str, path: Path):
         yield reader.line_num, cells
 
 
-def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
+def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spectrum: str = NEUTRAL) -> Lamps:
     """Parse and validate the lamps CSV; errors name the file and line."""
     text = read_text(path, "utf-8-sig")
     rows_of = _csv_rows(text, path)
@@ -125,6 +134,8 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
     profile_of_row: list[int] = []
     profiles: list[Profile] = []
     profile_ids: dict[str, int] = {}
+    spectra: list[str] = []
+    spectrum_of: dict[str, str] = {}
     for line, cells in rows_of:
         if not cells or all(not c.strip() for c in cells):
             continue
@@ -163,6 +174,10 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
             profile_ids[spec] = len(profiles)
             profiles.append(resolve_profile(spec, path.parent, path, line))
         prof = profiles[profile_ids[spec]]
+        sp = get.get("spectrum", "") or default_spectrum
+        if sp not in spectrum_of:
+            spectrum_of[sp] = check_spectrum(sp, path.parent, path, line)
+        spectra.append(spectrum_of[sp])
         tilt = number("tilt_deg", 0.0)
         if not -90.0 <= tilt <= 90.0:
             raise NightbakeError(f"tilt_deg = {tilt:g} must lie in [-90, 90]", path, line)
@@ -191,4 +206,4 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str) -> Lamps:
                      np.zeros(0), np.zeros(0))
     a = np.array(rows, dtype=np.float64)
     return Lamps(tuple(ids), a[:, :3].copy(), a[:, 3].copy(), np.array(profile_of_row, np.int32),
-                 tuple(profiles), a[:, 4].copy(), a[:, 5].copy())
+                 tuple(profiles), a[:, 4].copy(), a[:, 5].copy(), tuple(spectra))

@@ -6,9 +6,12 @@ keeps node transforms as JSON numbers). Every building block is a node with one 
 atlas and material; TEXCOORD_0 holds metric coordinates for a diffuse material (metres along the
 chart), TEXCOORD_1 the facade atlas UVs. The floor is tiled quads; each tile's TEXCOORD_0 reads the
 orthophoto reflectance and TEXCOORD_1 the floor light map (both the same grid). Lightmaps (E_total,
-lux: no lamp counted twice) are 8-bit PNG inside the file, encoded as :mod:`lightmaps` says and stated
+lux: no lamp counted twice; linear Rec.709 RGB, each lamp tinted by its spectrum, whose luminance
+0.2126 R + 0.7152 G + 0.0722 B is the photopic illuminance) are 8-bit PNG inside the file, encoded as :mod:`lightmaps` says and stated
 in each material's ``extras.lightmap``, and float EXR files beside it (``extras.lightmap.hdr``).
-Lamps are nodes with ``KHR_lights_punctual`` (candela) and, for IES profiles, ``EXT_lights_ies``.
+Lamps are nodes with ``KHR_lights_punctual`` (candela; ``color`` the lamp's tint scaled to a largest
+component of 1, the intensity scaled back so that the luminous intensity stays the candela of the profile)
+and, for IES profiles, ``EXT_lights_ies``.
 """
 
 from __future__ import annotations
@@ -30,7 +33,9 @@ from nightbake.exports.lightmaps import dilate, encode
 FLOOR_TILE = 512  # texels along a floor tile (one quad, one lightmap)
 TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # z-up local → y-up glTF
 DOWN = [-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)]  # rotation taking a spot light's −Z to glTF −Y (down)
-ENCODING = "png = 255 * sRGB(E / scale_lux): load as sRGB colour, multiply by scale_lux for lux"
+ENCODING = "png = 255 * sRGB(E / scale_lux) per channel: load as sRGB colour, multiply by scale_lux for lux"
+QUANTITY = ("illuminance E_total in lux, linear Rec.709 RGB; luminance 0.2126 R + 0.7152 G + 0.0722 B "
+            "is the photopic illuminance")
 
 
 @dataclass
@@ -43,15 +48,17 @@ class Baked:
     block: np.ndarray         # (n,) block index
     block_names: tuple
     atlases: object           # AtlasSet
-    facade_lux: np.ndarray    # (T,) E_total per facade texel (0 outside charts)
-    floor_lux: np.ndarray     # (H, W) E_total on the floor grid
+    facade_rgb: np.ndarray    # (T, 3) E_total per facade texel, linear Rec.709 lux (0 outside charts)
+    floor_rgb: np.ndarray     # (H, W, 3) E_total on the floor grid, linear Rec.709 lux
     floor_albedo: np.ndarray  # (H, W, 3) linear reflectance on the same grid
     grid: Grid
     albedo: dict              # material → linear grey reflectance
-    lamps: list               # [dict(id, position (3,), peak_cd, cutoff_rad or None, mean_cd, ies, multiplier)]
+    lamps: list               # [dict(id, position (3,), peak_cd, cutoff_rad or None, mean_cd, tint (3,), ies,
+                              #       multiplier)]
     origin: tuple             # world x, y of the local origin
     r_max: float
     crs: str | None
+    ambient_lux: float        # what views add everywhere (moonlight, sky glow); not in the lightmaps
 
 
 class _Writer:
@@ -99,7 +106,7 @@ class _Writer:
                                      baseColorTexture=None if base is None else g.TextureInfo(index=base, texCoord=0))
         self.doc.materials.append(g.Material(name=name, pbrMetallicRoughness=pbr, extras={"lightmap": {
             "index": lightmap, "texCoord": 1, "encoding": ENCODING, "scale_lux": scale, "hdr": hdr,
-            "quantity": "illuminance E_total, lux (photopic)"}}))
+            "quantity": QUANTITY}}))
         return len(self.doc.materials) - 1
 
     def mesh(self, name: str, prims: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]) -> int:
@@ -146,10 +153,10 @@ def write_glb(b: Baked, folder: Path, name: str = "city", suffix: str = ".glb") 
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "lightmaps").mkdir(exist_ok=True)
     w = _Writer()
-    scale = float(max(b.facade_lux.max(initial=0.0), b.floor_lux.max(initial=0.0), 1e-6))
+    scale = float(max(b.facade_rgb.max(initial=0.0), b.floor_rgb.max(initial=0.0), 1e-6))
     children = _buildings(w, b, folder, scale) + _floor(w, b, folder, scale) + _lamps(w, b, folder)
     root = w.node(name=name, children=children, translation=[b.origin[0], 0.0, -b.origin[1]],
-                  extras={"origin_world_m": list(b.origin), "crs": b.crs,
+                  extras={"origin_world_m": list(b.origin), "crs": b.crs, "ambient_lux": b.ambient_lux,
                           "frame": "glTF y-up metres: world east = +x, north = -z, up = +y"})
     w.doc.scenes.append(w.g.Scene(nodes=[root]))
     used = ["KHR_lights_punctual"] + (["EXT_lights_ies"] if any(lp["ies"] for lp in b.lamps) else [])
@@ -163,9 +170,9 @@ def _buildings(w: _Writer, b: Baked, folder: Path, scale: float) -> list[int]:
     at = b.atlases
     textures, hdrs = {}, {}
     for a in range(at.n_atlases):
-        lux = dilate(at.image(b.facade_lux, a), at.image(at.chart, a) >= 0)
+        lux = dilate(at.image(b.facade_rgb, a), at.image(at.chart, a) >= 0)
         hdrs[a] = f"lightmaps/facade_{a}.exr"
-        write_exr(folder / hdrs[a], lux, attributes={"units": "lux", "atlas": a})
+        write_exr(folder / hdrs[a], lux, attributes={"units": "lux, linear Rec.709", "atlas": a})
         textures[a] = w.texture(encode(lux, scale), f"facade_{a}")
     nodes = []
     materials: dict[tuple[int, int], int] = {}
@@ -195,10 +202,10 @@ def _floor(w: _Writer, b: Baked, folder: Path, scale: float) -> list[int]:
     for i0 in range(0, g.height, FLOOR_TILE):
         for j0 in range(0, g.width, FLOOR_TILE):
             i1, j1 = min(i0 + FLOOR_TILE, g.height), min(j0 + FLOOR_TILE, g.width)
-            lux = b.floor_lux[i0:i1, j0:j1]
+            lux = b.floor_rgb[i0:i1, j0:j1]
             name = f"floor_{i0 // FLOOR_TILE}_{j0 // FLOOR_TILE}"
             hdr = f"lightmaps/{name}.exr"
-            write_exr(folder / hdr, lux, attributes={"units": "lux"})
+            write_exr(folder / hdr, lux, attributes={"units": "lux, linear Rec.709"})
             light = w.texture(encode(lux, scale), name)
             albedo = np.rint(255 * linear_to_srgb(np.clip(b.floor_albedo[i0:i1, j0:j1], 0, 1))).astype(np.uint8)
             base = w.texture(albedo, f"{name}_albedo")
@@ -216,11 +223,13 @@ def _floor(w: _Writer, b: Baked, folder: Path, scale: float) -> list[int]:
 def _lamps(w: _Writer, b: Baked, folder: Path) -> list[int]:
     lights, ies, ies_index, nodes = [], [], {}, []
     for lp in b.lamps:
+        top = float(lp["tint"].max())  # KHR colours lie in [0, 1]: the intensity carries the rest
+        light = {"name": lp["id"], "color": (lp["tint"] / top).tolist(), "range": b.r_max}
         if lp["cutoff_rad"] is not None:
-            light = {"type": "spot", "name": lp["id"], "intensity": lp["peak_cd"], "range": b.r_max,
-                     "spot": {"innerConeAngle": 0.0, "outerConeAngle": lp["cutoff_rad"]}}
+            light.update(type="spot", intensity=lp["peak_cd"] * top,
+                         spot={"innerConeAngle": 0.0, "outerConeAngle": lp["cutoff_rad"]})
         else:
-            light = {"type": "point", "name": lp["id"], "intensity": lp["mean_cd"], "range": b.r_max}
+            light.update(type="point", intensity=lp["mean_cd"] * top)
         lights.append(light)
         ext = {"KHR_lights_punctual": {"light": len(lights) - 1}}
         if lp["ies"]:

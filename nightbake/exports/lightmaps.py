@@ -33,12 +33,13 @@ def dilate(image: np.ndarray, inside: np.ndarray, gutter: int = GUTTER) -> np.nd
 
 
 def encode(lux: np.ndarray, scale_lux: float) -> np.ndarray:
-    """(H, W) lux → (H, W, 3) uint8 grey, sRGB-encoded fraction of ``scale_lux``."""
-    v = linear_to_srgb(np.clip(np.asarray(lux, np.float64) / scale_lux, 0.0, 1.0))
-    g = np.rint(255.0 * v).astype(np.uint8)
-    return np.repeat(g[..., None], 3, axis=-1)
+    """(H, W, 3) linear RGB lux (or (H, W): grey) → (H, W, 3) uint8, sRGB-encoded fraction of ``scale_lux``."""
+    lux = np.asarray(lux, np.float64)
+    if lux.ndim == 2:
+        lux = np.repeat(lux[..., None], 3, axis=-1)
+    return np.rint(255.0 * linear_to_srgb(np.clip(lux / scale_lux, 0.0, 1.0))).astype(np.uint8)
 
 
 def decode(png: np.ndarray, scale_lux: float) -> np.ndarray:
-    """Inverse of :func:`encode` (first channel): lux, to 8-bit precision."""
-    return scale_lux * srgb_to_linear(np.asarray(png, np.float64)[..., 0] / 255.0)
+    """Inverse of :func:`encode`: (H, W, 3) linear RGB lux, to 8-bit precision."""
+    return scale_lux * srgb_to_linear(np.asarray(png, np.float64) / 255.0)

@@ -3,7 +3,8 @@
 :class:`AerialLighting` answers from the aerial light map L (floor) and its
 facade twin (or the paper's facade approximation: L below the point, dimmed
 with height); :class:`TotalLighting` adds the improved maps I and the cache,
-and :func:`view_lighting` puts them together for a view.
+and :func:`view_lighting` puts them together for a view. All of them answer
+photopic illuminance Y; :class:`ColourLighting` tints each spectrum's share.
 """
 
 from __future__ import annotations
@@ -75,12 +76,50 @@ class TotalLighting:
                 + self.improved.facade_lux(tri, u, v))
 
 
-def view_lighting(state, close: bool) -> TotalLighting:
+@dataclass(frozen=True)
+class ColourLighting:
+    """Illuminance in linear Rec.709 RGB (k, 3) lux, whose luminance is E_total: Σ over the spectra of the
+    lamps of tint × the (Y) lighting of that spectrum's lamps (``parts``: (tint (3,), lighting))."""
+
+    parts: tuple
+
+    def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return sum(t * light.floor(x, y)[:, None] for t, light in self.parts)
+
+    def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return sum(t * light.surface(tri, u, v, p)[:, None] for t, light in self.parts)
+
+    def floor_grid(self, grid: Grid) -> np.ndarray:
+        """(H, W, 3) at a grid's texel centres."""
+        xs, ys = grid.centres()
+        X, Y = np.meshgrid(xs, ys)
+        return self.floor(X.ravel(), Y.ravel()).reshape(*grid.shape, 3)
+
+
+def tinted(tints: dict[str, np.ndarray], lighting) -> ColourLighting:
+    """Colour from ``lighting(spectrum)``, the Y lighting of one spectrum's lamps (None: of every lamp,
+    asked for when all lamps share one spectrum); ``tints``: spectrum → (3,) tint."""
+    if len(tints) <= 1:
+        return ColourLighting(((next(iter(tints.values()), np.ones(3)), lighting(None)),))
+    return ColourLighting(tuple((t, lighting(sp)) for sp, t in tints.items()))
+
+
+def view_lighting(state, close: bool, spectrum: str | None = None) -> TotalLighting:
     """The lighting a view or a measurement uses (``state``: the :class:`LightState`): L of the lamps never
-    computed, I of the computed ones and — for a close view — the cache's maps of those it holds."""
-    cached = state.cached_lamps() if close else []
-    computed = state.computed()
+    computed, I of the computed ones and — for a close view — the cache's maps of those it holds; of
+    the lamps of one ``spectrum`` (None: every lamp)."""
+    ws = state.ws
+    mine = set(ws.lamps.ids) if spectrum is None else {i for i, sp in zip(ws.lamps.ids, ws.lamps.spectra)
+                                                        if sp == spectrum}
+    cached = [i for i in (state.cached_lamps() if close else []) if i in mine]
+    computed = [i for i in state.computed() if i in mine]
     cached_set = set(cached)
     improved = state.improved_maps([i for i in computed if i not in cached_set])
     floors = [state.floor_map(i) for i in cached]
-    return TotalLighting(state.ws.aerial_lighting(remaining=True), improved, floors, state.facade_flat(cached))
+    return TotalLighting(ws.aerial_lighting(remaining=True, spectrum=spectrum), improved, floors,
+                         state.facade_flat(cached))
+
+
+def view_colour(state, close: bool) -> ColourLighting:
+    """:func:`view_lighting` in colour: each spectrum's lamps tinted."""
+    return tinted(state.ws.tints, lambda sp: view_lighting(state, close, sp))

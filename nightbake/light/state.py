@@ -66,13 +66,13 @@ class LightState:
     # ------------------------------------------------------------------ tracing
     @cached_property
     def tracer(self) -> PhotonTracer:
-        from nightbake.stages.preprocess import REC709
+        from nightbake.core.imageio import LUMA
 
         ws = self.ws
         b, m = ws.prepared.buildings, ws.materials()
         albedo = None
         if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
-            albedo = (np.ascontiguousarray(m.floor_image @ REC709.astype(np.float32)), m.floor_grid)
+            albedo = (np.ascontiguousarray(m.floor_image @ LUMA.astype(np.float32)), m.floor_grid)
         return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, albedo, m.floor_albedo, m.facade_albedo,
                             m.roof_albedo, m.glass_ior, ws.facade_texels, ws.floor_masks)
 

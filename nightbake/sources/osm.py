@@ -5,8 +5,9 @@ kept as holes) and from ``building:part=*``: an outline whose parts describe it
 is replaced by them, so nothing is doubled. Heights: ``height``, else
 ``building:levels`` × STOREY_M (+ ``roof:levels``), else DEFAULT_HEIGHT_M; the
 base from ``min_height`` or ``building:min_level`` × STOREY_M. Lamps come from
-``highway=street_lamp`` nodes (see ``lamp_height`` and ``lamp_light`` for the
-tag rules); each is turned so that its street side (C90) faces the nearest road.
+``highway=street_lamp`` nodes (see ``lamp_height``, ``lamp_light`` and
+``lamp_spectrum`` for the tag rules; a lamp whose tags say nothing of its light
+is drawn in the scene's default spectrum, neutral grey); each is turned so that its street side (C90) faces the nearest road.
 The floor reflectance is drawn from the map (roads, pavements, grass, water,
 roofs). Everything is projected to the UTM zone of the data.
 """
@@ -111,6 +112,28 @@ def lamp_light(tags: dict) -> tuple[float, str]:
     flux = {"led": 7000.0, "high_pressure_sodium": 10000.0, "sodium": 10000.0, "low_pressure_sodium": 9000.0,
             "mercury": 6000.0, "fluorescent": 6000.0, "metal-halide": 9000.0}.get(method, 8000.0)
     return flux * count, "profiles/street.ies"
+
+
+# light:method (or lamp_type) → spectrum preset; light:colour where the method is not tagged
+METHOD_SPECTRUM = {"high_pressure_sodium": "hps", "sodium": "hps", "high_pressure": "hps", "son": "hps",
+                   "low_pressure_sodium": "lps", "low_pressure": "lps", "sox": "lps", "led": "led-4000k",
+                   "metal-halide": "metal-halide", "metal_halide": "metal-halide", "mercury": "mercury",
+                   "fluorescent": "fluorescent", "incandescent": "incandescent", "gas": "incandescent",
+                   "gaslight": "incandescent"}
+COLOUR_SPECTRUM = {"orange": "hps", "yellow": "lps", "white": "led-4000k", "warm_white": "led-3000k",
+                   "cold_white": "led-5000k"}
+
+
+def lamp_spectrum(tags: dict) -> str:
+    """The spectrum preset of a lamp from ``light:method``/``lamp_type`` (an LED's ``light:colour`` warm or
+    cold white picks its colour temperature), else from ``light:colour``; "" (the scene's default) when
+    the tags say nothing."""
+    method = (tags.get("light:method") or tags.get("lamp_type") or "").strip().lower()
+    colour = (tags.get("light:colour") or "").strip().lower().replace(" ", "_")
+    spec = METHOD_SPECTRUM.get(method, "")
+    if spec == "led-4000k" and colour in ("warm_white", "cold_white"):
+        return COLOUR_SPECTRUM[colour]
+    return spec or COLOUR_SPECTRUM.get(colour, "")
 
 
 # ----------------------------------------------------------------------------- reading
@@ -397,11 +420,12 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
     bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
     n_meshes = extrude(solids, origin, out / "buildings.glb") if solids else 0
-    rows = ["id,x,y,z,flux_lm,profile,azimuth_deg"]
+    rows = ["id,x,y,z,flux_lm,profile,azimuth_deg,spectrum"]
     az = lamp_azimuths(np.array([[l[2], l[3]] for l in lamps]).reshape(-1, 2), data.roads)
     for (oid, tags, x, y), a in zip(lamps, az):
         flux, profile = lamp_light(tags)
-        rows.append(f"n{oid},{x:.2f},{y:.2f},{lamp_height(tags):.2f},{flux:.0f},{profile},{a:.1f}")
+        rows.append(f"n{oid},{x:.2f},{y:.2f},{lamp_height(tags):.2f},{flux:.0f},{profile},{a:.1f},"
+                    f"{lamp_spectrum(tags)}")
     write_text(out / "lamps.csv", "\n".join(rows) + "\n")
     write_text(out / "profiles" / "street.ies", street_luminaire_ies("OSM-STREET", 8000.0, 0.85))
     write_png(out / "floor.png", floor_image(data, solids, bounds, seed=zlib.crc32(Path(path).name.encode())))

@@ -2,7 +2,8 @@
 
 Everything is drawn from a fixed seed, so two runs write identical files. The
 city sits at UTM-sized world coordinates (origin ~ (431000, 4582000), the
-paper's home, Barcelona) to exercise the local frame. Files written:
+paper's home, Barcelona) to exercise the local frame. Its western half is lit by
+high-pressure sodium lamps, its eastern half by 4000 K LEDs. Files written:
 
     scene.toml, buildings.glb, lamps.csv, orthophoto.png, night.png,
     cameras/aerial.json, cameras/street.json, cameras/crossing.json, profiles/*.ies
@@ -156,8 +157,10 @@ def street_lamps() -> list[dict]:
             z, flux, prof = 10.0, 14000.0, "profiles/street-10m.ies"
         else:
             z, flux, prof = 8.0, 9000.0, "profiles/street-8m.ies"
+        # the western quarter keeps its sodium lamps, the eastern one has been refitted with LEDs
+        spectrum = "hps" if lp["x"] < EXTENT / 2 else "led-4000k"
         rows.append(dict(id=f"L{i + 1:03d}", x=lp["x"] + ORIGIN[0], y=lp["y"] + ORIGIN[1], z=z, flux_lm=flux,
-                         profile=prof, azimuth_deg=lp["az"]))
+                         profile=prof, azimuth_deg=lp["az"], spectrum=spectrum))
     return rows
 
 
@@ -315,9 +318,9 @@ def generate(folder: Path) -> Path:
     write_png(folder / "night.png", night_photo(rng))
 
     lamps = street_lamps()
-    lines = ["id,x,y,z,flux_lm,profile,azimuth_deg"]
+    lines = ["id,x,y,z,flux_lm,profile,azimuth_deg,spectrum"]
     lines += [f"{lp['id']},{lp['x']:.2f},{lp['y']:.2f},{lp['z']:.1f},{lp['flux_lm']:.0f},{lp['profile']},"
-              f"{lp['azimuth_deg']:.0f}" for lp in lamps]
+              f"{lp['azimuth_deg']:.0f},{lp['spectrum']}" for lp in lamps]
     write_text(folder / "lamps.csv", "\n".join(lines) + "\n")
     write_text(folder / "profiles" / "street-10m.ies", street_luminaire_ies("SAMPLE-STREET-10M", 14000.0, 0.85))
     write_text(folder / "profiles" / "street-8m.ies", street_luminaire_ies("SAMPLE-STREET-8M", 9000.0, 0.82))

@@ -1,8 +1,8 @@
 """Stage 5, compose: a view from a camera file, in luminance (cd/m²) and as a PNG.
 
 Primary rays are cast in OpenCL against the buildings BVH and the floor. A
-diffuse surface point P with reflectance ρ and illuminance E (lux) has
-luminance ρ E / π; glass reflects the scene with its Fresnel factor. Where E
+diffuse surface point P with reflectance ρ and illuminance E (lux, linear
+Rec.709 RGB whose luminance is the photopic E) has luminance ρ E / π; glass reflects the scene with its Fresnel factor. Where E
 comes from (L, I or the cache) is the business of the ``Lighting`` object,
 so that compose never counts a lamp twice.
 """
@@ -27,7 +27,7 @@ LAMP_HEAD_CD_M2 = 2.0e4  # luminance of a luminaire's lit face, order of magnitu
 
 
 class Lighting(Protocol):
-    """Illuminance (lux) at floor points and at points on building triangles."""
+    """Illuminance (k, 3) linear Rec.709 RGB lux at floor points and at points on building triangles."""
 
     def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...
 
@@ -90,7 +90,7 @@ def shade(device: DeviceScene, normals: np.ndarray, material: np.ndarray, mats: 
     fl = np.flatnonzero(prim == PRIM_FLOOR)
     if len(fl):
         e = light.floor(p[fl, 0], p[fl, 1]) + ambient
-        out[fl] = mats.floor(p[fl, 0], p[fl, 1]) * (e / math.pi)[:, None]
+        out[fl] = mats.floor(p[fl, 0], p[fl, 1]) * e / math.pi
     hit = np.flatnonzero(prim >= 0)
     if len(hit):
         tri = prim[hit]
@@ -105,7 +105,7 @@ def shade(device: DeviceScene, normals: np.ndarray, material: np.ndarray, mats: 
                 rho[roof] = mats.roof_albedo
             elif roof.any():
                 rho[roof] = mats.floor(p[diffuse[roof], 0], p[diffuse[roof], 1])
-            out[diffuse] = rho * (e / math.pi)[:, None]
+            out[diffuse] = rho * e / math.pi
         glass = hit[mat == GLASS]
         if len(glass) and depth < GLASS_DEPTH:
             n = normals[prim[glass]].astype(np.float64)
@@ -127,8 +127,10 @@ def tile_order(height: int, width: int, tile: int = 4) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
-def draw_lamp_heads(image: np.ndarray, depth: np.ndarray, cam: Camera, lamp_pos: np.ndarray) -> None:
-    """Paint visible luminaires as small emissive discs (in place; image (H, W, 3) cd/m²)."""
+def draw_lamp_heads(image: np.ndarray, depth: np.ndarray, cam: Camera, lamp_pos: np.ndarray,
+                    tints: np.ndarray) -> None:
+    """Paint visible luminaires as small emissive discs of their colour (in place; image (H, W, 3) cd/m²;
+    ``tints`` (n, 3) each lamp's colour, luminance 1)."""
     if len(lamp_pos) == 0:
         return
     right, up, fwd = cam.basis()
@@ -141,19 +143,20 @@ def draw_lamp_heads(image: np.ndarray, depth: np.ndarray, cam: Camera, lamp_pos:
     col = (sx + 1) * 0.5 * cam.width
     row = (1 - sy) * 0.5 * cam.height
     rad = np.maximum(LAMP_HEAD_RADIUS_M / (z[ok] * th) * 0.5 * cam.height, 0.7)
-    for c, r, rr, zz, dist in zip(col, row, rad, z[ok], np.linalg.norm(rel[ok], axis=1)):
+    for c, r, rr, dist, tint in zip(col, row, rad, np.linalg.norm(rel[ok], axis=1), tints[ok]):
         c0, c1 = int(max(0, math.floor(c - rr))), int(min(cam.width, math.ceil(c + rr + 1)))
         r0, r1 = int(max(0, math.floor(r - rr))), int(min(cam.height, math.ceil(r + rr + 1)))
         if c0 >= c1 or r0 >= r1:
             continue
         yy, xx = np.mgrid[r0:r1, c0:c1]
         disc = ((xx + 0.5 - c) ** 2 + (yy + 0.5 - r) ** 2 <= rr * rr) & (depth[r0:r1, c0:c1] > dist - 0.5)
-        image[r0:r1, c0:c1][disc] = (LAMP_HEAD_CD_M2, 0.8 * LAMP_HEAD_CD_M2, 0.55 * LAMP_HEAD_CD_M2)
+        image[r0:r1, c0:c1][disc] = LAMP_HEAD_CD_M2 * tint
 
 
 def render(cam: Camera, device: DeviceScene, normals: np.ndarray, material: np.ndarray, mats: Materials,
-           light: Lighting, lamp_pos: np.ndarray, sky: float, ambient: float) -> np.ndarray:
-    """(H, W, 3) float32 luminance in cd/m², row 0 at the top of the picture."""
+           light: Lighting, lamp_pos: np.ndarray, lamp_tints: np.ndarray, sky: float, ambient: float) -> np.ndarray:
+    """(H, W, 3) float32 luminance in cd/m² (linear Rec.709), row 0 at the top of the picture; ``lamp_pos``
+    (n, 3) and ``lamp_tints`` (n, 3) the luminaires drawn."""
     eye, dirs = primary_rays(cam)
     order = tile_order(cam.height, cam.width)  # 4 × 4 pixel tiles: the rays of a packet travel alike
     origin = np.broadcast_to(eye, dirs.shape)
@@ -161,7 +164,7 @@ def render(cam: Camera, device: DeviceScene, normals: np.ndarray, material: np.n
     lum[order], depth[order] = shade(device, normals, material, mats, light, origin, dirs[order], sky, ambient,
                                      coherent=True)
     image = lum.reshape(cam.height, cam.width, 3)
-    draw_lamp_heads(image, depth.reshape(cam.height, cam.width), cam, lamp_pos)
+    draw_lamp_heads(image, depth.reshape(cam.height, cam.width), cam, lamp_pos, lamp_tints)
     return image.astype(np.float32)
 
 

@@ -22,11 +22,10 @@ from nightbake.core.atlas import PADDING, AtlasSet, build_atlases
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError, NightbakeWarning
 from nightbake.core.geometry import UNDERSIDE, Buildings, load_buildings
-from nightbake.core.imageio import read_image, srgb_to_linear, write_npz
+from nightbake.core.imageio import LUMA, read_image, srgb_to_linear, write_npz
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
 
-REC709 = np.array([0.2126, 0.7152, 0.0722])
 PREPARED_VERSION = 3  # bump when prepared.npz changes shape: older folders are preprocessed again
 MIN_TARGET_PIXELS = 16
 FAR_M = 1e5  # data farther apart than this is not one city block: say where each part lies
@@ -42,7 +41,7 @@ def match_histograms(source: np.ndarray, target: np.ndarray, dark_threshold: flo
     do not count. Each source value maps to the target quantile of its mid-rank,
     so the output's per-channel CDF follows the kept target pixels' CDF.
     """
-    lum = srgb_to_linear(target) @ REC709
+    lum = srgb_to_linear(target) @ LUMA
     keep = lum >= dark_threshold
     if keep.sum() < MIN_TARGET_PIXELS:
         raise NightbakeError(f"only {int(keep.sum())} night-photo pixels are brighter than dark_threshold="

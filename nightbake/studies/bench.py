@@ -544,7 +544,7 @@ def _compose_growth(pixels: int) -> float:
 
     from nightbake import pipeline
     from nightbake.config import load_camera, load_scene
-    from nightbake.light.lighting import view_lighting
+    from nightbake.light.lighting import view_colour
     from nightbake.progress import Reporter
     from nightbake.sources.samplecity import generate
 
@@ -556,7 +556,7 @@ def _compose_growth(pixels: int) -> float:
         cam = load_camera(scene.compose.cameras[0], scene.origin)
         w = int(round(math.sqrt(pixels * 16 / 9)))
         cam = replace(cam, width=w, height=max(1, pixels // w))
-        light = view_lighting(ws.light, close=False)
+        light = view_colour(ws.light, close=False)
         pipeline.render_view(ws, replace(cam, width=64, height=36), light)
         t0 = time.perf_counter()
         pipeline.render_view(ws, cam, light)
