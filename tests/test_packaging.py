@@ -1,4 +1,4 @@
-"""A non-editable install ships the kernels inside the package."""
+"""A non-editable install ships every module, the kernels and the browser view inside the package."""
 
 import shutil
 import subprocess
@@ -8,7 +8,7 @@ import zipfile
 from conftest import REPO
 
 
-def test_wheel_contains_the_kernels(tmp_path):
+def test_wheel_contains_every_module_the_kernels_and_the_viewer(tmp_path):
     src = tmp_path / "src"  # build from a copy: the build leaves build/ and egg-info behind
     src.mkdir()
     for part in ("pyproject.toml", "README.md", "nightbake", "kernels"):
@@ -20,4 +20,7 @@ def test_wheel_contains_the_kernels(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     kernels = sorted(p.name for p in (REPO / "kernels").iterdir() if p.suffix in (".cl", ".h"))
     assert kernels and all(f"nightbake/device/kernels/{k}" in names for k in kernels)
-    assert "nightbake/cli.py" in names
+    modules = {p.relative_to(REPO).as_posix() for p in (REPO / "nightbake").rglob("*.py")}
+    assert modules and not modules - names, sorted(modules - names)
+    web = {f"nightbake/exports/web/{n}" for n in ("page.html", "nightbake-viewer.js")}
+    assert not web - names
