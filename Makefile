@@ -23,7 +23,8 @@ demo: $(STAMP) sample_city/scene.toml
 	$(BIN)/nightbake run sample_city --out $(OUT)
 	$(BIN)/nightbake compose sample_city --out $(OUT) --camera sample_city/cameras/street.json --aerial-only
 	$(BIN)/nightbake export sample_city --out $(OUT) --format html --format geotiff  # html: the glb and its page
-	@echo "views: $(OUT)/views/, exports: $(OUT)/export/"
+	$(BIN)/nightbake report sample_city --out $(OUT)
+	@echo "views: $(OUT)/views/, exports: $(OUT)/export/, EN 13201 report: $(OUT)/report/report.html"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -65,6 +66,8 @@ neukolln: $(STAMP)
 	$(BIN)/nightbake run out/neukolln-scene --out out/neukolln
 	$(BIN)/oiiotool out/neukolln/views/aerial.png --resize 960x540 --compression jpeg:88 \
 	  -o sample_city/pictures/neukolln-aerial.jpg
+	$(BIN)/nightbake report out/neukolln-scene --out out/neukolln
+	cp out/neukolln/report/roads/108.png sample_city/pictures/neukolln-road.png
 
 clean:
 	rm -rf out .pytest_cache

@@ -143,6 +143,14 @@ def export(scene: SceneArg, out: OutOpt = None,
         pipeline.run_export(ws, f)
 
 
+@command()
+def report(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
+    """EN 13201 street lighting report of the scene's roads: OUT/report/report.md, report.html, roads.csv."""
+    from nightbake import pipeline
+
+    pipeline.run_report(_workspace(scene, out, quiet, sets=sets))
+
+
 @command("render-glb")
 def render_glb(glb: Annotated[Path, typer.Argument(help="A .glb that `nightbake export` wrote")],
                camera: Annotated[Path, typer.Option("--camera", help="Camera file (world coordinates)")],

@@ -152,10 +152,23 @@ class ComposeTable:
     sky_cd_m2: float = param(0.002, "Luminance of the night sky where rays escape", unit="cd/m2", ge=0.0)
 
 
+@dataclass(frozen=True)
+class RoadsTable:
+    file: Path = param(doc="Roads GeoJSON (world coordinates): centre lines with `width`/`lanes` or areas, "
+                           "optional `name`, `class` (EN 13201: P1–P6, C0–C5, M1–M6), `kind`")
+
+
+@dataclass(frozen=True)
+class ReportTable:
+    maintenance_factor: float = param(0.8, "Maintained over new illuminance (EN 13201 criteria are maintained "
+                                           "values)", gt=0.0, le=1.0)
+
+
 TABLES: dict[str, type] = {
     "scene": SceneTable, "buildings": BuildingsTable, "lamps": LampsTable, "floor": FloorTable,
     "night": NightTable, "aerial": AerialTable, "photons": PhotonsTable, "cache": CacheTable,
-    "grid": GridTable, "improve": ImproveTable, "compose": ComposeTable,
+    "grid": GridTable, "improve": ImproveTable, "compose": ComposeTable, "roads": RoadsTable,
+    "report": ReportTable,
 }
 REQUIRED_TABLES = ("scene", "lamps")
 
@@ -176,6 +189,8 @@ class Scene:
     grid: GridTable
     improve: ImproveTable
     compose: ComposeTable
+    roads: RoadsTable | None = None
+    report: ReportTable = ReportTable()
     notices: tuple[str, ...] = ()  # what loading decided for the user (an origin chosen), to be told
 
     @property
@@ -246,7 +261,7 @@ def load_scene(path: str | Path, overrides: dict[str, dict[str, Any]] | None = N
 
     tables: dict[str, Any] = {}
     for name, cls in TABLES.items():
-        if name not in raw and name in ("buildings", "night"):
+        if name not in raw and name in ("buildings", "night", "roads"):
             tables[name] = None
             continue
         tables[name] = _build_table(cls, name, raw.get(name, {}), file, text)

@@ -276,6 +276,38 @@ def run_all(ws: Workspace, cameras: list[Path] | None = None) -> RunResult:
     return RunResult(views)
 
 
+# ----------------------------------------------------------------------------- report
+
+def run_report(ws: Workspace) -> list[Path]:
+    """The EN 13201 illuminance criteria of every road of ``[roads] file``, as ``OUT/report/report.md``,
+    ``report.html`` and ``roads.csv``."""
+    from nightbake.core.roads import load_roads
+    from nightbake.exports.report import write_report
+    from nightbake.stages.report import evaluate
+
+    s = ws.scene
+    if s.roads is None:
+        raise NightbakeError("no [roads] file in the scene: give a GeoJSON of road lines or areas "
+                             "(`import-osm` writes roads.geojson)", s.path)
+    t0 = time.perf_counter()
+    roads = load_roads(s.roads.file, s.origin)
+    run_preprocess(ws)
+    mf = s.report.maintenance_factor
+    results = []
+    with ws.report.bar(f"EN 13201 fields of {len(roads)} roads", len(roads)) as up:
+        for k, road in enumerate(roads, 1):
+            results.append(evaluate(road, ws.lamps, ws.device, s.aerial.r_max_m, mf))
+            up(k)
+    lamp_xy = dict(zip(ws.lamps.ids, ws.lamps.position[:, :2]))
+    paths = write_report(results, ws.out / "report", s.scene.name, lamp_xy, mf)
+    for path in paths:
+        ws.manifest.record_output(f"report:{path.name}", path, kind=path.suffix[1:])
+    met = sum(1 for r in results if r.verdict()[0])
+    _record(ws, "report", True, t0, roads=len(roads), points=int(sum(len(r.e) for r in results)), meet=met)
+    ws.report.info(f"report written: {paths[1]}")
+    return paths
+
+
 # ----------------------------------------------------------------------------- export
 
 EXPORT_FORMATS = ("glb", "gltf", "geotiff", "html")

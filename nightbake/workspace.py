@@ -87,6 +87,8 @@ class Workspace:
         files += [("profile", Path(p.meta["path"])) for p in self.lamps.profiles
                   if p.kind == TABLE and "path" in p.meta]
         files += [("spectrum", Path(sp)) for sp in self.spectra if sp.endswith(".csv")]
+        if s.roads is not None:
+            files.append(("roads", s.roads.file))
         for role, path in files:
             self.files.sha256(path, role)
 

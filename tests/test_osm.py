@@ -193,6 +193,18 @@ def test_neukolln(tmp_path):
     assert sorted(v.name for v in result.views) == ["aerial.png", "street.png"]
     m = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert len(m["views"]["street"]["sources"]["cached"]) > 0
+    # the roads the lamps light, for the EN 13201 report: Karl-Marx-Straße among them, all near a lamp
+    import shapely
+
+    from nightbake.core.roads import load_roads
+    from nightbake.sources.osm import LIT_MARGIN_M
+
+    roads = load_roads(ws.scene.roads.file, ws.scene.origin)
+    assert len(roads) > 100 and "Karl-Marx-Straße" in {r.name for r in roads}
+    assert {r.kind for r in roads} == {"carriageway", "footway"} and all(r.cls is None for r in roads)
+    assert all(r.width > 0 and (r.lanes or 1) >= 1 for r in roads if not r.is_area)
+    hull = shapely.convex_hull(shapely.multipoints(ws.lamps.position[:, :2])).buffer(LIT_MARGIN_M + 0.01)
+    assert all(shapely.contains_xy(hull, r.coords[:, 0], r.coords[:, 1]).all() for r in roads)
 
 
 @pytest.mark.parametrize("tags, spectrum", [

@@ -34,3 +34,16 @@ def test_sample_city_is_deterministic_and_complete(tmp_path):
     assert scene.floor.orthophoto is not None and scene.night.photo is not None
     cams = [load_camera(c, scene.origin) for c in scene.compose.cameras]
     assert [c.position[2] > scene.compose.close_height_m for c in cams] == [True, False, False]  # aerial, street, crossing
+
+
+def test_sample_city_has_a_sodium_and_an_led_quarter_and_classed_roads(tmp_path):
+    from nightbake.core.roads import load_roads
+    from nightbake.sources.samplecity import EXTENT, ORIGIN
+
+    scene = load_scene(generate(tmp_path / "c"))
+    lamps = load_lamps(scene.lamps.file, scene.origin, scene.lamps.default_profile, scene.lamps.default_spectrum)
+    west = lamps.position[:, 0] + scene.origin[0] - ORIGIN[0] < EXTENT / 2
+    assert set(np.array(lamps.spectra)[west]) == {"hps"} and set(np.array(lamps.spectra)[~west]) == {"led-4000k"}
+    roads = load_roads(scene.roads.file, scene.origin)
+    assert len(roads) == 25 and {r.cls for r in roads} == {"C4", "P2", "P3", "P4"}
+    assert sum(r.is_area for r in roads) == 1

@@ -430,6 +430,8 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
     write_text(out / "profiles" / "street.ies", street_luminaire_ies("OSM-STREET", 8000.0, 0.85))
     write_png(out / "floor.png", floor_image(data, solids, bounds, seed=zlib.crc32(Path(path).name.encode())))
     write_png(out / "night.png", night_photo(np.random.default_rng(2013)))
+    write_text(out / "roads.geojson", json.dumps(roads_geojson(data, np.array([l[2:4] for l in lamps]).reshape(-1, 2)))
+               + "\n")
     cams = cameras(lamps, bounds, data.roads)
     for name, cam in cams.items():
         write_text(out / "cameras" / f"{name}.json", json.dumps(cam, indent=2) + "\n")
@@ -439,7 +441,8 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
         tables["buildings"] = {"mesh": "buildings.glb", "facade_albedo": 0.35}
     tables.update(lamps={"file": "lamps.csv", "default_profile": "profiles/street.ies"},
                   floor={"orthophoto": "floor.png", "bounds": [round(float(v), 2) for v in bounds]},
-                  night={"photo": "night.png"}, compose={"cameras": [f"cameras/{n}.json" for n in cams]})
+                  night={"photo": "night.png"}, compose={"cameras": [f"cameras/{n}.json" for n in cams]},
+                  roads={"file": "roads.geojson"})
     note = (f"Imported from {Path(path).name} by `nightbake import-osm` (OSM data © OpenStreetMap contributors, "
             f"ODbL). UTM EPSG:{data.epsg}.")
     write_text(out / "scene.toml", scene_toml(tables, note))
@@ -448,6 +451,49 @@ def import_osm(path: Path, out: Path, bbox: tuple | None = None, warn=print) -> 
             "lamps": len(lamps), "broken_multipolygons": data.broken}
     write_text(out / "import.json", json.dumps(info, indent=1) + "\n")
     return out / "scene.toml"
+
+
+FOOTWAYS = {"footway", "pedestrian", "path", "cycleway", "steps"}
+LANE_M = 3.25
+
+
+LIT_MARGIN_M = 10.0  # roads are kept this far beyond the hull of the extract's lamps
+
+
+def roads_geojson(data: OsmData, lamp_xy: np.ndarray) -> dict:
+    """The carriageways and footways the extract's lamps light, as the report's roads (core/roads.py):
+    centre lines with ``width`` (the ``width`` tag, else ``lanes`` × 3.25 m, else ROAD_WIDTH_M by
+    ``highway``) and ``lanes``, and pedestrian areas (``area:highway``) as polygons; world coordinates,
+    cut to the convex hull of the lamps (``lamp_xy`` (n, 2)) grown by LIT_MARGIN_M: beyond it the extract
+    holds the roads but not their lamps."""
+    import shapely
+
+    if len(lamp_xy) == 0:
+        return {"type": "FeatureCollection", "features": []}
+    box = shapely.convex_hull(shapely.multipoints(lamp_xy)).buffer(LIT_MARGIN_M)
+    features = []
+
+    def add(geom, props):
+        for part in getattr(geom, "geoms", [geom]):
+            if not part.is_empty and part.length > 1.0:
+                features.append({"type": "Feature", "properties": props, "geometry": shapely.geometry.mapping(part)})
+
+    for k, (tags, line) in enumerate(data.roads):
+        hw = tags.get("highway")
+        if hw not in CARRIAGEWAYS and hw not in FOOTWAYS:
+            continue
+        lanes = parse_levels(tags.get("lanes"))
+        width = parse_length(tags.get("width")) or (lanes * LANE_M if lanes else ROAD_WIDTH_M.get(hw, 3.0))
+        props = {"name": tags.get("name") or f"{hw} {k}", "kind": "carriageway" if hw in CARRIAGEWAYS else "footway",
+                 "width": round(float(width), 2), "highway": hw}
+        if hw in CARRIAGEWAYS:
+            props["lanes"] = int(lanes) if lanes else max(1, round(width / LANE_M))
+        add(line.intersection(box), props)
+    for tags, poly in data.areas:
+        if tags.get("area:highway") in FOOTWAYS:
+            add(poly.intersection(box), {"name": tags.get("name") or f"{tags['area:highway']} area",
+                                         "kind": "footway", "highway": tags["area:highway"]})
+    return {"type": "FeatureCollection", "features": features}
 
 
 def cameras(lamps: list, bounds: tuple, roads: list) -> dict:

@@ -5,7 +5,7 @@ city sits at UTM-sized world coordinates (origin ~ (431000, 4582000), the
 paper's home, Barcelona) to exercise the local frame. Its western half is lit by
 high-pressure sodium lamps, its eastern half by 4000 K LEDs. Files written:
 
-    scene.toml, buildings.glb, lamps.csv, orthophoto.png, night.png,
+    scene.toml, buildings.glb, lamps.csv, roads.geojson, orthophoto.png, night.png,
     cameras/aerial.json, cameras/street.json, cameras/crossing.json, profiles/*.ies
 """
 
@@ -164,6 +164,35 @@ def street_lamps() -> list[dict]:
     return rows
 
 
+def roads() -> dict:
+    """The streets as the report's roads (world coordinates): a 9 m carriageway of two lanes down the middle
+    of each, a 3.5 m pavement on either side, the park as an area. The outer boulevards are class C4 and
+    their pavements P2, the inner streets and their pavements P3, the park P4."""
+    feats = []
+    centres = [STREET / 2 + k * PITCH for k in range(N + 1)]
+
+    def line(name, cls, kind, a, b, width, **extra):
+        coords = [[a[0] + ORIGIN[0], a[1] + ORIGIN[1]], [b[0] + ORIGIN[0], b[1] + ORIGIN[1]]]
+        feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": coords},
+                      "properties": {"name": name, "class": cls, "kind": kind, "width": width, **extra}})
+
+    for s, c in enumerate(centres):
+        main = s in (0, N)
+        for axis, label in ((0, "street"), (1, "avenue")):
+            def at(u, v):
+                return (u, v) if axis == 0 else (v, u)
+            name = f"{'boulevard' if main else label} {s + 1}{'ew' if axis == 0 else 'ns'}"
+            line(name, "C4" if main else "P3", "carriageway", at(0, c), at(EXTENT, c), 9.0, lanes=2)
+            for side, off in (("north" if axis == 0 else "east", 6.25), ("south" if axis == 0 else "west", -6.25)):
+                line(f"{name} {side} pavement", "P2" if main else "P3", "footway", at(0, c + off), at(EXTENT, c + off),
+                     3.5)
+    px, py = block_origin(1, 1)
+    ring = [[px + ORIGIN[0] + x, py + ORIGIN[1] + y] for x, y in ((0, 0), (BLOCK, 0), (BLOCK, BLOCK), (0, BLOCK), (0, 0))]
+    feats.append({"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]},
+                  "properties": {"name": "the park", "class": "P4", "kind": "footway"}})
+    return {"type": "FeatureCollection", "features": feats}
+
+
 # ----------------------------------------------------------------------------- pictures
 
 def _noise(rng: np.random.Generator, shape: tuple[int, int], scale: float) -> np.ndarray:
@@ -275,6 +304,9 @@ r_max_m = 30.0
 [photons]
 per_lamp = 75000
 
+[roads]
+file = "roads.geojson"
+
 [compose]
 close_height_m = 30.0
 cameras = ["cameras/aerial.json", "cameras/street.json", "cameras/crossing.json"]
@@ -322,6 +354,7 @@ def generate(folder: Path) -> Path:
     lines += [f"{lp['id']},{lp['x']:.2f},{lp['y']:.2f},{lp['z']:.1f},{lp['flux_lm']:.0f},{lp['profile']},"
               f"{lp['azimuth_deg']:.0f},{lp['spectrum']}" for lp in lamps]
     write_text(folder / "lamps.csv", "\n".join(lines) + "\n")
+    write_text(folder / "roads.geojson", json.dumps(roads(), indent=1) + "\n")
     write_text(folder / "profiles" / "street-10m.ies", street_luminaire_ies("SAMPLE-STREET-10M", 14000.0, 0.85))
     write_text(folder / "profiles" / "street-8m.ies", street_luminaire_ies("SAMPLE-STREET-8M", 9000.0, 0.82))
 
