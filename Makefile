@@ -11,7 +11,7 @@ OUT    := out/sample_city
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip install --quiet -e ".[test,cluster]"
 	# the Khronos glTF-Validator for the export tests, where npm exists (they skip without it)
 	if command -v npm >/dev/null; then npm install --silent --prefix $(VENV)/node gltf-validator@2.0.0-dev.3.10 || true; fi
 	touch $(STAMP)

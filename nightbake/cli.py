@@ -81,6 +81,10 @@ def _lock(out: Path, say: Callable[[str], None]) -> None:
 SceneArg = Annotated[Path, typer.Argument(help="scene.toml, or the folder that holds it")]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder [default: out/<scene name>]")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress or messages (errors still print)")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--workers", help="Trace on a Dask cluster of N worker processes "
+                                                  "on this machine (pip install 'nightbake[cluster]')")]
+SchedulerOpt = Annotated[Optional[str], typer.Option("--scheduler", help="Trace on the Dask cluster at this address "
+                                                     "(its workers must see the scene and --out at the same paths)")]
 SetOpt = Annotated[Optional[list[str]], typer.Option(
     "--set", help="Override a scene key for this run: TABLE.KEY=VALUE, e.g. photons.gather_samples=16 (repeatable)")]
 
@@ -186,10 +190,12 @@ def trace(scene: SceneArg, out: OutOpt = None,
           splat_radius: Annotated[Optional[float], typer.Option("--splat-radius", help="Splat radius, m")] = None,
           bounces: Annotated[Optional[int], typer.Option("--bounces", help="Diffuse bounces")] = None,
           seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed")] = None,
+          workers: WorkersOpt = None, scheduler: SchedulerOpt = None,
           quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Trace photons per lamp into floor and facade photon maps (the LRU atlas cache)."""
     from nightbake import pipeline
     from nightbake.config import load_camera
+    from nightbake.light.cluster import connect
 
     overrides = {"photons": {"per_lamp": photons, "floor_texel_m": floor_texel, "facade_texel_m": facade_texel,
                              "splat_radius_m": splat_radius, "diffuse_bounces": bounces, "seed": seed}}
@@ -203,9 +209,11 @@ def trace(scene: SceneArg, out: OutOpt = None,
         ids = pipeline.lamps_near_camera(ws, load_camera(camera, ws.scene.origin))
     else:
         ids = _ids(lamps)
-    summary = pipeline.run_trace(ws, ids)
+    with connect(workers, scheduler) as ws.cluster:
+        summary = pipeline.run_trace(ws, ids)
     rescaled = f" ({summary['rescaled']} rescaled to a new flux)" if summary["rescaled"] else ""
-    ws.report.info(f"trace: {summary['requested']} lamps, {summary['hits']} in the cache{rescaled}, "
+    kept = f", {summary['kept_from_before']} kept from before" if summary["kept_from_before"] else ""
+    ws.report.info(f"trace: {summary['requested']} lamps, {summary['hits']} in the cache{rescaled}{kept}, "
                    f"{summary['traced']} traced")
 
 
@@ -245,12 +253,15 @@ def compose(scene: SceneArg,
 
 
 @command()
-def run(scene: SceneArg, out: OutOpt = None, quiet: QuietOpt = False, sets: SetOpt = None) -> None:
+def run(scene: SceneArg, out: OutOpt = None, workers: WorkersOpt = None, scheduler: SchedulerOpt = None,
+        quiet: QuietOpt = False, sets: SetOpt = None) -> None:
     """Run every stage in order and compose the scene's cameras."""
     from nightbake import pipeline
+    from nightbake.light.cluster import connect
 
     ws = _workspace(scene, out, quiet, sets=sets)
-    result = pipeline.run_all(ws)
+    with connect(workers, scheduler) as ws.cluster:
+        result = pipeline.run_all(ws)
     for v in result.views:
         ws.report.info(f"view written: {v}")
 
@@ -323,12 +334,14 @@ def profile(file: Annotated[str, typer.Argument(help="An .ies or .ldt file (file
 
 
 @command()
-def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compose, growth), or a SCENE: the "
+def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compose, growth, city, ...), or a SCENE: the "
                                                   "speed–accuracy trade measured on it")],
           out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Where the trade study writes "
                                                       "trade.csv, trade.md, trade.png, aerial_error.png "
                                                       "[default: out/<scene name>/bench]")] = None,
           quick: Annotated[bool, typer.Option("--quick", help="Fewer, smaller settings (for tests)")] = False,
+          lamps: Annotated[Optional[list[int]], typer.Option("--lamps", help="bench city: the city sizes, in "
+                                                             "lamps (repeat) [default: 1000, 10000, 100000]")] = None,
           quiet: QuietOpt = False) -> None:
     """Benchmarks that print their figures (seconds, throughput, ratios to a baseline), and the
     speed–accuracy trade of a scene (error against a converged reference for every knob)."""
@@ -336,7 +349,7 @@ def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compos
 
     say = (lambda s: None) if quiet else print
     if what in SUITES:
-        SUITES[what](say=say, quick=quick)
+        SUITES[what](say=say, quick=quick, **({"lamps": lamps} if lamps else {}))
         return
     from nightbake.config import find_scene_file, load_scene
     from nightbake.studies.trade import run_trade

@@ -192,6 +192,7 @@ class Scene:
     roads: RoadsTable | None = None
     report: ReportTable = ReportTable()
     notices: tuple[str, ...] = ()  # what loading decided for the user (an origin chosen), to be told
+    overrides: dict = field(default_factory=dict, compare=False, hash=False)  # what load_scene was given
 
     @property
     def root(self) -> Path:
@@ -265,7 +266,7 @@ def load_scene(path: str | Path, overrides: dict[str, dict[str, Any]] | None = N
             tables[name] = None
             continue
         tables[name] = _build_table(cls, name, raw.get(name, {}), file, text)
-    scene = Scene(path=file, **tables)
+    scene = Scene(path=file, **tables, overrides=json.loads(json.dumps(overrides or {})))
     _cross_checks(scene, file, text)
     return _with_origin(scene, _line_of(text, "scene", "origin"))
 

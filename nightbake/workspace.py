@@ -53,6 +53,7 @@ class Workspace:
         m.scene = {"path": str(scene.path), "name": scene.scene.name, "origin": list(scene.scene.origin)}
         m.parameters = scene.parameters()
         self.files = K.InputFiles(scene.root, m.inputs)
+        self.cluster = None  # a light.cluster.Cluster that traces the lamps, or None: in-process
 
     def invalidate(self, *names: str) -> None:
         """Forget loaded attributes (and what was made from them): their product was made again."""

@@ -86,41 +86,65 @@ class LightState:
             e = self.cache.record.entries.get(self.keys[i])
             usable = e is not None and (e.flux_lm > 0 or lamps.flux[lamps.index_of(i)] == 0)
             (hits if usable else misses).append(i)
-        self.cache.touch([self.keys[i] for i in hits], len(misses))
         cap = ws.scene.cache.capacity_lamps
+        # a lamp whose share holds and that the cache would not keep anyway (not among the last `cap` to
+        # trace) needs no tracing: what an interrupted run completed stays done
+        computed, last = self.computed(), set(misses[-cap:])
+        resumed = [i for i in misses if i not in last and i in computed and self.record.entries[computed[i]].flux_lm > 0]
+        misses = [i for i in misses if i not in set(resumed)]
+        self.cache.touch([self.keys[i] for i in hits], len(misses))
         if len(misses) > cap:
             ws.report.warn(f"{len(misses)} lamps to trace but the cache holds {cap}: the least recently used "
                            "leave it (for I) as they are traced")
+        # before tracing: the misses may push hits out of a small cache
+        rescaled = sum(1 for i in hits if self.cache.entry(self.keys[i]).flux_lm != lamps.flux[lamps.index_of(i)])
         if misses:
             self._trace(misses)
-        rescaled = sum(1 for i in hits if self.cache.entry(self.keys[i]).flux_lm != lamps.flux[lamps.index_of(i)])
         wrote = self.update()
         return {"requested": len(ids), "hits": len(hits), "traced": len(misses), "rescaled": rescaled,
-                "improved": wrote, "traced_lamps": misses}
+                "improved": wrote, "traced_lamps": misses, "kept_from_before": len(resumed)}
 
     def _trace(self, misses: list[str]) -> None:
+        """Trace ``misses`` in-process or on the workspace's cluster. Each lamp's share is kept as it
+        completes (an interrupted run resumes from them); the cache takes the lamps in their order, so
+        which it holds does not depend on the order they completed."""
         ws, lamps = self.ws, self.ws.lamps
         sub = lamps.subset([lamps.index_of(i) for i in misses])
         tr = self.tracer
         n_ph = self.settings.photons if tr.traces_photons else 0
-        with ws.report.bar(f"{len(misses)} lamps: {tr.describe()}", len(misses)) as up:
+        cluster = ws.cluster
+        where = f" on {cluster.describe()}" if cluster is not None else ""
+        results = (cluster.trace(ws, misses, tr.lamps_per_group()) if cluster is not None else
+                   ((k, r, None) for k, r in enumerate(tr.trace(sub))))
+        waiting: dict[int, object] = {}  # completed, not yet in the cache
+        in_cache = 0
+        with ws.report.bar(f"{len(misses)} lamps: {tr.describe()}{where}", len(misses)) as up:
             t0 = time.perf_counter()
-            for done, result in enumerate(tr.trace(sub), 1):
-                key, flux = self.keys[result.lamp_id], float(sub.flux[done - 1])
-                if key in self.cache:  # computed with no flux: its maps cannot be rescaled
-                    self.cache.evict(key)
-                self.cache.insert(key, result, flux)
+            for done, (k, result, share) in enumerate(results, 1):
+                key, flux = self.keys[result.lamp_id], float(sub.flux[k])
                 if key not in self.record.entries or self.record.entries[key].flux_lm == 0:
-                    self._keep_share(key, result.lamp_id, Share.of(result.floor, result.floor_grid,
-                                                                   self.settings.improve_texel_m, result.facade_index,
-                                                                   result.facade_value, ws.prepared.atlases),
-                                     flux, result.stats)
+                    self._keep_share(key, result.lamp_id, share or self.share_of(result), flux, result.stats)
+                waiting[k] = result
+                while in_cache in waiting:
+                    self._insert(waiting.pop(in_cache), float(sub.flux[in_cache]))
+                    in_cache += 1
                 up(done)
             seconds = time.perf_counter() - t0
         rate = f", {len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s" if n_ph else ""
-        ws.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({tr.describe()}{rate})")
+        ws.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({tr.describe()}{where}{rate})")
         self.cache.flush()
         ws.manifest.save()
+
+    def share_of(self, result) -> Share:
+        """A traced lamp's share of I (a worker computes it beside the lamp's maps)."""
+        return Share.of(result.floor, result.floor_grid, self.settings.improve_texel_m, result.facade_index,
+                        result.facade_value, self.ws.prepared.atlases)
+
+    def _insert(self, result, flux: float) -> None:
+        key = self.keys[result.lamp_id]
+        if key in self.cache:  # computed with no flux: its maps cannot be rescaled
+            self.cache.evict(key)
+        self.cache.insert(key, result, flux)
 
     def evict(self, lamp_ids: list[str]) -> None:
         """Take lamps' maps out of the cache (their light stays in I)."""

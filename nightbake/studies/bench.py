@@ -601,5 +601,158 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
     return rows
 
 
+# ----------------------------------------------------------------------------- a whole city
+
+CITY_BLOCK_M, CITY_STREET_M = 30.0, 12.0
+CITY_TRACE_SAMPLE = 32  # lamps traced per city: the trace rate, not a whole-city trace
+
+
+def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
+    """A deterministic city of about n_lamps / 1.2 box buildings on a square grid of 30 m blocks and
+    12 m streets, with n_lamps street lamps (the street optic, 6–10 m) spaced evenly along the streets."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    n_side = max(1, round(math.sqrt(n_lamps / 1.2)))
+    pitch = CITY_BLOCK_M + CITY_STREET_M
+    corners = CITY_STREET_M + pitch * np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side)), -1).reshape(-1, 2)
+    heights = rng.uniform(9, 30, len(corners))
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    v0, f0 = np.asarray(box.vertices) + 0.5, np.asarray(box.faces)
+    verts = (v0[None] * np.c_[np.full((len(corners), 2), CITY_BLOCK_M), heights][:, None]
+             + np.c_[corners, np.zeros(len(corners))][:, None]).reshape(-1, 3)
+    faces = (f0[None] + 8 * np.arange(len(corners))[:, None, None]).reshape(-1, 3)
+    folder.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(verts, faces, process=False).export(str(folder / "city.ply"))
+    from nightbake.photometry.write import street_luminaire_ies
+
+    (folder / "street.ies").write_text(street_luminaire_ies("BENCH-STREET", 10000.0, 0.85))
+    per_street = max(1, n_lamps // (2 * (n_side + 1)))
+    along = np.linspace(CITY_STREET_M, n_side * pitch, per_street)
+    rows, k = ["id,x,y,z,flux_lm,profile,azimuth_deg"], 0
+    for street in range(n_side + 1):
+        c = CITY_STREET_M / 2 + street * pitch
+        for a in along:  # one lamp each way, on alternate sides; the street side (C90) toward the axis
+            if k < n_lamps:
+                rows.append(f"X{k},{a:.2f},{c + 4.0:.2f},{rng.uniform(6, 10):.1f},10000,street.ies,180")
+            if k + 1 < n_lamps:
+                rows.append(f"Y{k},{c - 4.0:.2f},{a:.2f},{rng.uniform(6, 10):.1f},10000,street.ies,270")
+            k += 2
+    (folder / "lamps.csv").write_text("\n".join(rows) + "\n")
+    (folder / "scene.toml").write_text('[scene]\nname = "big_city"\norigin = [0.0, 0.0]\n[buildings]\n'
+                                       'mesh = "city.ply"\n[lamps]\nfile = "lamps.csv"\n')
+    return folder / "scene.toml"
+
+
+def _city_stages(n_lamps: int, folder: str) -> dict:
+    """In a fresh process: generate, preprocess, bake and improve a big city, trace a sample of its lamps;
+    seconds per stage and peak memory."""
+    from nightbake import pipeline
+    from nightbake.config import load_scene
+    from nightbake.progress import Reporter
+
+    t = {}
+    t0 = time.perf_counter()
+    scene = load_scene(big_city(Path(folder) / "scene", n_lamps))
+    t["generate"] = time.perf_counter() - t0
+    ws = pipeline.Workspace(scene, Path(folder) / "out", Reporter(quiet=True))
+    for stage, run in (("preprocess", pipeline.run_preprocess), ("bake", pipeline.run_bake)):
+        t0 = time.perf_counter()
+        run(ws)
+        t[stage] = time.perf_counter() - t0
+    centre = ws.lamps.position[:, :2].mean(axis=0)
+    sample = [ws.lamps.ids[i] for i in np.argsort(np.linalg.norm(ws.lamps.position[:, :2] - centre, axis=1))
+              [:CITY_TRACE_SAMPLE]]
+    t0 = time.perf_counter()
+    ws.light.tracer  # noqa: B018 — the device buffers, facade texels and floor masks, once per city
+    t["trace set-up"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pipeline.run_trace(ws, sample)
+    t["trace"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pipeline.run_improve(ws)
+    t["improve"] = time.perf_counter() - t0
+    b = ws.prepared.buildings
+    return dict(lamps=len(ws.lamps), blocks=len(b.block_names), triangles=len(b), seconds=t, traced=len(sample),
+                texels=int(ws.aerial_grid().width * ws.aerial_grid().height), peak_mb=peak_rss_mb(),
+                sample=sample, out=str(Path(folder) / "out"), scene=str(scene.path))
+
+
+def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int) -> float:
+    """Seconds to trace ``lamps`` on a LocalCluster of ``workers`` (started, and warmed with a first
+    lamp, beforehand), from a prepared output folder copied fresh."""
+    import shutil
+
+    from nightbake import pipeline
+    from nightbake.config import load_scene
+    from nightbake.light.cluster import connect
+    from nightbake.progress import Reporter
+
+    work = Path(out).with_name(f"out-{workers}w")
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.copytree(out, work, ignore=shutil.ignore_patterns("cache", "improved"))
+    (work / "manifest.json").unlink()
+    ws = pipeline.Workspace(load_scene(scene), work, Reporter(quiet=True))
+    pipeline.run_preprocess(ws)
+    with connect(workers, None) as ws.cluster:
+        ws.cluster.client.run(_warm, scene, str(work.resolve()))
+        t0 = time.perf_counter()
+        ws.light._trace(lamps)  # the lamps' maps and shares, without the update of I and L after it
+        return time.perf_counter() - t0
+
+
+def _warm(scene: str, out: str) -> None:
+    """On a worker: open the workspace and build the tracer before the clock starts."""
+    from nightbake.light.cluster import trace_batch
+    from nightbake.config import load_scene
+    from nightbake.workspace import Workspace
+
+    ws = Workspace(load_scene(scene), Path(out))
+    trace_batch(scene, {}, out, {ws.lamps.ids[0]: ws.light.keys[ws.lamps.ids[0]]})
+
+
+def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: list[int] | None = None) -> list[dict]:
+    """A generated city of N lamps and about N/1.2 buildings per size: seconds per stage and peak memory
+    (each size in a fresh process), the growth exponent of each stage in lamps, and the speed-up of
+    tracing on 2 Dask workers over 1."""
+    import concurrent.futures
+    import multiprocessing
+
+    sizes = lamps or ([300, 1000] if quick else [1000, 10_000, 100_000])
+    rows = []
+    widths = [8, 8, 10, 12, 8, 12, 9, 9, 11, 9, 9]
+    say(f"a generated city per size; trace: the {CITY_TRACE_SAMPLE} lamps nearest its centre, direct light gathered "
+        "(and I, L_remaining brought up to date)")
+    _print(say, ["lamps", "blocks", "L texels", "preprocess s", "bake s", "trace setup s", "trace s", "lamps/s",
+                 "improve s", "peak MB", "total s"], widths)
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+                r = pool.submit(_city_stages, n, str(Path(tmp) / f"city{n}")).result()
+            t = r["seconds"]
+            _print(say, [r["lamps"], r["blocks"], f"{r['texels'] / 1e6:.1f} M", f"{t['preprocess']:.1f}",
+                         f"{t['bake']:.1f}", f"{t['trace set-up']:.1f}", f"{t['trace']:.1f}",
+                         f"{r['traced'] / t['trace']:.1f}", f"{t['improve']:.1f}", f"{r['peak_mb']:.0f}",
+                         f"{sum(t.values()):.1f}"], widths)
+            rows.append(r)
+        if len(rows) > 1:
+            xs = np.log([r["lamps"] for r in rows])
+            say("growth exponents in lamps (seconds ∝ lamps^a): " + ", ".join(
+                f"{st} a = {np.polyfit(xs, np.log([max(r['seconds'][st], 1e-3) for r in rows]), 1)[0]:.2f}"
+                for st in ("preprocess", "bake", "trace set-up", "improve")) + "; peak memory b = "
+                f"{np.polyfit(xs, np.log([r['peak_mb'] for r in rows]), 1)[0]:.2f}")
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            say("tracing on Dask workers: not measured (pip install 'nightbake[cluster]')")
+            return rows
+        r = rows[0]
+        secs = {w: _cluster_trace_seconds(r["scene"], r["out"], r["sample"], w) for w in (1, 2)}
+        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers: 1 worker "
+            f"{secs[1]:.2f} s, 2 workers {secs[2]:.2f} s: {secs[1] / secs[2]:.2f}× (each worker one core)")
+        rows.append(dict(workers=secs))
+    return rows
+
+
 SUITES: dict[str, Callable] = {"bake": bench_bake, "trace": bench_trace, "direct": bench_direct, "rays": bench_rays,
-                                "compose": bench_compose, "growth": bench_growth}
+                                "compose": bench_compose, "growth": bench_growth, "city": bench_city}

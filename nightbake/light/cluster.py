@@ -1,0 +1,104 @@
+"""Tracing on a Dask cluster: lamps in batches, one workspace per worker, results back as they complete.
+
+``--workers N`` starts a ``LocalCluster`` of N worker processes on this machine, each with one thread
+and its share of the cores as OpenCL compute units; ``--scheduler ADDRESS`` joins a running cluster
+(``dask scheduler``, ``dask worker ADDRESS``), whose workers must see the output folder at the same
+path. With neither, tracing stays in-process and Dask is never imported (it is the optional
+``cluster`` extra).
+
+A worker opens the scene and the output folder once (a :class:`Workspace` kept per worker process,
+so the OpenCL context, the kernels and the prepared geometry are built once) and traces the batches
+it is given with the in-process tracer. A lamp's result depends on that lamp alone — its random
+numbers are keyed by its id, its gather by its own texels — so the client keeps each lamp's share as
+its batch completes and I is the ordered sum of the shares (:class:`LightState`): the maps are
+bit-identical for any number of workers and any completion order. Dask runs a dead worker's
+batches again; an interrupted client keeps what completed and resumes from it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+from nightbake.errors import NightbakeError
+
+_WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
+
+
+def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, str]) -> list:
+    """On a worker: trace the lamps ``expected`` names (id → the photon-map key the client computed)
+    with this worker's workspace, each with its share of I; refuses a batch whose keys it does not compute the same (a worker
+    that sees other inputs than the client)."""
+    from nightbake.config import load_scene
+    from nightbake.workspace import Workspace
+
+    cache_key = (scene_path, repr(sorted(overrides.items())), out)
+    ws = _WORKSPACES.get(cache_key)
+    if ws is None or any(ws.light.keys.get(i) != k for i, k in expected.items()):
+        ws = _WORKSPACES[cache_key] = Workspace(load_scene(scene_path, overrides), Path(out))
+        if any(ws.light.keys.get(i) != k for i, k in expected.items()):
+            raise NightbakeError("this worker sees other inputs than the client: the output folder and the "
+                                 "scene must be on storage every worker sees, at the same path", out)
+    lamps = ws.lamps
+    return [(r, ws.light.share_of(r)) for r in ws.light.tracer.trace(lamps.subset([lamps.index_of(i) for i in expected]))]
+
+
+class Cluster:
+    """A Dask client that traces lamps (``client``: a ``distributed.Client``)."""
+
+    def __init__(self, client, workers: int):
+        self.client, self.workers = client, workers
+
+    def describe(self) -> str:
+        return f"{self.workers} Dask worker{'s' if self.workers != 1 else ''}"
+
+    def trace(self, ws, lamp_ids: list[str], per_batch: int) -> Iterator[tuple[int, object, object]]:
+        """(position in ``lamp_ids``, LampPhotons, its Share of I) of every lamp, in the order batches complete."""
+        from distributed import as_completed
+
+        keys = ws.light.keys
+        n = max(1, min(per_batch, math.ceil(len(lamp_ids) / (4 * self.workers))))  # a few batches a worker
+        batches = [list(range(k, min(k + n, len(lamp_ids)))) for k in range(0, len(lamp_ids), n)]
+        overrides = ws.scene.overrides
+        futures = {self.client.submit(trace_batch, str(ws.scene.path), overrides, str(ws.out.resolve()),
+                                      {lamp_ids[k]: keys[lamp_ids[k]] for k in b}, pure=False): b for b in batches}
+        try:
+            for future in as_completed(futures):
+                for k, (result, share) in zip(futures[future], future.result()):
+                    yield k, result, share
+        finally:
+            self.client.cancel(list(futures))
+
+
+@contextlib.contextmanager
+def connect(workers: int | None, scheduler: str | None) -> Iterator[Cluster | None]:
+    """A Cluster for ``--workers N`` or ``--scheduler ADDRESS``; None (in-process) with neither."""
+    if workers is None and scheduler is None:
+        yield None
+        return
+    if workers is not None and scheduler is not None:
+        raise NightbakeError("give --workers N (a cluster on this machine) or --scheduler ADDRESS, not both")
+    try:
+        import distributed
+    except ImportError:
+        raise NightbakeError("--workers and --scheduler need Dask: pip install 'nightbake[cluster]'") from None
+    if scheduler is not None:
+        try:
+            client = distributed.Client(scheduler, timeout="20s")
+        except OSError as e:
+            raise NightbakeError(f"no Dask scheduler at {scheduler} ({e})") from None
+        with client:
+            yield Cluster(client, max(1, len(client.scheduler_info()["workers"])))
+        return
+    if workers < 1:
+        raise NightbakeError(f"--workers {workers}: give at least 1")
+    cores = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    # each worker's OpenCL device gets its share of the cores: N workers, not N × cores threads
+    share = str(max(1, cores // workers))
+    env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share}  # PoCL 3, PoCL ≥ 4
+    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  env=env, silence_logs=40) as cluster, distributed.Client(cluster) as client:
+        yield Cluster(client, workers)

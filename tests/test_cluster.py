@@ -1,0 +1,81 @@
+"""Tracing on a Dask LocalCluster: the same maps, bit for bit, as in-process — with 1 or 2 workers, and
+with a worker that dies mid-run; an interrupted trace resumes from what completed."""
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from test_staleness import make_scene, nightbake, products
+
+distributed = pytest.importorskip("distributed")
+
+LAMPS = [dict(id=f"L{k}", x=-24.0 + 8.0 * k, y=(-1) ** k * 7.0, z=8.0, flux_lm=5000.0 + 300 * k,
+              profile="shared.ies" if k % 3 else "a.ies") for k in range(7)]
+
+
+def traced(scene: Path, out: Path, *args) -> dict:
+    nightbake("trace", scene, "--out", out, "--all", *args)
+    return {name: sha for name, (_, sha) in products(out).items()}
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_scene(tmp_path_factory.mktemp("cluster") / "scene", LAMPS)
+
+
+@pytest.fixture(scope="module")
+def in_process(scene, tmp_path_factory):
+    return traced(scene, tmp_path_factory.mktemp("local") / "out")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_local_cluster_gives_the_in_process_maps_bit_for_bit(scene, in_process, tmp_path, workers):
+    assert traced(scene, tmp_path / "out", "--workers", str(workers)) == in_process
+
+
+class DieOnce(distributed.WorkerPlugin):
+    """Kill this worker's process the first time any worker starts a task (a marker file says it happened)."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def transition(self, key, start, finish, **kwargs):
+        if finish == "executing" and not os.path.exists(self.marker):
+            Path(self.marker).touch()
+            os._exit(1)
+
+
+def test_a_worker_killed_mid_run_loses_nothing(scene, in_process, tmp_path):
+    from nightbake.config import load_scene
+    from nightbake.light.cluster import connect
+    from nightbake.workspace import Workspace
+    from nightbake import pipeline
+
+    ws = Workspace(load_scene(scene), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    marker = tmp_path / "died"
+    with connect(2, None) as ws.cluster:
+        ws.cluster.client.register_plugin(DieOnce(str(marker)))
+        pipeline.run_trace(ws, list(ws.lamps.ids))
+    assert marker.exists()  # a worker did die, and its batch ran again elsewhere
+    assert {name: sha for name, (_, sha) in products(tmp_path / "out").items()} == in_process
+
+
+def test_an_interrupted_trace_resumes_from_the_lamps_it_completed(scene, in_process, tmp_path):
+    """Four lamps computed by an earlier run that stopped; with a cache of two, the rerun traces only the
+    lamps it still needs and ends with the maps of one uninterrupted run."""
+    scene2 = scene.parent.parent / "small-cache" / "scene"
+    make_scene(scene2, LAMPS)
+    scene_file = scene2 / "scene.toml"
+    scene_file.write_text(re.sub(r"capacity_lamps = \d+", "capacity_lamps = 2", scene_file.read_text()))
+    whole = traced(scene_file, tmp_path / "whole")
+    out = tmp_path / "out"
+    nightbake("trace", scene_file, "--out", out, "--lamps", "L0,L1,L2,L3")  # what the interrupted run kept
+    nightbake("trace", scene_file, "--out", out, "--all")
+    from test_staleness import stage
+
+    detail = stage(out, "trace").detail
+    assert detail["kept_from_before"] == 2 and detail["hits"] == 2 and detail["traced_lamps"] == ["L4", "L5", "L6"]
+    assert {name: sha for name, (_, sha) in products(out).items()} == whole
