@@ -1,6 +1,5 @@
 """The benchmarks' generated scenes: deterministic, and the sizes they promise."""
 
-import numpy as np
 
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings

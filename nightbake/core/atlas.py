@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings
+from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
@@ -116,9 +116,9 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     tri_chart = np.full(n, -1, np.int32)
     blocks, sides, widths, heights = [], [], [], []
     chart_base = 0
-    for blk in range(len(b.block_names)):
+    for blk, members in enumerate(index_groups(b.block, len(b.block_names))):
         for side in (EXTERIOR, INTERIOR):
-            sel = np.flatnonzero((b.block == blk) & (b.side == side) & (b.material != UNDERSIDE))
+            sel = members[(b.side[members] == side) & (b.material[members] != UNDERSIDE)]
             if len(sel) == 0:
                 continue
             verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)

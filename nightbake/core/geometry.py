@@ -70,6 +70,15 @@ class Buildings:
                          np.zeros(0, np.int32), np.zeros(0, np.uint8), (), ())
 
 
+def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
+    """For labels (k,) in [0, n): the ascending indices of each label — one sort, not n scans of the array
+    (a city has tens of thousands of blocks)."""
+    labels = np.asarray(labels)
+    order = np.argsort(labels, kind="stable")
+    cuts = np.searchsorted(labels[order], np.arange(n + 1))
+    return [order[cuts[k]:cuts[k + 1]] for k in range(n)]
+
+
 def _union(geoms):
     import shapely
 
@@ -147,7 +156,7 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
         block_of_part = [nm.split("/")[0] for nm in names]
         block_names = sorted(set(block_of_part))
         block = np.array([block_names.index(b) for b in block_of_part], np.int32)[part]
-        footprints = [_footprint(tri[block == b], material[block == b]) for b in range(len(block_names))]
+        footprints = [_footprint(tri[i], material[i]) for i in index_groups(block, len(block_names))]
     else:
         block, footprints = _computed_blocks(tri, material)
         block_names = [f"block_{i:04d}" for i in range(len(footprints))]
@@ -182,12 +191,12 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     graph = coo_matrix((np.ones(3 * nt), (rows, nt + vid.ravel())), shape=(nt + nv, nt + nv))
     _, label = connected_components(graph, directed=False)
     _, part = np.unique(label[:nt], return_inverse=True)
-    prints = [_footprint(tri[part == p], material[part == p]) for p in range(part.max() + 1)]
+    prints = [_footprint(tri[i], material[i]) for i in index_groups(part, part.max() + 1)]
     tree = shapely.STRtree(prints)
     a, b = tree.query(prints, predicate="dwithin", distance=TOUCH_M)
     _, group = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(prints),) * 2),
                                     directed=False)
-    blocks = [shapely.union_all([prints[p] for p in np.flatnonzero(group == g)]) for g in range(group.max() + 1)]
+    blocks = [shapely.union_all([prints[p] for p in members]) for members in index_groups(group, group.max() + 1)]
     return group[part].astype(np.int32), blocks
 
 
@@ -198,6 +207,7 @@ def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, bl
 
     side = np.zeros(len(tri), np.uint8)
     vertical = (material == WALL) | (material == GLASS)
+    of_block = index_groups(block, len(footprints))
     for b, fp in enumerate(footprints):
         closed = fp.buffer(TOUCH_M).buffer(-TOUCH_M)
         holes = [shapely.Polygon(r) for g in getattr(closed, "geoms", [closed])
@@ -205,7 +215,7 @@ def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, bl
         if not holes:
             continue
         courtyards = shapely.union_all(holes)
-        sel = np.flatnonzero(vertical & (block == b))
+        sel = of_block[b][vertical[of_block[b]]]
         n_xy = normals[sel, :2]
         n_xy = n_xy / np.maximum(np.linalg.norm(n_xy, axis=1, keepdims=True), DIV_EPS)
         # the wall's footprint segment, a step outward: does it run along a courtyard?

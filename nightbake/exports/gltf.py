@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.core.geometry import GLASS, ROOF, WALL
+from nightbake.core.geometry import GLASS, ROOF, WALL, index_groups
 from nightbake.core.imageio import atomic_path, linear_to_srgb, write_exr, write_png
 from nightbake.core.raster import Grid
 from nightbake.exports.lightmaps import dilate, encode
@@ -176,11 +176,11 @@ def _buildings(w: _Writer, b: Baked, folder: Path, scale: float) -> list[int]:
         textures[a] = w.texture(encode(lux, scale), f"facade_{a}")
     nodes = []
     materials: dict[tuple[int, int], int] = {}
-    for blk, block_name in enumerate(b.block_names):
+    for block_name, members in zip(b.block_names, index_groups(b.block, len(b.block_names))):
         prims = []
-        for a in np.unique(at.tri_atlas[(b.block == blk) & (at.tri_atlas >= 0)]):
+        for a in np.unique(at.tri_atlas[members][at.tri_atlas[members] >= 0]):
             for mat in (WALL, ROOF, GLASS):
-                sel = np.flatnonzero((b.block == blk) & (at.tri_atlas == a) & (b.material == mat))
+                sel = members[(at.tri_atlas[members] == a) & (b.material[members] == mat)]
                 if not len(sel):
                     continue
                 if (a, mat) not in materials:

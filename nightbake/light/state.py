@@ -118,7 +118,7 @@ class LightState:
                    ((k, r, None) for k, r in enumerate(tr.trace(sub))))
         waiting: dict[int, object] = {}  # completed, not yet in the cache
         in_cache = 0
-        with ws.report.bar(f"{len(misses)} lamps: {tr.describe()}{where}", len(misses)) as up:
+        with ws.report.bar(f"tracing {len(misses)} lamps{where}", len(misses)) as up:
             t0 = time.perf_counter()
             for done, (k, result, share) in enumerate(results, 1):
                 key, flux = self.keys[result.lamp_id], float(sub.flux[k])

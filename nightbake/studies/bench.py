@@ -17,6 +17,7 @@ import numpy as np
 
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
+from nightbake.errors import NightbakeError
 from nightbake.tolerances import LAMP_GAP, TINY
 
 
@@ -605,6 +606,7 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
 
 CITY_BLOCK_M, CITY_STREET_M = 30.0, 12.0
 CITY_TRACE_SAMPLE = 32  # lamps traced per city: the trace rate, not a whole-city trace
+CITY_FACADE_TEXEL_M = 1.0
 
 
 def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
@@ -639,8 +641,10 @@ def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
                 rows.append(f"Y{k},{c - 4.0:.2f},{a:.2f},{rng.uniform(6, 10):.1f},10000,street.ies,270")
             k += 2
     (folder / "lamps.csv").write_text("\n".join(rows) + "\n")
+    # 1 m facade texels: at the default 0.25 m a 10,000-lamp city's atlases alone would need 51 GiB
     (folder / "scene.toml").write_text('[scene]\nname = "big_city"\norigin = [0.0, 0.0]\n[buildings]\n'
-                                       'mesh = "city.ply"\n[lamps]\nfile = "lamps.csv"\n')
+                                       'mesh = "city.ply"\n[lamps]\nfile = "lamps.csv"\n'
+                                       f'[photons]\nfacade_texel_m = {CITY_FACADE_TEXEL_M}\n')
     return folder / "scene.toml"
 
 
@@ -667,10 +671,10 @@ def _city_stages(n_lamps: int, folder: str) -> dict:
     ws.light.tracer  # noqa: B018 — the device buffers, facade texels and floor masks, once per city
     t["trace set-up"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pipeline.run_trace(ws, sample)
+    ws.light._trace(sample)  # the lamps' maps and shares
     t["trace"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pipeline.run_improve(ws)
+    pipeline.run_improve(ws)  # I, L_remaining and its facade twin after them: whole city-wide maps rewritten
     t["improve"] = time.perf_counter() - t0
     b = ws.prepared.buildings
     return dict(lamps=len(ws.lamps), blocks=len(b.block_names), triangles=len(b), seconds=t, traced=len(sample),
@@ -721,14 +725,18 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
     sizes = lamps or ([300, 1000] if quick else [1000, 10_000, 100_000])
     rows = []
     widths = [8, 8, 10, 12, 8, 12, 9, 9, 11, 9, 9]
-    say(f"a generated city per size; trace: the {CITY_TRACE_SAMPLE} lamps nearest its centre, direct light gathered "
-        "(and I, L_remaining brought up to date)")
+    say(f"a generated city per size; trace: the {CITY_TRACE_SAMPLE} lamps nearest its centre, direct light gathered; "
+        "improve: I, L_remaining and its facade twin brought up to date after them")
     _print(say, ["lamps", "blocks", "L texels", "preprocess s", "bake s", "trace setup s", "trace s", "lamps/s",
                  "improve s", "peak MB", "total s"], widths)
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-                r = pool.submit(_city_stages, n, str(Path(tmp) / f"city{n}")).result()
+                try:
+                    r = pool.submit(_city_stages, n, str(Path(tmp) / f"city{n}")).result()
+                except NightbakeError as e:  # what this machine cannot hold: say so, measure the others
+                    say(f"{n:>8} lamps: refused: {e}")
+                    continue
             t = r["seconds"]
             _print(say, [r["lamps"], r["blocks"], f"{r['texels'] / 1e6:.1f} M", f"{t['preprocess']:.1f}",
                          f"{t['bake']:.1f}", f"{t['trace set-up']:.1f}", f"{t['trace']:.1f}",
