@@ -1,6 +1,5 @@
 """The benchmarks' generated scenes: deterministic, and the sizes they promise."""
 
-
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings
 from nightbake.core.lamps import load_lamps
