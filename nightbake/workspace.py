@@ -73,7 +73,7 @@ class Workspace:
         from nightbake.photometry import spectra
 
         white = spectra.check_spectrum(self.scene.lamps.white_point, self.scene.lamps.file.parent)
-        return {sp: spectra.tint(sp, white) for sp in dict.fromkeys(self.lamps.spectra)}
+        return {sp: spectra.tint(sp, white) for sp in self.spectra}
 
     def record_inputs(self) -> None:
         """Hash every input file of the scene into the manifest (by path relative to the scene)."""

@@ -7,8 +7,9 @@ atlas and material; TEXCOORD_0 holds metric coordinates for a diffuse material (
 chart), TEXCOORD_1 the facade atlas UVs. The floor is tiled quads; each tile's TEXCOORD_0 reads the
 orthophoto reflectance and TEXCOORD_1 the floor light map (both the same grid). Lightmaps (E_total,
 lux: no lamp counted twice; linear Rec.709 RGB, each lamp tinted by its spectrum, whose luminance
-0.2126 R + 0.7152 G + 0.0722 B is the photopic illuminance) are 8-bit PNG inside the file, encoded as :mod:`lightmaps` says and stated
-in each material's ``extras.lightmap``, and float EXR files beside it (``extras.lightmap.hdr``).
+0.2126 R + 0.7152 G + 0.0722 B is the photopic illuminance) are 8-bit PNG inside the file, encoded as
+:mod:`lightmaps` says and stated in each material's ``extras.lightmap``, and float EXR files beside it
+(``extras.lightmap.hdr``).
 Lamps are nodes with ``KHR_lights_punctual`` (candela; ``color`` the lamp's tint scaled to a largest
 component of 1, the intensity scaled back so that the luminous intensity stays the candela of the profile)
 and, for IES profiles, ``EXT_lights_ies``.

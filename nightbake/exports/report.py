@@ -144,9 +144,10 @@ def write_report(results: list[RoadResult], folder: Path, title: str, lamp_xy: d
             tmp.write_bytes(png)
         facts = (f"{row['kind']}, {row['width_m']:g} m wide" + (f", {row['lanes']} lanes" if row["lanes"] else "")
                  + f"; {row['points']} points in {row['fields']} fields (mean S {row['spacing_m']:g} m)"
-                 + (f", {row['points_under_buildings']} under buildings left out" if row["points_under_buildings"] else ""))
-        table = [("Ē, lx", row["E_avg"], row["E_avg_unoccluded"]), ("E_min, lx", row["E_min"], row["E_min_unoccluded"]),
-                 ("U0", row["U0"], row["U0_unoccluded"])]
+                 + (f", {row['points_under_buildings']} under buildings left out"
+                    if row["points_under_buildings"] else ""))
+        table = [("Ē, lx", row["E_avg"], row["E_avg_unoccluded"]),
+                 ("E_min, lx", row["E_min"], row["E_min_unoccluded"]), ("U0", row["U0"], row["U0_unoccluded"])]
         lamps = ", ".join(r.lamps) or "none"
         md += [f"## {k}. {r.road.name} — {row['class'] or 'no class'}", "", f"**{row['verdict']}** "
                f"(unoccluded: {row['verdict_unoccluded']}). {facts}.", "", f"![road {k}](roads/{k}.png)", "",

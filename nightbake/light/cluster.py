@@ -30,8 +30,8 @@ _WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
 
 def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, str]) -> list:
     """On a worker: trace the lamps ``expected`` names (id → the photon-map key the client computed)
-    with this worker's workspace, each with its share of I; refuses a batch whose keys it does not compute the same (a worker
-    that sees other inputs than the client)."""
+    with this worker's workspace, each with its share of I; refuses a batch whose keys it does not
+    compute the same (a worker that sees other inputs than the client)."""
     from nightbake.config import load_scene
     from nightbake.workspace import Workspace
 
