@@ -6,7 +6,8 @@ illuminance of every lamp within ``r_max`` (horizontal distance):
     E(P) = Φ i(θ, φ) cos θ / d²      (lux; i in cd/lm, d = |P - lamp|)
 
 summed over lamps. It is computed in ``kernels/aerial.cl`` (one work-item per
-texel gathering nearby lamps from a bin grid); ``nightbake.oracles.bakes`` holds
+texel, one work-group per tile, which loops over the lamps whose reach meets the
+tile: :func:`tile_lamps`); ``nightbake.oracles.bakes`` holds
 the numpy reference the tests compare it with. Its facade twin, :func:`facade_map`,
 holds the same unoccluded illuminance on every facade texel (the default facade
 light of untraced lamps); the paper's approximation, :func:`facade_factor`, dims
@@ -49,9 +50,9 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
 
     ``rows``/``cols`` (starting on multiples of TILE) bake only that window of the
     grid, bit-identical to the same texels of a whole bake: texel centres are computed
-    from the grid's origin and each texel sums the same lamps in the same order.
-    Lamps are launched in groups of one profile kind (the kernel is specialised per
-    kind), each group adding onto the map in a fixed order.
+    from the grid's origin and each texel sums the same lamps in the same order (its
+    tile's, in lamp order). Lamps are launched in groups of one profile kind (the kernel
+    is specialised per kind), each group adding onto the map in a fixed order.
     """
     import pyopencl as cl
 
@@ -69,42 +70,60 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
     rt = runtime()
     kinds = np.array([p.kind for p in lamps.profiles], np.int32)[lamps.profile_index]
     prof_bufs = [rt.to_device(a) for a in pack(lamps.profiles)]
-    bin_m = TILE * grid.texel
-    reach = math.floor(r_max / bin_m) + 1
-    budget.require((width / TILE + 2 * reach + 1) * (min(height, BAND_ROWS) / TILE + 2 * reach + 1), "lamp bins",
-                   f"[aerial] r_max_m = {r_max:g} at a texel of {grid.texel:g} m", 16,
-                   "lower [aerial] r_max_m or raise the texel")
+    lamp_bufs = [rt.to_device(a) for a in (np.concatenate([lamps.position, lamps.flux[:, None]], 1).astype(np.float32),
+                                           lamps.rotation.astype(np.float32).ravel(),
+                                           lamps.profile_index.astype(np.int32))]
+    tiles_x = math.ceil(width / TILE)
     for r0 in range(0, height, BAND_ROWS):
         band = min(BAND_ROWS, height - r0)
         row0, col0 = rows.start + r0, cols.start
-        # bins: the band's tiles, widened by `reach` so that lamps outside it have bins too
-        bins_x, bins_y = math.ceil(width / TILE) + 2 * reach, math.ceil(band / TILE) + 2 * reach
-        bx = np.floor((lamps.position[:, 0] - grid.x0) / bin_m).astype(np.int64) - col0 // TILE + reach
-        by = np.floor((lamps.position[:, 1] - grid.y0) / bin_m).astype(np.int64) - row0 // TILE + reach
-        useful = (bx >= 0) & (bx < bins_x) & (by >= 0) & (by < bins_y) & (lamps.flux > 0)
+        tiles_y = math.ceil(band / TILE)
         dev_out = rt.empty((band, width), np.float32)
         launched = 0
-        for kind in np.unique(kinds[useful]):
-            idx = np.flatnonzero(useful & (kinds == kind))
-            bin_id = by[idx] * bins_x + bx[idx]
-            srt = np.argsort(bin_id, kind="stable")
-            idx, bin_id = idx[srt], bin_id[srt]
-            bin_start = np.concatenate([[0], np.cumsum(np.bincount(bin_id, minlength=bins_x * bins_y))])
-            pos = np.concatenate([lamps.position[idx], lamps.flux[idx, None]], axis=1).astype(np.float32)
-            bufs = [rt.to_device(a) for a in (bin_start.astype(np.int32), pos,
-                                              lamps.rotation[idx].astype(np.float32).ravel(),
-                                              lamps.profile_index[idx].astype(np.int32))]
+        for kind in np.unique(kinds[lamps.flux > 0]):
+            start, members = tile_lamps(lamps, np.flatnonzero((kinds == kind) & (lamps.flux > 0)), grid, row0, col0,
+                                        tiles_x, tiles_y, r_max)
+            if not len(members):
+                continue
             kernel = rt.kernel("aerial", "aerial", {"KIND": int(kind)})
-            kernel(rt.queue, (math.ceil(width / TILE), math.ceil(band / TILE) * TILE), (1, TILE),
+            kernel(rt.queue, (tiles_x * TILE, tiles_y * TILE), (TILE, TILE),
                    np.int32(width), np.int32(band), np.float32(grid.x0), np.float32(grid.y0), np.int32(col0),
-                   np.int32(row0), np.float32(grid.texel), np.float32(r_max), np.int32(bins_x), np.int32(bins_y),
-                   np.int32(reach), np.int32(launched > 0), *bufs, *prof_bufs, dev_out)
+                   np.int32(row0), np.float32(grid.texel), np.float32(r_max), np.int32(tiles_x),
+                   np.int32(launched > 0), rt.to_device(start), rt.to_device(members), *lamp_bufs, *prof_bufs,
+                   dev_out)
             launched += 1
         if launched:
             cl.enqueue_copy(rt.queue, out[r0:r0 + band], dev_out)
         if progress:
             progress(r0 + band, height)
     return out
+
+
+def tile_lamps(lamps: Lamps, idx: np.ndarray, grid: Grid, row0: int, col0: int, tiles_x: int, tiles_y: int,
+               r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each tile's lamps among ``idx``, as CSR: (tiles + 1,) int32 starts and int32 lamp indices, in lamp
+    order within a tile; tiles of TILE² texels from texel (row0, col0), row-major. A lamp is listed for a
+    tile when its reach (a hair wider: the kernel decides per texel in float32) meets the tile."""
+    span = TILE * grid.texel
+    x = lamps.position[idx, 0] - (grid.x0 + col0 * grid.texel)
+    y = lamps.position[idx, 1] - (grid.y0 + row0 * grid.texel)
+    reach = r_max * (1 + 1e-6) + 1e-3 * grid.texel
+    i0, i1 = (np.clip(np.floor((x + s * reach) / span), 0, tiles_x - 1).astype(np.int64) for s in (-1, 1))
+    j0, j1 = (np.clip(np.floor((y + s * reach) / span), 0, tiles_y - 1).astype(np.int64) for s in (-1, 1))
+    inside = (x + reach >= 0) & (x - reach <= tiles_x * span) & (y + reach >= 0) & (y - reach <= tiles_y * span)
+    nx, ny = np.where(inside, i1 - i0 + 1, 0), np.where(inside, j1 - j0 + 1, 0)
+    count = nx * ny
+    lamp = np.repeat(np.arange(len(idx)), count)
+    k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    ti, tj = i0[lamp] + k % nx[lamp], j0[lamp] + k // nx[lamp]
+    # the tile's nearest point to the lamp: within reach, or the lamp lights none of its texels
+    cx = np.clip(x[lamp], ti * span, (ti + 1) * span) - x[lamp]
+    cy = np.clip(y[lamp], tj * span, (tj + 1) * span) - y[lamp]
+    near = cx * cx + cy * cy <= reach * reach
+    tile, lamp = (tj * tiles_x + ti)[near], lamp[near]
+    order = np.lexsort((lamp, tile))
+    start = np.concatenate([[0], np.cumsum(np.bincount(tile, minlength=tiles_x * tiles_y))])
+    return start.astype(np.int32), idx[lamp[order]].astype(np.int32)
 
 
 def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, rows: np.ndarray | None = None,
