@@ -607,6 +607,7 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
 CITY_BLOCK_M, CITY_STREET_M = 30.0, 12.0
 CITY_TRACE_SAMPLE = 32  # lamps traced per city: the trace rate, not a whole-city trace
 CITY_FACADE_TEXEL_M = 1.0
+CLUSTER_RUNS = 5        # the trace on 1 and 2 workers is short: its median over this many runs
 
 
 def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
@@ -755,10 +756,14 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
             say("tracing on Dask workers: not measured (pip install 'nightbake[cluster]')")
             return rows
         r = rows[0]
-        secs = {w: _cluster_trace_seconds(r["scene"], r["out"], r["sample"], w) for w in (1, 2)}
-        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers: 1 worker "
-            f"{secs[1]:.2f} s, 2 workers {secs[2]:.2f} s: {secs[1] / secs[2]:.2f}× (each worker one core)")
-        rows.append(dict(workers=secs))
+        runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["sample"], w) for _ in range(CLUSTER_RUNS))
+                for w in (1, 2)}
+        secs = {w: float(np.median(v)) for w, v in runs.items()}
+        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers (median of "
+            f"{CLUSTER_RUNS} runs, range in brackets): 1 worker {secs[1]:.2f} s ({runs[1][0]:.2f}–{runs[1][-1]:.2f}), "
+            f"2 workers {secs[2]:.2f} s ({runs[2][0]:.2f}–{runs[2][-1]:.2f}): {secs[1] / secs[2]:.2f}× "
+            "(each worker one core)")
+        rows.append(dict(workers=runs))
     return rows
 
 
