@@ -9,6 +9,7 @@ skips a product whose key (:mod:`nightbake.store.keys`) and files are unchanged.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from functools import cached_property
 from pathlib import Path
@@ -26,7 +27,7 @@ from nightbake.photometry import TABLE
 from nightbake.progress import Reporter
 from nightbake.stages import compose, preprocess
 from nightbake.store import keys as K
-from nightbake.store.manifest import AerialRecord, Manifest
+from nightbake.store.manifest import AerialRecord, Manifest, sha256_file
 
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
@@ -286,7 +287,7 @@ class Workspace:
         if facade:
             flat = (bake.facade_map(lamps, self.facade_texels, r_max) if fresh else
                     bake.rebake_facades_near(self.load_facades(name), lamps, self.facade_texels, points, r_max))
-            self.save_facades(name, folder, flat, lamps=len(lamps))
+            self.save_facades(name, folder, flat)  # (no lamp count: an atlas far from any change keeps its file)
         else:
             if fresh:
                 with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height}",
@@ -319,14 +320,22 @@ class Workspace:
     # ------------------------------------------------------------------ writing
     def save_exr(self, name: str, rel: str, pixels: np.ndarray, units: str, grid: Grid | None = None,
                  channels: tuple[str, ...] | None = None, **info) -> None:
+        """Write an EXR output and record it — unless the file already holds these very pixels and
+        attributes (a city's thousands of facade atlases mostly do after an edit far away)."""
         path = self.out / rel
         attrs = {"units": units, **(grid.exr_attributes(self.scene.origin) if grid is not None else {})}
-        write_exr(path, pixels, channels, attrs)
-        a = np.asarray(pixels)
+        a = np.ascontiguousarray(pixels, np.float32)
+        content = K.digest({"pixels": hashlib.sha256(a.tobytes()).hexdigest(), "shape": list(a.shape), "rel": rel,
+                            "attributes": attrs, "channels": list(channels or ()), "info": info})
+        rec = self.manifest.outputs.get(name)
+        if (rec is not None and rec.info.get("content") == content and path.is_file()
+                and sha256_file(path) == rec.sha256):
+            return
+        write_exr(path, a, channels, attrs)
         extra = {"transform": grid.transform(self.scene.origin)} if grid is not None else {}
         self.manifest.record_output(name, path, shape=list(a.shape[:2]),
                                     channels=list(channels or (["Y"] if a.ndim == 2 else ["R", "G", "B"])),
-                                    dtype="float32", units=units, **extra, **info)
+                                    dtype="float32", units=units, content=content, **extra, **info)
 
     def save_json(self, name: str, rel: str, data: dict) -> None:
         path = self.out / rel
