@@ -229,7 +229,7 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
     if unknown:
         raise NightbakeError(f"--lamps: no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     if source == "aerial":
-        sub = ws.lamps.subset([ws.lamps.index_of(i) for i in lamp_ids])
+        sub = ws.lamps.select(lamp_ids)
         lux = bake.aerial_map(sub, grid, ws.scene.aerial.r_max_m).astype(np.float64)
     elif source == "photons":
         lux = np.zeros(grid.shape)
@@ -249,9 +249,8 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
 def render_view(ws: Workspace, cam: Camera, light) -> np.ndarray:
     b = ws.prepared.buildings
     c = ws.scene.compose
-    tints = np.array([ws.tints[sp] for sp in ws.lamps.spectra]).reshape(-1, 3)
     return compose.render(cam, ws.device, b.normals, b.material, ws.materials(), light, ws.lamps.position,
-                          tints, c.sky_cd_m2, c.ambient_lux)
+                          ws.lamp_tints(), c.sky_cd_m2, c.ambient_lux)
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,10 @@ class Workspace:
         white = spectra.check_spectrum(self.scene.lamps.white_point, self.scene.lamps.file.parent)
         return {sp: spectra.tint(sp, white) for sp in self.spectra}
 
+    def lamp_tints(self) -> np.ndarray:
+        """(n, 3) each lamp's tint, in lamp order."""
+        return np.array([self.tints[sp] for sp in self.lamps.spectra]).reshape(-1, 3)
+
     def record_inputs(self) -> None:
         """Hash every input file of the scene into the manifest (by path relative to the scene)."""
         s = self.scene

@@ -85,29 +85,13 @@ def exported(tmp_path_factory):
     return scene, out
 
 
-def glb_image(doc, blob: bytes, index: int, tmp) -> np.ndarray:
-    """Decode image ``index`` of a glb (PNG inside its binary chunk) as (H, W, 3) uint8."""
-    from nightbake.core.imageio import read_image
-
-    bv = doc.bufferViews[doc.images[index].bufferView]
-    (tmp / "i.png").write_bytes(blob[bv.byteOffset:bv.byteOffset + bv.byteLength])
-    return np.rint(255 * read_image(tmp / "i.png")).astype(np.uint8)
-
-
-def accessor(doc, blob: bytes, index: int) -> np.ndarray:
-    a = doc.accessors[index]
-    bv = doc.bufferViews[a.bufferView]
-    n = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[a.type]
-    dtype = np.uint32 if a.componentType == 5125 else np.float32
-    return np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], dtype).reshape(a.count, n)
-
-
 def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
     import pygltflib
 
     from nightbake.config import load_scene
     from nightbake.core.imageio import read_exr
     from nightbake.exports.lightmaps import decode
+    from nightbake.exports.readback import glb_accessor, glb_image
     from nightbake.light.lighting import view_colour
     from nightbake.workspace import Workspace
 
@@ -125,10 +109,10 @@ def test_glb_lightmaps_read_back_through_texcoord_1(exported, tmp_path):
             continue
         for prim in mesh.primitives:
             lm = doc.materials[prim.material].extras["lightmap"]
-            image = glb_image(doc, blob, doc.textures[lm["index"]].source, tmp_path)
+            image = np.rint(255 * glb_image(doc, blob, doc.textures[lm["index"]].source, tmp_path)).astype(np.uint8)
             hdr = read_exr(out / "export" / lm["hdr"])
-            pos = accessor(doc, blob, prim.attributes.POSITION).reshape(-1, 3, 3)
-            uv1 = accessor(doc, blob, prim.attributes.TEXCOORD_1).reshape(-1, 3, 2)
+            pos = glb_accessor(doc, blob, prim.attributes.POSITION).reshape(-1, 3, 3)
+            uv1 = glb_accessor(doc, blob, prim.attributes.TEXCOORD_1).reshape(-1, 3, 2)
             for t in range(0, len(pos), max(1, len(pos) // 5)):
                 c = uv1[t].mean(axis=0) * [hdr.shape[1], hdr.shape[0]]
                 x, y = int(c[0]), int(c[1])

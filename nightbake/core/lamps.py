@@ -86,6 +86,10 @@ class Lamps:
                      self.profile_index[idx], self.profiles, self.azimuth_deg[idx], self.tilt_deg[idx],
                      tuple(self.spectra[i] for i in idx))
 
+    def select(self, lamp_ids) -> Lamps:
+        """The lamps of these ids, in that order."""
+        return self.subset([self.index_of(i) for i in lamp_ids])
+
     @property
     def spectra(self) -> tuple[str, ...]:
         """(n,) each lamp's canonical spectrum spec."""

@@ -43,14 +43,16 @@ class GlbScene:
     ambient_lux: float      # illuminance added everywhere, as the views that made it
 
 
-def _image(doc, blob: bytes, index: int, tmp: Path) -> np.ndarray:
+def glb_image(doc, blob: bytes, index: int, tmp: Path) -> np.ndarray:
+    """(H, W, 3) float64 in [0, 1]: image ``index`` of a glb, a PNG in its binary chunk."""
     bv = doc.bufferViews[doc.images[index].bufferView]
     path = tmp / f"{index}.png"
     path.write_bytes(blob[bv.byteOffset or 0:(bv.byteOffset or 0) + bv.byteLength])
     return np.asarray(read_image(path), np.float64)[..., :3]
 
 
-def _accessor(doc, blob: bytes, index: int) -> np.ndarray:
+def glb_accessor(doc, blob: bytes, index: int) -> np.ndarray:
+    """(count, components) float64: accessor ``index`` of a glb."""
     a = doc.accessors[index]
     bv = doc.bufferViews[a.bufferView]
     n = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[a.type]
@@ -91,11 +93,11 @@ def load_glb(path: Path) -> GlbScene:
             continue
         t = np.asarray(node.translation or [0.0, 0.0, 0.0])
         for prim in doc.meshes[node.mesh].primitives:
-            idx = _accessor(doc, blob, prim.indices).ravel().astype(np.int64)
-            pos = (_accessor(doc, blob, prim.attributes.POSITION) + t) @ to_local.T
+            idx = glb_accessor(doc, blob, prim.indices).ravel().astype(np.int64)
+            pos = (glb_accessor(doc, blob, prim.attributes.POSITION) + t) @ to_local.T
             tris.append(pos[idx].reshape(-1, 3, 3))
-            uv0.append(_accessor(doc, blob, prim.attributes.TEXCOORD_0)[idx].reshape(-1, 3, 2))
-            uv1.append(_accessor(doc, blob, prim.attributes.TEXCOORD_1)[idx].reshape(-1, 3, 2))
+            uv0.append(glb_accessor(doc, blob, prim.attributes.TEXCOORD_0)[idx].reshape(-1, 3, 2))
+            uv1.append(glb_accessor(doc, blob, prim.attributes.TEXCOORD_1)[idx].reshape(-1, 3, 2))
             mats.append(np.full(len(idx) // 3, prim.material, np.int64))
     if not tris:
         raise NightbakeError("the glb holds no meshes", path)
@@ -104,12 +106,12 @@ def load_glb(path: Path) -> GlbScene:
         for m in doc.materials:
             lm = (m.extras or {}).get("lightmap")
             lightmap.append(None if lm is None else
-                            decode(np.rint(255 * _image(doc, blob, doc.textures[lm["index"]].source, Path(d))),
+                            decode(np.rint(255 * glb_image(doc, blob, doc.textures[lm["index"]].source, Path(d))),
                                    lm["scale_lux"]))
             pbr = m.pbrMetallicRoughness
             tex = pbr.baseColorTexture
             base.append(None if tex is None else
-                        srgb_to_linear(_image(doc, blob, doc.textures[tex.index].source, Path(d))))
+                        srgb_to_linear(glb_image(doc, blob, doc.textures[tex.index].source, Path(d))))
             factor.append((pbr.baseColorFactor or [1.0, 1.0, 1.0, 1.0])[:3])
     return GlbScene(np.concatenate(tris), np.concatenate(uv0), np.concatenate(uv1), np.concatenate(mats),
                     lightmap, base, np.array(factor, np.float64), np.array(lamps).reshape(-1, 3),

@@ -8,6 +8,7 @@ lamps that light it, its figures with and without the buildings' shadows, and it
 from __future__ import annotations
 
 import base64
+import collections
 import csv
 import html
 import io
@@ -99,13 +100,10 @@ def summary(results: list[RoadResult]) -> list[str]:
                      f"{shadowed} of the failures are the buildings' shadows (they would meet their class under "
                      "the unoccluded light).")
     if free:
-        best: dict[str, int] = {}
-        for r in free:
-            b = r.verdict()[1].split("meets ", 1)[1]
-            best[b] = best.get(b, 0) + 1
-        darker = sum(1 for r in free if r.verdict()[1] != r.verdict(free=True)[1])
+        best = collections.Counter(r.best() for r in free)
+        darker = sum(1 for r in free if r.best() != r.best(free=True))
         lines.append(f"{len(free)} roads have no class; the best classes they meet: "
-                     + ", ".join(f"{v} × {k}" for k, v in sorted(best.items(), key=lambda kv: -kv[1]))
+                     + ", ".join(f"{v} × {k}" for k, v in best.most_common())
                      + f". For {darker} of them the buildings' shadows lower the best class met.")
     lines.append("The least uniform roads (U0 = E_min / Ē with shadows; unoccluded in brackets): "
                  + "; ".join(f"{r.road.name} {r.figures()[2]:.2f} ({r.figures(free=True)[2]:.2f})"

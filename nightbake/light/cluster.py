@@ -42,8 +42,7 @@ def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, 
         if any(ws.light.keys.get(i) != k for i, k in expected.items()):
             raise NightbakeError("this worker sees other inputs than the client: the output folder and the "
                                  "scene must be on storage every worker sees, at the same path", out)
-    lamps = ws.lamps
-    return [(r, ws.light.share_of(r)) for r in ws.light.tracer.trace(lamps.subset([lamps.index_of(i) for i in expected]))]
+    return [(r, ws.light.share_of(r)) for r in ws.light.tracer.trace(ws.lamps.select(expected))]
 
 
 class Cluster:

@@ -90,8 +90,9 @@ class LightState:
         # a lamp whose share holds and that the cache would not keep anyway (not among the last `cap` to
         # trace) needs no tracing: what an interrupted run completed stays done
         computed, last = self.computed(), set(misses[-cap:])
-        resumed = [i for i in misses if i not in last and i in computed and self.record.entries[computed[i]].flux_lm > 0]
-        misses = [i for i in misses if i not in set(resumed)]
+        resumed = {i for i in misses
+                   if i not in last and i in computed and self.record.entries[computed[i]].flux_lm > 0}
+        misses = [i for i in misses if i not in resumed]
         self.cache.touch([self.keys[i] for i in hits], len(misses))
         if len(misses) > cap:
             ws.report.warn(f"{len(misses)} lamps to trace but the cache holds {cap}: the least recently used "
@@ -109,7 +110,7 @@ class LightState:
         completes (an interrupted run resumes from them); the cache takes the lamps in their order, so
         which it holds does not depend on the order they completed."""
         ws, lamps = self.ws, self.ws.lamps
-        sub = lamps.subset([lamps.index_of(i) for i in misses])
+        sub = lamps.select(misses)
         tr = self.tracer
         n_ph = self.settings.photons if tr.traces_photons else 0
         cluster = ws.cluster

@@ -133,5 +133,5 @@ def _tint(spec: str, white: str, stamp: tuple) -> tuple[float, float, float]:
 def tint(spec: str, white: str) -> np.ndarray:
     """(3,) linear Rec.709 RGB with luminance 1: the colour a lamp of spectrum ``spec`` lights with, seen by
     an eye adapted to ``white`` (both canonical specs)."""
-    stamp = tuple((p.stat().st_size, p.stat().st_mtime_ns) for p in map(Path, (spec, white)) if p.suffix == ".csv")
+    stamp = tuple((st.st_size, st.st_mtime_ns) for st in (Path(x).stat() for x in (spec, white) if x.endswith(".csv")))
     return np.array(_tint(spec, white, stamp))

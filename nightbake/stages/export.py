@@ -28,15 +28,14 @@ def baked(ws, light, grid) -> Baked:
     albedo = mats.floor(X, Y).reshape(*grid.shape, 3)
     roof = mats.roof_albedo if mats.roof_albedo >= 0 else mats.floor_albedo
     floor = light.floor_grid(grid).astype(np.float32)
-    tints = [ws.tints[sp] for sp in ws.lamps.spectra]
     return Baked(b.triangles, b.normals, b.material, b.block, b.block_names, at, facade, floor, albedo, grid,
-                 {WALL: mats.facade_albedo, ROOF: roof, GLASS: 0.04}, lamp_lights(ws.lamps, tints),
+                 {WALL: mats.facade_albedo, ROOF: roof, GLASS: 0.04}, lamp_lights(ws.lamps, ws.lamp_tints()),
                  tuple(float(v) for v in s.origin), s.aerial.r_max_m, s.scene.crs, s.compose.ambient_lux)
 
 
-def lamp_lights(lamps, tints: list[np.ndarray]) -> list[dict]:
+def lamp_lights(lamps, tints: np.ndarray) -> list[dict]:
     """Each lamp as a punctual light: a spot (peak candela, cone to where it falls below 1 % of the peak)
-    when it sends nothing upward, else a point of its mean intensity Φ/4π; ``tints``: each lamp's (3,)
+    when it sends nothing upward, else a point of its mean intensity Φ/4π; ``tints``: (n, 3) each lamp's
     colour of luminance 1."""
     theta, phi = np.meshgrid(np.radians(np.arange(0.0, 180.1, 1.0)), np.radians(np.arange(0.0, 360.0, 5.0)))
     d = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)], -1).reshape(-1, 3)

@@ -22,6 +22,7 @@ import numpy as np
 
 from nightbake.core import en13201
 from nightbake.core.roads import Road
+from nightbake.stages.bake import lamp_illuminance
 from nightbake.tolerances import ABOVE_FLOOR, LAMP_GAP
 
 ROW_REACH_M = 6.0     # a lamp this far beyond a road's edge stands in its row (pavement, front gardens)
@@ -73,14 +74,19 @@ class RoadResult:
         avg, low = float(e.mean()), float(e.min())
         return avg, low, low / avg if avg > 0 else 0.0
 
+    def best(self, free: bool = False) -> str:
+        """The best C and P classes the road meets ("C4 and P2", "P3", "none")."""
+        avg, low, _ = self.figures(free)
+        best = [b for b in (en13201.best_class(en13201.C_CLASSES, avg, low),
+                            en13201.best_class(en13201.P_CLASSES, avg, low)) if b]
+        return " and ".join(best) or "none"
+
     def verdict(self, free: bool = False) -> tuple[bool | None, str]:
         """(whether it meets its class — None without an illuminance class —, a sentence)."""
         avg, low, u0 = self.figures(free)
         cls = self.road.cls
         if cls is None:
-            best = [b for b in (en13201.best_class(en13201.C_CLASSES, avg, low),
-                                en13201.best_class(en13201.P_CLASSES, avg, low)) if b]
-            return None, f"no class given; meets {' and '.join(best)}" if best else "no class given; meets none"
+            return None, f"no class given; meets {self.best(free)}"
         if cls in en13201.M_CLASSES:
             return None, f"{cls}: luminance class, not computed"
         c = en13201.CLASSES[cls]
@@ -148,30 +154,28 @@ def area_grid(road: Road) -> Grid:
     return Grid(points, np.zeros(len(points), np.int64), np.array([max(x1 - x0, y1 - y0)]), len(xs), points)
 
 
-def direct_light(lamps, device, points: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def direct_light(lamps, device, points: np.ndarray, r_max: float,
+                 counted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Direct illuminance at floor points (m, 2) local, lux: with shadows (m,), without (m,), and each
-    lamp's share as (k, 3) rows (point index, lamp index, lux with shadows)."""
+    lamp's sum (n,) with shadows over the ``counted`` (m,) bool points (default all)."""
     from scipy.spatial import cKDTree
 
     m = len(points)
     if not len(lamps) or not m:
-        return np.zeros(m), np.zeros(m), np.zeros((0, 3))
+        return np.zeros(m), np.zeros(m), np.zeros(len(lamps))
     near = cKDTree(lamps.position[:, :2]).query_ball_point(points, r_max)
     pi = np.repeat(np.arange(m), [len(v) for v in near])
     li = np.fromiter((j for v in near for j in v), np.int64, len(pi))
-    p = np.c_[points[pi], np.zeros(len(pi))]
-    to_lamp = lamps.position[li] - p
-    dist = np.linalg.norm(to_lamp, axis=1)
-    dirs = to_lamp / dist[:, None]
-    cd = np.zeros(len(pi))
+    e = np.zeros(len(pi))
     for j in np.unique(li):
         sel = li == j
-        cd[sel] = lamps.intensity(j, -dirs[sel])
-    e = cd * dirs[:, 2] / dist**2  # cos θ at the floor: the direction's height over its length
-    lifted = p + np.array([0.0, 0.0, ABOVE_FLOOR])
-    lit = ~device.occluded(lifted, dirs, (dist - ABOVE_FLOOR) * (1 - LAMP_GAP))
-    return (np.bincount(pi, e * lit, m), np.bincount(pi, e, m),
-            np.stack([pi, li, e * lit], axis=1))
+        e[sel] = lamp_illuminance(lamps, j, points[pi[sel], 0], points[pi[sel], 1], r_max)
+    p = np.c_[points[pi], np.full(len(pi), ABOVE_FLOOR)]
+    to_lamp = lamps.position[li] - p
+    dist = np.linalg.norm(to_lamp, axis=1)
+    lit = e * ~device.occluded(p, to_lamp / dist[:, None], dist * (1 - LAMP_GAP))
+    keep = np.ones(m, bool) if counted is None else counted
+    return np.bincount(pi, lit, m), np.bincount(pi, e, m), np.bincount(li[keep[pi]], lit[keep[pi]], len(lamps))
 
 
 def under_buildings(device, points: np.ndarray) -> np.ndarray:
@@ -183,14 +187,12 @@ def under_buildings(device, points: np.ndarray) -> np.ndarray:
 def evaluate(road: Road, lamps, device, r_max: float, mf: float) -> RoadResult:
     """A road's grid, its maintained illuminance with and without shadows, and the lamps that light it."""
     grid = area_grid(road) if road.is_area else line_grid(road, lamps.position[:, :2])
-    e, e_free, pairs = direct_light(lamps, device, grid.points, r_max)
     under = under_buildings(device, grid.points) if len(grid.points) else np.zeros(0, bool)
+    e, e_free, per_lamp = direct_light(lamps, device, grid.points, r_max, counted=~under)
     e, e_free = np.where(under, np.nan, e * mf), np.where(under, np.nan, e_free * mf)
     result = RoadResult(road, grid, e, e_free, mf=mf)
     avg = result.figures()[0]
-    if len(pairs) and avg > 0:
-        ok = ~under[pairs[:, 0].astype(np.int64)]
-        share = np.bincount(pairs[ok, 1].astype(np.int64), pairs[ok, 2], len(lamps)) * mf / len(grid.points)
-        order = np.argsort(-share)
-        result.lamps = [lamps.ids[j] for j in order if share[j] >= LIT_SHARE * avg]
+    if avg > 0:
+        share = per_lamp * mf / len(grid.points)
+        result.lamps = [lamps.ids[j] for j in np.argsort(-share) if share[j] >= LIT_SHARE * avg]
     return result

@@ -690,7 +690,7 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int)
 
     from nightbake import pipeline
     from nightbake.config import load_scene
-    from nightbake.light.cluster import connect
+    from nightbake.light.cluster import connect, trace_batch
     from nightbake.progress import Reporter
 
     work = Path(out).with_name(f"out-{workers}w")
@@ -700,20 +700,12 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int)
     ws = pipeline.Workspace(load_scene(scene), work, Reporter(quiet=True))
     pipeline.run_preprocess(ws)
     with connect(workers, None) as ws.cluster:
-        ws.cluster.client.run(_warm, scene, str(work.resolve()))
+        # every worker opens the workspace and builds its tracer (one lamp) before the clock starts
+        first = ws.lamps.ids[0]
+        ws.cluster.client.run(trace_batch, scene, {}, str(work.resolve()), {first: ws.light.keys[first]})
         t0 = time.perf_counter()
         ws.light._trace(lamps)  # the lamps' maps and shares, without the update of I and L after it
         return time.perf_counter() - t0
-
-
-def _warm(scene: str, out: str) -> None:
-    """On a worker: open the workspace and build the tracer before the clock starts."""
-    from nightbake.light.cluster import trace_batch
-    from nightbake.config import load_scene
-    from nightbake.workspace import Workspace
-
-    ws = Workspace(load_scene(scene), Path(out))
-    trace_batch(scene, {}, out, {ws.lamps.ids[0]: ws.light.keys[ws.lamps.ids[0]]})
 
 
 def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: list[int] | None = None) -> list[dict]:
