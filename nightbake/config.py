@@ -164,11 +164,18 @@ class ReportTable:
                                            "values)", gt=0.0, le=1.0)
 
 
+@dataclass(frozen=True)
+class TilesTable:
+    texels: int = param(1024, "Side of the square tiles city-wide floor maps (L, I, the floor reflectance) are "
+                              "stored and read in, texels; a multiple of 16. A stage holds a few tiles, never a "
+                              "whole map", ge=16, le=16384)
+
+
 TABLES: dict[str, type] = {
     "scene": SceneTable, "buildings": BuildingsTable, "lamps": LampsTable, "floor": FloorTable,
     "night": NightTable, "aerial": AerialTable, "photons": PhotonsTable, "cache": CacheTable,
     "grid": GridTable, "improve": ImproveTable, "compose": ComposeTable, "roads": RoadsTable,
-    "report": ReportTable,
+    "report": ReportTable, "tiles": TilesTable,
 }
 REQUIRED_TABLES = ("scene", "lamps")
 
@@ -191,6 +198,7 @@ class Scene:
     compose: ComposeTable
     roads: RoadsTable | None = None
     report: ReportTable = ReportTable()
+    tiles: TilesTable = TilesTable()
     notices: tuple[str, ...] = ()  # what loading decided for the user (an origin chosen), to be told
     overrides: dict = field(default_factory=dict, compare=False, hash=False)  # what load_scene was given
 
@@ -393,6 +401,9 @@ def _cross_checks(scene: Scene, file: Path, text: str) -> None:
         if math.isqrt(n) ** 2 != n:
             raise NightbakeError(f"[photons] {key} = {n} must be a square number (1, 4, 9, 16, ...)", file,
                                  _line_of(text, "photons", key))
+    if scene.tiles.texels % 16:  # the aerial kernel's work-groups are 16 × 16 texels
+        raise NightbakeError(f"[tiles] texels = {scene.tiles.texels} must be a multiple of 16", file,
+                             _line_of(text, "tiles", "texels"))
     if scene.photons.splat_radius_m >= scene.aerial.r_max_m:
         raise NightbakeError("[photons] splat_radius_m must be smaller than [aerial] r_max_m", file,
                              _line_of(text, "photons", "splat_radius_m"))

@@ -63,18 +63,21 @@ def run_preprocess(ws: Workspace) -> None:
 
     def albedo() -> None:
         image, grid = preprocess.floor_reflectance(s)
-        ws.save_exr("floor_albedo", "floor_albedo.exr", image, "reflectance (linear)", grid)
+        tiling = ws.tiling(grid)
+        ws.save_tiles("floor_albedo", "floor_albedo", tiling, {t: K.digest([ws.albedo_key, t]) for t in tiling},
+                      lambda t: image[tiling.window(t)], "reflectance (linear)", ("R", "G", "B"))
         ws.invalidate("floor_albedo")
 
     def lamp_grid() -> None:
         domain = preprocess.floor_domain(s, ws.lamps, ws.prepared.buildings)
-        preprocess.check_floor(s, ws.lamps, ws.prepared.buildings, domain)
+        preprocess.check_floor(s, ws.lamps, ws.prepared.buildings, domain, ws.out)
         ws.save_json("lamp_grid", "lamp_grid.json", preprocess.lamp_grid(ws.lamps, s.grid.cell_m, domain))
         ws.invalidate("lamp_grid")
 
     made = {"prepared": ws.run_product("prepared", ws.geometry_key, ["prepared"], geometry)}
     if s.floor.orthophoto is not None:
-        made["floor_albedo"] = ws.run_product("floor_albedo", ws.albedo_key, ["floor_albedo"], albedo)
+        made["floor_albedo"] = ws.run_product("floor_albedo", K.digest([ws.albedo_key, s.tiles.texels]),
+                                              ["floor_albedo"], albedo)
     made["lamp_grid"] = ws.run_product("lamp_grid", ws.domain_key, ["lamp_grid"], lamp_grid)
     _record(ws, "preprocess", any(made.values()), t0, made=made)
 

@@ -9,8 +9,10 @@ skips a product whose key (:mod:`nightbake.store.keys`) and files are unchanged.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+from collections.abc import Callable
 from functools import cached_property
 from pathlib import Path
 
@@ -18,16 +20,18 @@ import numpy as np
 
 from nightbake.config import Scene
 from nightbake.core.geometry import GLASS
-from nightbake.core.imageio import read_exr, write_exr, write_text
+from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
 from nightbake.core.lamps import Lamps, load_lamps
 from nightbake.core.raster import Grid
 from nightbake.errors import NightbakeError
 from nightbake.light.lighting import AerialLighting
 from nightbake.photometry import TABLE
 from nightbake.progress import Reporter
-from nightbake.stages import compose, preprocess
+from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
-from nightbake.store.manifest import AerialRecord, Manifest, sha256_file
+from nightbake.store.manifest import (ZEROS, AerialRecord, Manifest, OutputRecord, file_intact, sha256_file,
+                                      sha256_json, tile_file)
+from nightbake.store.tiles import TiledMap, TileId, Tiling
 
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
@@ -174,26 +178,44 @@ class Workspace:
         return Grid.covering(*self.domain, texel, anchor=self.scene.improve.texel_m)
 
     def need(self, name: str) -> Path:
-        """The file of an output that must exist (else: which command makes it)."""
+        """The file (or a tiled map's folder) of an output that must exist (else: which command makes it)."""
         p = self.manifest.output_path(name)
-        if p is None or not p.is_file():
+        rec = self.manifest.outputs.get(name)
+        if p is None or not (p.is_file() or "tiles" in rec.info or rec.info.get("zeros")):
             base = name.partition(":")[0]
             stage = STAGE_OF.get(base.rsplit("_", 1)[0] if base.startswith("L_facade_") else base, "improve")
             raise NightbakeError(f"{name} is missing: run `nightbake {stage}` first", self.out)
         return p
 
     def load(self, name: str) -> np.ndarray:
-        return read_exr(self.need(name))
+        """An EXR output whole (a tiled map assembled: small scenes, tests and studies only)."""
+        path = self.need(name)
+        info = self.manifest.outputs[name].info
+        if info.get("zeros"):
+            return np.zeros(info["shape"] + ([len(info["channels"])] if len(info["channels"]) > 1 else []), np.float32)
+        return self.tiled(name).whole() if "tiles" in info else read_exr(path)
+
+    def tiled(self, name: str, keep: int = 8) -> TiledMap:
+        """A tiled map output, read a tile at a time."""
+        folder = self.need(name)
+        info = self.manifest.outputs[name].info
+        tiles = info["tiles"]
+
+        def load(t: TileId) -> np.ndarray | None:
+            entry = tiles.get(f"{t[0]}_{t[1]}")
+            return None if entry is None or entry[1] is None else read_exr(folder / tile_file(f"{t[0]}_{t[1]}"))
+        return TiledMap(Tiling(Grid.from_transform(info["transform"]), info["tile"]["side"]), load,
+                        len(info["channels"]), keep)
+
+    def tiling(self, grid: Grid) -> Tiling:
+        return Tiling(grid, self.scene.tiles.texels)
 
     def materials(self) -> compose.Materials:
         if "_materials" not in self.__dict__:
             s = self.scene
-            image, grid = None, None
-            if s.floor.orthophoto is not None:
-                image = self.load("floor_albedo")
-                grid = Grid.from_transform(self.manifest.outputs["floor_albedo"].info["transform"])
+            image = self.tiled("floor_albedo") if s.floor.orthophoto is not None else None
             b = s.buildings
-            self.__dict__["_materials"] = compose.Materials(image, grid, s.floor.albedo,
+            self.__dict__["_materials"] = compose.Materials(image, s.floor.albedo,
                                                             b.facade_albedo if b else 0.35,
                                                             b.roof_albedo if b else -1.0, b.glass_ior if b else 1.5)
         return self.__dict__["_materials"]
@@ -217,11 +239,13 @@ class Workspace:
                 self.manifest.output_path(name).unlink(missing_ok=True)
                 self.manifest.forget_output(name)
 
-    def save_facades(self, prefix: str, folder: str, flat: np.ndarray, **info) -> None:
-        """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr``."""
+    def save_facades(self, prefix: str, folder: str, flat: np.ndarray, donor: str | None = None, **info) -> None:
+        """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr`` (none for an unlit atlas);
+        an atlas the ``donor`` map holds as it is is linked from it."""
         a = self.prepared.atlases
         for k in range(a.n_atlases):
-            self.save_exr(f"{prefix}_{k}", f"{folder}/facade_{k}.exr", a.image(flat, k), "lux", atlas=k, **info)
+            self.save_exr(f"{prefix}_{k}", f"{folder}/facade_{k}.exr", a.image(flat, k), "lux", atlas=k,
+                          donor=f"{donor}_{k}" if donor else None, sparse=True, **info)
 
     def load_facades(self, prefix: str) -> np.ndarray:
         """The flat (T,) float32 facade map saved by :meth:`save_facades`."""
@@ -251,8 +275,7 @@ class Workspace:
         for old in [n for n in m.aerial if n.startswith(name + ":") and n.partition(":")[2] not in groups]:
             del m.aerial[old]  # a spectrum no lamp has any more
             for out in [o for o in m.outputs if o == old or o.startswith(old + "_")]:
-                m.output_path(out).unlink(missing_ok=True)
-                m.forget_output(out)
+                self.delete_output(out)
         return wrote
 
     def aerial_names(self, remaining: bool) -> list[str]:
@@ -266,40 +289,63 @@ class Workspace:
         return sorted(n for n in self.manifest.outputs if base(n) in (floor, facade))
 
     def _update_aerial(self, name: str, lamps: Lamps, facade: bool) -> bool:
-        """One aerial map, re-baked only around the lamps that came, went or changed since it was made."""
-        from nightbake.stages import bake
-
+        """One aerial map, re-baked only where the lamps that reach it came, went or changed since it was
+        made; L of the remaining lamps starts from L (its twin from L's twin)."""
         s, m = self.scene, self.manifest
-        r_max, grid = s.aerial.r_max_m, self.aerial_grid()
         base_name, _, group = name.partition(":")
         stem = {"L": "aerial_L", "L_remaining": "aerial_L_remaining", "L_facade": "aerial_facades",
                 "L_facade_remaining": "aerial_facades_remaining"}[base_name] + (f"_{group}" if group else "")
+        donor = name.replace("_remaining", "") if "_remaining" in base_name else None
         if facade:
-            base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
-            names, folder = self.facade_names(name), stem
-        else:
-            base = K.digest({"grid": grid.transform(), "r_max": r_max})
-            names = [name]
+            return self._update_facade_twin(name, stem, lamps, donor)
+        grid = self.aerial_grid()
+        preprocess.check_map(grid.width * grid.height, max(grid.shape), "L", f"[aerial] texel_m = {grid.texel:g} over "
+                             f"a {grid.width * grid.texel:.4g} × {grid.height * grid.texel:.4g} m floor",
+                             "raise [aerial] texel_m", self.out, s.path, s.line_of("aerial", "texel_m"))
+        tiling = self.tiling(grid)
+        base = K.digest({"grid": grid.transform(), "r_max": s.aerial.r_max_m, "tile": tiling.side})
+        members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
+        sig = K.aerial_signatures(lamps)
+        keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
+                                    for k in members.get(t, ())]]) for t in tiling}
+        old = m.outputs.get(name)
+        with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height} in {len(tiling)} "
+                             "tiles", len(tiling)) as up:
+            def produce(t: TileId) -> np.ndarray:
+                rows, cols = tiling.window(t)
+                return bake.aerial_map(lamps.subset(members.get(t, [])), grid, s.aerial.r_max_m, rows=rows, cols=cols)
+            self.save_tiles(name, stem, tiling, keys, produce, "lux", donors=(donor,) if donor else (), progress=up,
+                            lamps=len(lamps))
+        m.aerial[name] = AerialRecord(base, {})
+        m.save()
+        return old is None or old.sha256 != m.outputs[name].sha256
+
+    def _update_facade_twin(self, name: str, folder: str, lamps: Lamps, donor: str | None) -> bool:
+        """The facade twin of L (or of the remaining lamps), one EXR per atlas, re-baked on the blocks within
+        reach of the lamps that changed since it was made — or since ``donor`` was, when it was never made."""
+        s, m = self.scene, self.manifest
+        r_max = s.aerial.r_max_m
+        base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
         sig = K.aerial_signatures(lamps)
         now = {i: [float(lamps.position[k, 0]), float(lamps.position[k, 1]), sig[i]] for k, i in enumerate(lamps.ids)}
-        rec = m.aerial.get(name)
-        fresh = rec is None or rec.base != base or not m.outputs_intact(names)
-        changed = [] if fresh else [i for i in {*rec.lamps, *now} if rec.lamps.get(i) != now.get(i)]
-        if not fresh and not changed:
+
+        def usable(n: str) -> AerialRecord | None:
+            rec = m.aerial.get(n)
+            return rec if rec is not None and rec.base == base and m.outputs_intact(self.facade_names(n)) else None
+        rec, start = usable(name), name
+        if rec is None and donor is not None:
+            rec, start = usable(donor), donor
+        changed = [] if rec is None else [i for i in {*rec.lamps, *now} if rec.lamps.get(i) != now.get(i)]
+        if rec is not None and start == name and not changed:
             return False
-        points = np.array([v[:2] for i in changed for v in (rec.lamps.get(i), now.get(i)) if v is not None])
-        if facade:
-            flat = (bake.facade_map(lamps, self.facade_texels, r_max) if fresh else
-                    bake.rebake_facades_near(self.load_facades(name), lamps, self.facade_texels, points, r_max))
-            self.save_facades(name, folder, flat)  # (no lamp count: an atlas far from any change keeps its file)
+        if rec is None:
+            flat = bake.facade_map(lamps, self.facade_texels, r_max)
         else:
-            if fresh:
-                with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height}",
-                                     grid.height) as up:
-                    L = bake.aerial_map(lamps, grid, r_max, progress=lambda d, t: up(d))
-            else:
-                L = bake.rebake_near(self.load(name), grid, lamps, points, r_max)
-            self.save_exr(name, f"{stem}.exr", L, "lux", grid, lamps=len(lamps))
+            points = np.array([v[:2] for i in changed for v in (rec.lamps.get(i), now.get(i)) if v is not None])
+            flat = self.load_facades(start)
+            if len(points):
+                flat = bake.rebake_facades_near(flat, lamps, self.facade_texels, points, r_max)
+        self.save_facades(name, folder, flat, donor)  # (no lamp count: an atlas far from any change keeps its file)
         m.aerial[name] = AerialRecord(base, now)
         m.save()
         return True
@@ -311,11 +357,11 @@ class Workspace:
 
         b = self.prepared.buildings
         group = f":{slug(spectrum)}" if spectrum is not None and len(self.spectra) > 1 else ""
-        L = self.load(("L_remaining" if remaining else "L") + group)
+        L = self.tiled(("L_remaining" if remaining else "L") + group)
         facades = None
         if self.unoccluded_facades:
             facades = self.load_facades(("L_facade_remaining" if remaining else "L_facade") + group)
-        return AerialLighting(L, self.aerial_grid(), self.typical_lamp_height(), b.triangles, b.normals, facades,
+        return AerialLighting(L, self.typical_lamp_height(), b.triangles, b.normals, facades,
                               self.prepared.atlases)
 
     def typical_lamp_height(self) -> float:
@@ -323,23 +369,104 @@ class Workspace:
 
     # ------------------------------------------------------------------ writing
     def save_exr(self, name: str, rel: str, pixels: np.ndarray, units: str, grid: Grid | None = None,
-                 channels: tuple[str, ...] | None = None, **info) -> None:
+                 channels: tuple[str, ...] | None = None, donor: str | None = None, sparse: bool = False,
+                 **info) -> None:
         """Write an EXR output and record it — unless the file already holds these very pixels and
-        attributes (a city's thousands of facade atlases mostly do after an edit far away)."""
-        path = self.out / rel
+        attributes (a city's thousands of facade atlases mostly do after an edit far away). The file of
+        output ``donor`` is linked when it holds them; with ``sparse``, an all-zero map gets no file."""
+        m, path = self.manifest, self.out / rel
         attrs = {"units": units, **(grid.exr_attributes(self.scene.origin) if grid is not None else {})}
         a = np.ascontiguousarray(pixels, np.float32)
-        content = K.digest({"pixels": hashlib.sha256(a.tobytes()).hexdigest(), "shape": list(a.shape), "rel": rel,
-                            "attributes": attrs, "channels": list(channels or ()), "info": info})
-        rec = self.manifest.outputs.get(name)
-        if (rec is not None and rec.info.get("content") == content and path.is_file()
-                and sha256_file(path) == rec.sha256):
+        held = K.digest({"pixels": hashlib.sha256(a.tobytes()).hexdigest(), "shape": list(a.shape),
+                         "attributes": attrs, "channels": list(channels or ())})
+        content = K.digest({"held": held, "rel": rel, "info": info})
+        rec = m.outputs.get(name)
+        if rec is not None and rec.info.get("content") == content and m.outputs_intact([name]):
             return
-        write_exr(path, a, channels, attrs)
         extra = {"transform": grid.transform(self.scene.origin)} if grid is not None else {}
-        self.manifest.record_output(name, path, shape=list(a.shape[:2]),
-                                    channels=list(channels or (["Y"] if a.ndim == 2 else ["R", "G", "B"])),
-                                    dtype="float32", units=units, content=content, **extra, **info)
+        meta = dict(shape=list(a.shape[:2]), channels=list(channels or (["Y"] if a.ndim == 2 else ["R", "G", "B"])),
+                    dtype="float32", units=units, content=content, held=held, **extra, **info)
+        if sparse and not a.any():
+            path.unlink(missing_ok=True)
+            m.outputs[name] = OutputRecord(rel, ZEROS, json.loads(json.dumps({**meta, "zeros": True})))
+            return
+        d = m.outputs.get(donor) if donor is not None else None
+        if d is not None and d.info.get("held") == held and not d.info.get("zeros") and m.outputs_intact([donor]):
+            link_or_copy(m.output_path(donor), path)
+        else:
+            write_exr(path, a, channels, attrs)
+        m.record_output(name, path, **meta)
+
+    def save_tiles(self, name: str, rel: str, tiling: Tiling, keys: dict[TileId, str],
+                   produce: Callable[[TileId], np.ndarray], units: str, channels: tuple[str, ...] | None = None,
+                   donors: tuple[str, ...] = (), progress: Callable[[int], None] | None = None, **info) -> int:
+        """Bring the tiled map output ``name`` (folder ``rel``) to the tiles whose keys are ``keys``:
+        a tile whose key and file are unchanged is kept, one whose key a ``donors`` map holds is linked from
+        it, the others are ``produce``d (an all-zero tile gets no file). Returns the tiles produced."""
+        m, folder = self.manifest, self.out / rel
+        layout = {"tile": tiling.describe(), "transform": tiling.grid.transform(self.scene.origin)}
+
+        def tiles_of(n: str) -> tuple[Path, dict]:
+            rec = m.outputs.get(n)
+            if rec is None or "tiles" not in rec.info or any(rec.info.get(k) != v for k, v in layout.items()):
+                return folder, {}
+            return self.out / rec.path, rec.info["tiles"]
+        prev = m.outputs.get(name)
+        stale = prev.info.get("tiles", {}) if prev is not None and prev.path == rel else {}  # whatever its layout
+        here, old = tiles_of(name)
+        if here != folder:
+            old = {}
+        sources = [tiles_of(d) for d in donors]
+        new, made = {}, 0
+        for done, (t, key) in enumerate(keys.items(), 1):
+            tk = f"{t[0]}_{t[1]}"
+            path = folder / tile_file(tk)
+            hit = next(((src, e) for src, e in ((f, d.get(tk)) for f, d in [(folder, old), *sources])
+                        if e is not None and e[0] == key and (e[1] is None or file_intact(src / tile_file(tk), e[1]))),
+                       None)
+            if hit is not None:
+                src, entry = hit
+                if src != folder or entry[1] is None:
+                    path.unlink(missing_ok=True)
+                    if entry[1] is not None:
+                        link_or_copy(src / tile_file(tk), path)
+                new[tk] = list(entry)
+            else:
+                pixels = np.ascontiguousarray(produce(t), np.float32)
+                made += 1
+                if pixels.any():
+                    write_exr(path, pixels, channels, {"units": units,
+                                                       **tiling.tile_grid(t).exr_attributes(self.scene.origin)})
+                    new[tk] = [key, sha256_file(path)]
+                else:
+                    path.unlink(missing_ok=True)
+                    new[tk] = [key, None]
+            if progress:
+                progress(done)
+        for tk in set(stale) - set(new):
+            (folder / tile_file(tk)).unlink(missing_ok=True)
+        g = tiling.grid
+        content = sha256_json({tk: sha for tk, (_, sha) in new.items()})  # what the tiles hold, not why
+        m.outputs[name] = OutputRecord(rel, content, json.loads(json.dumps(
+            {"kind": "tiles", **layout, "shape": [g.height, g.width],
+             "channels": list(channels or ["Y"]), "dtype": "float32", "units": units, **info, "tiles": new})))
+        return made
+
+    def delete_output(self, name: str) -> None:
+        """Remove an output's file (a tiled map's tiles and folder) and its record."""
+        m = self.manifest
+        rec = m.outputs.get(name)
+        if rec is None:
+            return
+        path = m.output_path(name)
+        if "tiles" in rec.info:
+            for tk in rec.info["tiles"]:
+                (path / tile_file(tk)).unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                path.rmdir()
+        else:
+            path.unlink(missing_ok=True)
+        m.forget_output(name)
 
     def save_json(self, name: str, rel: str, data: dict) -> None:
         path = self.out / rel

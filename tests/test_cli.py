@@ -37,7 +37,7 @@ def test_quiet_run_prints_nothing(tmp_path):
     scene = write_scene(tmp_path, [dict(id="a", x=0, y=0, z=8, flux_lm=100)])
     r = nightbake("run", scene, "--out", tmp_path / "out", "--quiet")
     assert r.returncode == 0 and r.stdout == "" and r.stderr == ""
-    assert (tmp_path / "out" / "aerial_L.exr").is_file()
+    assert (tmp_path / "out" / "aerial_L" / "r0_c0.exr").is_file()
 
 
 def test_set_overrides_a_scene_key_for_one_run(tmp_path):

@@ -187,7 +187,7 @@ def test_geotiff_has_the_crs_the_transform_and_the_floor_lux(exported):
         e, lmap, imap = src.read(1)[::-1], src.read(2)[::-1], src.read(3)[::-1]
     # I holds the traced lamps A, B, C, though all three sit in the cache
     assert imap.max() > 0.1 * lmap.max()
-    np.testing.assert_array_equal(lmap, read_exr(ws.manifest.output_path("L")))
+    np.testing.assert_array_equal(lmap, ws.load("L"))
     tile = read_exr(out / "export" / "lightmaps" / "floor_0_0.exr")  # linear Rec.709, luminance = E_total
     from nightbake.core.imageio import LUMA
 

@@ -78,7 +78,7 @@ def test_no_lamp_counted_twice_or_lost(tmp_path):
 def test_an_untraced_lamp_contributes_exactly_its_aerial_pattern(tmp_path):
     ws = workspace(tmp_path)
     ws.light.ensure_traced(["A"])
-    rem = read_exr(ws.manifest.output_path("L_remaining"))
+    rem = ws.load("L_remaining")
     grid = ws.aerial_grid()
     others = ws.lamps.subset([ws.lamps.index_of("B"), ws.lamps.index_of("C")])
     assert np.array_equal(rem, aerial_map(others, grid, 30.0))  # A left L, exactly

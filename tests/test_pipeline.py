@@ -10,7 +10,7 @@ from nightbake import pipeline
 from nightbake.stages.bake import aerial_map
 from nightbake.config import load_scene
 from nightbake.core.imageio import read_exr, write_png
-from nightbake.store.manifest import SCHEMA, sha256_file
+from nightbake.store.manifest import SCHEMA, ZEROS, sha256_file, tile_file
 from nightbake.core.raster import Grid
 
 from conftest import write_camera, write_scene
@@ -49,7 +49,13 @@ def test_run_writes_outputs_and_manifest(scene, tmp_path):
         assert rec["sha256"] == sha256_file(scene.parent / rel) and rec["size"] == (scene.parent / rel).stat().st_size
     assert m["parameters"]["aerial"]["r_max_m"] == 30.0
     for name, rec in m["outputs"].items():
-        assert sha256_file(out / rec["path"]) == rec["sha256"], name
+        if rec.get("kind") == "tiles":  # a tiled map: each tile with a file holds its hash
+            assert rec["tiles"] and all(sha is None or sha256_file(out / rec["path"] / tile_file(t)) == sha
+                                        for t, (_, sha) in rec["tiles"].items()), name
+        elif rec.get("zeros"):  # an unlit facade atlas: no file
+            assert rec["sha256"] == ZEROS and not (out / rec["path"]).exists(), name
+        else:
+            assert sha256_file(out / rec["path"]) == rec["sha256"], name
     L = m["outputs"]["L"]
     assert L["units"] == "lux" and L["channels"] == ["Y"] and L["transform"]["row0"] == "ymin"
     assert set(m["stages"]) >= {"preprocess", "bake", "compose:down"}
@@ -58,7 +64,7 @@ def test_run_writes_outputs_and_manifest(scene, tmp_path):
     assert not list(out.rglob("*.partial-*"))
     # L on disk is the map of the grid its transform describes
     grid = Grid.from_transform(L["transform"])
-    np.testing.assert_array_equal(read_exr(out / L["path"]), aerial_map(ws.lamps, grid, 30.0))
+    np.testing.assert_array_equal(ws.load("L"), aerial_map(ws.lamps, grid, 30.0))
     assert L["transform"]["min_world"][0] == grid.x0 + 1000.0
 
 
@@ -81,7 +87,7 @@ def test_interrupted_write_leaves_previous_file(scene, tmp_path, monkeypatch):
     out = tmp_path / "out"
     ws = pipeline.Workspace(load_scene(scene), out)
     pipeline.run_all(ws)
-    before = (out / "aerial_L.exr").read_bytes()
+    before = {p.name: p.read_bytes() for p in (out / "aerial_L").iterdir()}
     def crash(*a, **k):
         raise KeyboardInterrupt
 
@@ -89,7 +95,8 @@ def test_interrupted_write_leaves_previous_file(scene, tmp_path, monkeypatch):
     ws2 = pipeline.Workspace(load_scene(scene, {"aerial": {"texel_m": 0.25}}), out)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_bake(ws2)
-    assert (out / "aerial_L.exr").read_bytes() == before
+    assert {p.name: p.read_bytes() for p in (out / "aerial_L").iterdir()} == before
+    assert pipeline.Workspace(load_scene(scene), out).manifest.outputs_intact(["L"])
     assert not list(out.rglob("*.partial-*"))
 
 

@@ -79,7 +79,15 @@ def assert_same_outputs(out: Path, fresh: Path, rtol: float = 0.0) -> None:
         if sha == b[name][1]:
             continue
         assert rtol > 0, f"{name}: {path.name} differs from a fresh run's"
-        if path.suffix == ".exr":
+        if path.is_dir():  # a tiled map: tile by tile, a tile without a file is zeros
+            pairs = {}
+            for tile in sorted({p.name for p in path.glob("*.exr")} | {p.name for p in b[name][0].glob("*.exr")}):
+                x, y = (read_exr(q / tile) if (q / tile).is_file() else None for q in (path, b[name][0]))
+                pairs[tile] = (np.zeros_like(y) if x is None else x), (np.zeros_like(x) if y is None else y)
+            scale = max([float(np.abs(y).max()) for _, y in pairs.values()] + [1e-30])
+            for tile, (x, y) in pairs.items():
+                np.testing.assert_allclose(x, y, rtol=0, atol=rtol * scale, err_msg=f"{name} {tile}")
+        elif path.suffix == ".exr":
             x, y = read_exr(path), read_exr(b[name][0])
             scale = max(float(np.nanmax(np.abs(y))), 1e-30)
             np.testing.assert_allclose(x, y, rtol=0, atol=rtol * scale, err_msg=name)

@@ -19,7 +19,8 @@ MAX_INDEX = 2**31 - 1  # the kernels index their buffers with 32-bit ints
 MAX_RAYS = 1e13        # days of work on any machine this runs on: surely a typo
 MAX_COORD_M = 1e8      # world x, y: no projection goes beyond ±2e7 m; more is a unit mistake
 # peak bytes per element, measured on runs (the maps a stage keeps at once, its copies for writing)
-BYTES_PER_FLOOR_TEXEL = 24   # L or I, its remaining twin, the EXR copy, the lookups of compose
+BYTES_PER_FLOOR_TEXEL = 24   # a window of L or I: its remaining twin, the EXR copy, the lookups of compose
+DISK_PER_FLOOR_TEXEL = 8     # the tiles of a floor map and of its twin (L_remaining; I's coverage), float32, at most
 BYTES_PER_ATLAS_TEXEL = 64   # owner, chart, normaliser, L and I facades, cache pages, kernel copies
 BYTES_PER_PIXEL = 400        # compose: rays, hits, shading (float64, glass rays), image and PNG
 BYTES_PER_WINDOW_TEXEL = 48  # measure: the lux grid (float64), the mask, the aerial bake and its copies
@@ -55,6 +56,23 @@ def require(count: float, what: str, cause: str, bytes_each: float, hint: str = 
     why = f"more than the {limit:.3g} the kernels can index" if not count <= limit else \
         f"{size(total)}; this machine has {size(mem)}"
     raise NightbakeError(f"{cause} gives {count:.3g} {what} ({why})" + (f": {hint}" if hint else ""), where, line)
+
+
+def require_disk(count: float, what: str, cause: str, bytes_each: float, folder: Path, hint: str = "",
+                 where: str | Path | None = None, line: int | None = None) -> None:
+    """Refuse ``count`` elements of ``bytes_each`` stored in ``folder`` when they exceed the free space
+    of its file system (tiled maps need not fit in memory, but their tiles must fit on disk)."""
+    import shutil
+
+    total = count * bytes_each
+    p = Path(folder)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    free = shutil.disk_usage(p).free
+    if math.isfinite(total) and total <= free:
+        return
+    raise NightbakeError(f"{cause} gives {count:.3g} {what} ({size(total)} on disk; {p} has {size(free)} free)"
+                         + (f": {hint}" if hint else ""), where, line)
 
 
 def grid_texels(width_m: float, height_m: float, texel_m: float) -> float:

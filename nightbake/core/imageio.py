@@ -36,6 +36,18 @@ def atomic_path(path: Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+def link_or_copy(src: Path, dst: Path) -> None:
+    """Put ``src``'s bytes at ``dst`` atomically: a hard link where the file system allows (every write
+    here renames a new file into place, so linked files never change under each other), else a copy."""
+    import shutil
+
+    with atomic_path(dst) as tmp:
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+
+
 def stale_partials(folder: Path) -> list[Path]:
     """The temporary files a killed writer left in ``folder`` (any depth)."""
     return sorted(p for p in folder.rglob(f".*{PARTIAL}*") if p.is_file())

@@ -93,6 +93,12 @@ class Grid:
 
     def sample(self, image: np.ndarray, x: np.ndarray, y: np.ndarray, outside: float = 0.0) -> np.ndarray:
         """Bilinear lookup of an (H, W) or (H, W, C) image at local points; ``outside`` beyond the grid."""
+        return self.sample_with(lambda i, j: image[i, j], x, y, image.ndim == 3, outside)
+
+    def sample_with(self, fetch, x: np.ndarray, y: np.ndarray, channels: bool = False,
+                    outside: float = 0.0) -> np.ndarray:
+        """Bilinear lookup at local points of the map whose texels ``fetch(rows, cols)`` gives
+        (``channels``: with a trailing channel axis); ``outside`` beyond the grid."""
         fx = (np.asarray(x, np.float64) - self.x0) / self.texel - 0.5
         fy = (np.asarray(y, np.float64) - self.y0) / self.texel_y - 0.5
         inside = (fx >= -0.5) & (fx <= self.width - 0.5) & (fy >= -0.5) & (fy <= self.height - 0.5)
@@ -103,10 +109,10 @@ class Grid:
         j1 = np.minimum(j0 + 1, self.width - 1)
         i1 = np.minimum(i0 + 1, self.height - 1)
         ax, ay = fx - j0, fy - i0
-        if image.ndim == 3:
+        if channels:
             ax, ay, inside = ax[..., None], ay[..., None], inside[..., None]
-        v = ((1 - ay) * ((1 - ax) * image[i0, j0] + ax * image[i0, j1])
-             + ay * ((1 - ax) * image[i1, j0] + ax * image[i1, j1]))
+        v = ((1 - ay) * ((1 - ax) * fetch(i0, j0) + ax * fetch(i0, j1))
+             + ay * ((1 - ax) * fetch(i1, j0) + ax * fetch(i1, j1)))
         return np.where(inside, v, outside)
 
     def window(self, x0: float, y0: float, x1: float, y1: float) -> tuple[slice, slice]:

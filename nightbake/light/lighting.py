@@ -15,6 +15,7 @@ import numpy as np
 
 from nightbake.core.raster import Grid
 from nightbake.stages.bake import facade_factor
+from nightbake.store.tiles import TiledMap
 
 
 @dataclass(frozen=True)
@@ -22,16 +23,19 @@ class AerialLighting:
     """The light of the lamps never computed: L on the floor; on facades its twin (the lamps'
     unoccluded illuminance per facade texel, ``facades``) or, without it, the paper's approximation."""
 
-    L: np.ndarray          # (H, W) float32 lux
-    grid: Grid
+    L: TiledMap            # (H, W) float32 lux, read per tile
     lamp_height: float     # typical mounting height, m (facade dimming)
     triangles: np.ndarray  # (n, 3, 3) building triangles
     normals: np.ndarray    # (n, 3)
     facades: np.ndarray | None = None  # (T,) float32 lux over the flat atlas array
     atlases: object = None             # AtlasSet, with ``facades``
 
+    @property
+    def grid(self) -> Grid:
+        return self.L.grid
+
     def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return self.grid.sample(self.L, x, y).astype(np.float64)
+        return self.L.sample(x, y).astype(np.float64)
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
         if self.facades is not None:

@@ -23,6 +23,7 @@ from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share
 from nightbake.stages.trace import PhotonTracer, TraceSettings
 from nightbake.store import keys as K
 from nightbake.store.manifest import ImprovedEntry, LampState
+from nightbake.store.tiles import TiledMap, TileId, Tiling
 
 
 class LightState:
@@ -45,7 +46,7 @@ class LightState:
         """Each lamp's photon-map key."""
         ws, st = self.ws, self.settings
         m = ws.materials()
-        floor = ws.manifest.products.get("floor_albedo") if m.floor_image is not None else m.floor_albedo
+        floor = ws.albedo_key if m.floor_image is not None else m.floor_albedo
         mats = st.materials_read(ws.has_glass, floor, m.facade_albedo, m.roof_albedo, m.glass_ior)
         return K.lamp_keys(ws.lamps, K.trace_context(st.relevant(ws.has_glass), ws.geometry_key, mats))
 
@@ -72,7 +73,7 @@ class LightState:
         b, m = ws.prepared.buildings, ws.materials()
         albedo = None
         if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
-            albedo = (np.ascontiguousarray(m.floor_image @ LUMA.astype(np.float32)), m.floor_grid)
+            albedo = (np.ascontiguousarray(m.floor_image.whole() @ LUMA.astype(np.float32)), m.floor_image.grid)
         return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, albedo, m.floor_albedo, m.facade_albedo,
                             m.roof_albedo, m.glass_ior, ws.facade_texels, ws.floor_masks)
 
@@ -166,7 +167,8 @@ class LightState:
         self.dir.mkdir(parents=True, exist_ok=True)
         share.save(self.dir / f"{key}.npz")
         self._shares[key] = share
-        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats)
+        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats,
+                                                 [share.col, share.row, share.floor.shape[1], share.floor.shape[0]])
 
     def share(self, key: str) -> Share:
         if key not in self._shares:
@@ -187,28 +189,50 @@ class LightState:
                                       for i in order])
 
     def improved_maps(self, lamp_ids: list[str]) -> ImprovedMaps:
-        """The sum of the computed lamps' shares at their present flux, in the order of their ids."""
+        """The sum of the computed lamps' shares at their present flux, in the order of their ids: the
+        stored I when they are all the computed lamps, else summed per tile as it is read."""
         ws = self.ws
-        shares = [(self.share(self.keys[i]), self.scale(i, self.record.entries[self.keys[i]].flux_lm))
-                  for i in sorted(lamp_ids)]
-        return ImprovedMaps.build(self.grid, ws.prepared.atlases, self.coverage(bool(lamp_ids)), shares)
+        computed = self.computed()
+        ids = sorted(lamp_ids)
+        shares = [(self.share(self.keys[i]), self.scale(i, self.record.entries[self.keys[i]].flux_lm)) for i in ids]
+        facades = ImprovedMaps.facade_sum(ws.prepared.atlases, shares)
+        if not ids:
+            return ImprovedMaps(ws.prepared.atlases, TiledMap(self.tiling, lambda t: None), facades, None)
+        if set(ids) == set(computed) and self.record.key == self.improved_key(computed):
+            floor = ws.tiled("I_floor")
+        else:
+            per_tile = self.tile_shares(ids)
+            floor = TiledMap(self.tiling, lambda t: ImprovedMaps.floor_tile(
+                self.tiling.tile_grid(t), [(self.share(k), s) for _, k, s in per_tile[t]]) if t in per_tile else None)
+        return ImprovedMaps(ws.prepared.atlases, floor, facades, ws.tiled("I_coverage"))
 
     @property
     def grid(self) -> Grid:
         return self.ws.floor_grid(self.settings.improve_texel_m)
 
-    def coverage(self, any_lamp: bool) -> np.ndarray:
-        """I's free-floor share per texel (all ones while no lamp is computed: nothing reads it)."""
-        grid = self.grid
-        if not any_lamp:
-            return np.ones(grid.shape, np.float32)
-        ws = self.ws
-        key = K.digest({"geometry": ws.geometry_key, "grid": grid.transform(), "floor_texel_m": self.settings.floor_texel_m})
-        if ws.manifest.products.get("I_coverage") != key or not ws.manifest.outputs_intact(["I_coverage"]):
-            ws.save_exr("I_coverage", "improved_coverage.exr", ws.floor_masks.coverage(grid), "free share of the texel",
-                        grid)
-            ws.manifest.products["I_coverage"] = key
-        return ws.load("I_coverage")
+    @property
+    def tiling(self) -> Tiling:
+        return self.ws.tiling(self.grid)
+
+    def tile_shares(self, lamp_ids: list[str]) -> dict[TileId, list[tuple[str, str, float]]]:
+        """Each tile of I's grid → the (lamp id, key, flux scale) of the given computed lamps whose share
+        overlaps it, in the order of their ids."""
+        grid, out = self.grid, {}
+        c0, r0 = round(grid.x0 / grid.texel), round(grid.y0 / grid.texel)
+        for i in sorted(lamp_ids):
+            k = self.keys[i]
+            e = self.record.entries[k]
+            if e.window is None:  # kept by an earlier version: read it from the share
+                sh = self.share(k)
+                e.window = [sh.col, sh.row, sh.floor.shape[1], sh.floor.shape[0]]
+            col, row, w, h = e.window
+            for t in self.tiling.overlapping(col - c0, row - r0, w, h):
+                out.setdefault(t, []).append((i, k, self.scale(i, e.flux_lm)))
+        return out
+
+    def improved_key(self, computed: dict[str, str]) -> str:
+        shares = [(i, k, self.scale(i, self.record.entries[k].flux_lm)) for i, k in computed.items()]
+        return K.improved_key(shares, self.grid.transform(), self.ws.geometry_key, FACADE_LEVEL, self.tiling.side)
 
     # ------------------------------------------------------------------ keeping it consistent
     def update(self) -> bool:
@@ -245,21 +269,31 @@ class LightState:
         return wrote
 
     def _save_improved(self, computed: dict[str, str]) -> bool:
-        ws, grid = self.ws, self.grid
+        """Write I: its floor tiles whose shares changed, the free-floor coverage of the tiles a share
+        reaches, and the facade atlases."""
+        ws, tiling = self.ws, self.tiling
         atlases = ws.prepared.atlases
-        shares = [(i, k, self.scale(i, self.record.entries[k].flux_lm)) for i, k in computed.items()]
-        key = K.improved_key(shares, grid.transform(), ws.geometry_key, FACADE_LEVEL)
+        key = self.improved_key(computed)
         names = ["I_floor", "I_coverage"] + [f"I_facade_{a}" for a in range(atlases.n_atlases)]
         if self.record.key == key and ws.manifest.outputs_intact(names):
             return False
-        imp = self.improved_maps(list(computed))
-        ws.save_exr("I_floor", "improved_floor.exr", imp.floor, "lux", grid, lamps=len(computed))
-        if not computed:
-            ws.save_exr("I_coverage", "improved_coverage.exr", imp.coverage, "free share of the texel", grid)
-            ws.manifest.products.pop("I_coverage", None)
+        per_tile = self.tile_shares(list(computed))
+        shares_of = {t: [(self.share(k), s) for _, k, s in v] for t, v in per_tile.items()}
+        ws.save_tiles("I_floor", "improved_floor", tiling,
+                      {t: K.digest([[k, s] for _, k, s in per_tile.get(t, [])]) for t in tiling},
+                      lambda t: ImprovedMaps.floor_tile(tiling.tile_grid(t), shares_of.get(t, [])), "lux",
+                      lamps=len(computed))
+        masks = K.digest({"geometry": ws.geometry_key, "floor_texel_m": self.settings.floor_texel_m})
+        ws.save_tiles("I_coverage", "improved_coverage", tiling,
+                      {t: K.digest([masks, tiling.tile_grid(t).transform()]) if t in per_tile else "unused"
+                       for t in tiling},
+                      lambda t: ws.floor_masks.coverage(tiling.tile_grid(t)) if t in per_tile
+                      else np.zeros(tiling.tile_grid(t).shape, np.float32), "free share of the texel")
         b = ws.prepared.buildings
-        for a, img in imp.facades.items():
-            ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a,
+        shares = [(self.share(k), s) for k, s in ((self.keys[i], self.scale(i, self.record.entries[self.keys[i]].flux_lm))
+                                                  for i in sorted(computed))]
+        for a, img in ImprovedMaps.facade_sum(atlases, shares).items():
+            ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
                         block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
         self.record.key = key
         ws.manifest.save()

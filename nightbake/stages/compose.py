@@ -18,7 +18,7 @@ import numpy as np
 from nightbake.config import Camera
 from nightbake.core.geometry import GLASS, ROOF
 from nightbake.core.imageio import linear_to_srgb
-from nightbake.core.raster import Grid
+from nightbake.store.tiles import TiledMap
 from nightbake.device.rays import PRIM_FLOOR, PRIM_SKY, DeviceScene
 
 GLASS_DEPTH = 2          # reflections followed from a window
@@ -38,8 +38,7 @@ class Lighting(Protocol):
 class Materials:
     """Reflectances: floor (image or constant), walls, roofs; glass index of refraction."""
 
-    floor_image: np.ndarray | None   # (H, W, 3) linear, on floor_grid
-    floor_grid: Grid | None
+    floor_image: TiledMap | None     # (H, W, 3) linear reflectance, read per tile
     floor_albedo: float
     facade_albedo: float
     roof_albedo: float               # < 0: read the floor image at the roof's xy
@@ -50,9 +49,9 @@ class Materials:
         base = np.full((len(x), 3), self.floor_albedo)
         if self.floor_image is None:
             return base
-        inside = ((x >= self.floor_grid.x0) & (x <= self.floor_grid.x1)
-                  & (y >= self.floor_grid.y0) & (y <= self.floor_grid.y1))
-        return np.where(inside[:, None], self.floor_grid.sample(self.floor_image, x, y), base)
+        g = self.floor_image.grid
+        inside = (x >= g.x0) & (x <= g.x1) & (y >= g.y0) & (y <= g.y1)
+        return np.where(inside[:, None], self.floor_image.sample(x, y), base)
 
 
 def fresnel_dielectric(cos_i: np.ndarray, ior: float) -> np.ndarray:

@@ -7,14 +7,15 @@
   chart texels only: box-resize of E·coverage divided by box-resize of the coverage, so
   illuminance stays right at chart edges and the flux is kept). Shares are kept per lamp
   (``improved/lamps/KEY.npz``) after the lamp leaves the cache.
-- The **improved maps** I (:class:`ImprovedMaps`: ``improved_floor.exr``,
+- The **improved maps** I (:class:`ImprovedMaps`: the tiles of ``improved_floor/``,
   ``improved/facade_A.exr``) are the sum of the computed lamps' shares, each scaled by
   its flux over the flux it was computed with (maps are linear in flux), summed in
   float64 in the order of the lamp ids: I is a function of which lamps are computed,
-  not of the order they were traced.
-- Every computed lamp leaves L: ``aerial_L_remaining.exr`` is L of the lamps never
-  computed, re-baked exactly over the tiles where a lamp came or went
-  (:func:`nightbake.stages.bake.rebake_near`) — never by subtracting patterns.
+  not of the order they were traced. A floor tile is summed from the shares that
+  overlap it, and only when they changed.
+- Every computed lamp leaves L: the tiles of ``aerial_L_remaining/`` hold L of the lamps
+  never computed, re-baked exactly on the tiles where a lamp came or went, the others
+  linked from L's — never by subtracting patterns.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 from nightbake.core.atlas import AtlasSet
 from nightbake.core.imageio import atomic_path
 from nightbake.core.raster import Grid
+from nightbake.store.tiles import TiledMap
 
 FACADE_LEVEL = 1  # the improved facade atlas is this many mip levels below the cache's
 
@@ -124,47 +126,60 @@ class Share:
 
 
 class ImprovedMaps:
-    """I: the improved floor map and the improved facade atlases, in memory.
+    """I: the improved floor map (read per tile) and the improved facade atlases.
 
     ``coverage`` is the free (not under a building) share of each I texel, from the floor
     masks (:mod:`nightbake.device.floor`): a texel's illuminance on its free floor is
-    ``floor / coverage``, which keeps the flux exactly where buildings cut texels.
+    ``floor / coverage``, which keeps the flux exactly where buildings cut texels. It is
+    kept only on the tiles some computed lamp reaches (elsewhere I is zero).
     """
 
-    def __init__(self, grid: Grid, atlases: AtlasSet, floor: np.ndarray, facades: dict[int, np.ndarray],
-                 coverage: np.ndarray):
-        self.grid, self.atlases, self.floor, self.facades, self.coverage = grid, atlases, floor, facades, coverage
+    def __init__(self, atlases: AtlasSet, floor: TiledMap, facades: dict[int, np.ndarray],
+                 coverage: TiledMap | None):
+        self.atlases, self.floor, self.facades, self.coverage = atlases, floor, facades, coverage
 
-    @classmethod
-    def build(cls, grid: Grid, atlases: AtlasSet, coverage: np.ndarray, shares: list[tuple[Share, float]]
-              ) -> ImprovedMaps:
-        """The sum of (share, flux scale) pairs, in the order given (float64, then float32)."""
-        floor = np.zeros(grid.shape)
-        c0, r0 = round(grid.x0 / grid.texel), round(grid.y0 / grid.texel)
+    @property
+    def grid(self) -> Grid:
+        return self.floor.grid
+
+    @staticmethod
+    def floor_tile(tile: Grid, shares: list[tuple[Share, float]]) -> np.ndarray:
+        """(h, w) float32 sum over a tile of I's grid of (share, flux scale) pairs, in the order given
+        (float64, then float32: the same bits whatever tile a texel falls in)."""
+        floor = np.zeros(tile.shape)
+        c0, r0 = round(tile.x0 / tile.texel), round(tile.y0 / tile.texel)
         for sh, scale in shares:
             n, m = sh.floor.shape[1], sh.floor.shape[0]
             x0, y0 = sh.col - c0, sh.row - r0
             xa, ya = max(x0, 0), max(y0, 0)
-            xb, yb = min(x0 + n, grid.width), min(y0 + m, grid.height)
+            xb, yb = min(x0 + n, tile.width), min(y0 + m, tile.height)
             if xb > xa and yb > ya:
                 floor[ya:yb, xa:xb] += scale * sh.floor[ya - y0:yb - y0, xa - x0:xb - x0].astype(np.float64)
+        return floor.astype(np.float32)
+
+    @staticmethod
+    def facade_sum(atlases: AtlasSet, shares: list[tuple[Share, float]]) -> dict[int, np.ndarray]:
+        """Improved facade atlas → (h, w) float32 sum of the shares' facade values, in the order given."""
         coff = coarse_offsets(atlases)
         idx = np.concatenate([sh.facade_index for sh, _ in shares] + [np.zeros(0, np.int64)])
         val = np.concatenate([scale * sh.facade_value.astype(np.float64) for sh, scale in shares] + [np.zeros(0)])
         flat = np.bincount(idx, weights=val, minlength=int(coff[-1]))  # sums in the order given
-        facades = {a: flat[coff[a]:coff[a + 1]].reshape(coarse_shape(atlases, a)).astype(np.float32)
-                   for a in range(atlases.n_atlases)}
-        return cls(grid, atlases, floor.astype(np.float32), facades, coverage)
+        return {a: flat[coff[a]:coff[a + 1]].reshape(coarse_shape(atlases, a)).astype(np.float32)
+                for a in range(atlases.n_atlases)}
 
     def floor_lux(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Illuminance on the free floor at local points (piecewise constant over I's texels)."""
         g = self.grid
-        col = np.floor((x - g.x0) / g.texel).astype(np.int64)
-        row = np.floor((y - g.y0) / g.texel).astype(np.int64)
+        col = np.floor((np.asarray(x, np.float64) - g.x0) / g.texel).astype(np.int64)
+        row = np.floor((np.asarray(y, np.float64) - g.y0) / g.texel).astype(np.int64)
         ok = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
-        c, r = np.where(ok, col, 0), np.where(ok, row, 0)
-        cov = self.coverage[r, c]
-        return np.where(ok & (cov > 0), self.floor[r, c] / np.maximum(cov, 1e-12), 0.0)
+        if self.coverage is None or not ok.any():
+            return np.zeros(np.shape(col))
+        c, r = col[ok], row[ok]
+        cov = self.coverage.texels(r, c)
+        out = np.zeros(np.shape(col))
+        out[ok] = np.where(cov > 0, self.floor.texels(r, c) / np.maximum(cov, 1e-12), 0.0)
+        return out
 
     def facade_lux(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Illuminance at surface points from the improved facade atlases (piecewise constant)."""

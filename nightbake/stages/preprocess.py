@@ -180,10 +180,11 @@ def prepare_geometry(scene: Scene) -> Prepared:
     return Prepared(buildings, tree, atlases)
 
 
-def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float]) -> None:
-    """Refuse a floor domain whose maps (L, I) cannot be held, naming what made it so large: the
-    reach [aerial] r_max_m, data far apart (lamps, buildings and [floor] bounds in different frames?)
-    or the texel."""
+def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float],
+                out: Path) -> None:
+    """Refuse a floor domain whose maps (L, I) cannot be stored in ``out`` or indexed, naming what made it
+    so large: the reach [aerial] r_max_m, data far apart (lamps, buildings and [floor] bounds in
+    different frames?) or the texel."""
     w, h = domain[2] - domain[0], domain[3] - domain[1]
     parts = []
     if len(lamps):
@@ -209,8 +210,14 @@ def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[
         else:
             cause, key, hint = f"[{table}] texel_m = {texel:g} over a {w:.4g} × {h:.4g} m floor", (table, "texel_m"), \
                 f"raise [{table}] texel_m"
-        budget.require(n, f"texels in {what}", cause, budget.BYTES_PER_FLOOR_TEXEL, hint, scene.path,
-                       scene.line_of(*key))
+        check_map(n, max(w, h) / texel, what, cause, hint, out, scene.path, scene.line_of(*key))
+
+
+def check_map(texels: float, side: float, what: str, cause: str, hint: str, out: Path, where: Path,
+              line: int | None) -> None:
+    """Refuse a tiled floor map whose side the kernels cannot index or whose tiles the disk cannot hold."""
+    budget.require(side, f"texels along a side of {what}", cause, 0.0, hint, where, line)
+    budget.require_disk(texels, f"texels in {what}", cause, budget.DISK_PER_FLOOR_TEXEL, out, hint, where, line)
 
 
 def check_atlases(scene: Scene, b: Buildings) -> None:

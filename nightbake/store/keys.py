@@ -142,6 +142,8 @@ def domain_key(lamps: Lamps, geometry: str, reach: list[float], bounds, origin, 
                    "origin": list(origin), "cell_m": cell_m})
 
 
-def improved_key(shares: list[tuple[str, str, float]], grid: dict, geometry: str, facade_level: int) -> str:
-    """I: the computed lamps as (id, key, flux scale), sorted, its grid and the geometry."""
-    return digest({"lamps": sorted(shares), "grid": grid, "geometry": geometry, "facade_level": facade_level})
+def improved_key(shares: list[tuple[str, str, float]], grid: dict, geometry: str, facade_level: int,
+                 tile: int) -> str:
+    """I: the computed lamps as (id, key, flux scale), sorted, its grid, its tiles and the geometry."""
+    return digest({"lamps": sorted(shares), "grid": grid, "geometry": geometry, "facade_level": facade_level,
+                   "tile": tile})

@@ -28,6 +28,7 @@ from nightbake.core.imageio import atomic_path
 from nightbake.errors import NightbakeError
 
 SCHEMA = "nightbake-manifest/2"
+ZEROS = "zeros"  # the hash of an all-zero map that has no file
 
 
 def sha256_file(path: Path) -> str:
@@ -36,6 +37,16 @@ def sha256_file(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def tile_file(tile: str) -> str:
+    """The file name of tile "ROW_COL" of a tiled map."""
+    r, _, c = tile.partition("_")
+    return f"r{r}_c{c}.exr"
+
+
+def file_intact(path: Path, sha: str) -> bool:
+    return path.is_file() and sha256_file(path) == sha
 
 
 def sha256_json(data: Any) -> str:
@@ -161,6 +172,7 @@ class ImprovedEntry(Record):
     file: str
     flux_lm: float
     stats: dict = field(default_factory=dict)
+    window: list[int] | None = None  # [column, row, width, height] of its floor share on I's lattice
 
 
 @dataclass
@@ -262,8 +274,13 @@ class Manifest:
             rec = self.outputs.get(name)
             if rec is None:
                 return False
-            p = self.dir / rec.path
-            if not p.is_file() or sha256_file(p) != rec.sha256:
+            if "tiles" in rec.info:  # a tiled map: every tile that has a file
+                folder = self.dir / rec.path
+                if any(sha is not None and not file_intact(folder / tile_file(t), sha)
+                       for t, (_, sha) in rec.info["tiles"].items()):
+                    return False
+                continue
+            if not (rec.sha256 == ZEROS and rec.info.get("zeros")) and not file_intact(self.dir / rec.path, rec.sha256):
                 return False
         return True
 

@@ -606,7 +606,7 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
 
 CITY_BLOCK_M, CITY_STREET_M = 30.0, 12.0
 CITY_TRACE_SAMPLE = 32  # lamps traced per city: the trace rate, not a whole-city trace
-CITY_FACADE_TEXEL_M = 1.0
+CITY_FACADE_TEXEL_M = 2.0  # the 100,000-lamp city's atlases: 0.14 G texels (at 1 m, 0.56 G: more than 23 GiB)
 CLUSTER_RUNS = 5        # the trace on 1 and 2 workers is short: its median over this many runs
 
 
@@ -642,45 +642,65 @@ def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
                 rows.append(f"Y{k},{c - 4.0:.2f},{a:.2f},{rng.uniform(6, 10):.1f},10000,street.ies,270")
             k += 2
     (folder / "lamps.csv").write_text("\n".join(rows) + "\n")
-    # 1 m facade texels: at the default 0.25 m a 10,000-lamp city's atlases alone would need 51 GiB
     (folder / "scene.toml").write_text('[scene]\nname = "big_city"\norigin = [0.0, 0.0]\n[buildings]\n'
                                        'mesh = "city.ply"\n[lamps]\nfile = "lamps.csv"\n'
                                        f'[photons]\nfacade_texel_m = {CITY_FACADE_TEXEL_M}\n')
     return folder / "scene.toml"
 
 
-def _city_stages(n_lamps: int, folder: str) -> dict:
-    """In a fresh process: generate, preprocess, bake and improve a big city, trace a sample of its lamps;
-    seconds per stage and peak memory."""
+CITY_STAGES = ("preprocess", "bake L", "bake facades", "trace", "improve")
+
+
+def _city_stage(stage: str, n_lamps: int, folder: str) -> dict:
+    """In a fresh process, one stage of the big city in ``folder`` (after the stages before it): its
+    seconds and the process's peak memory — each stage's own, since nothing is left from the others."""
     from nightbake import pipeline
     from nightbake.config import load_scene
     from nightbake.progress import Reporter
 
-    t = {}
+    if stage == "preprocess":
+        big_city(Path(folder) / "scene", n_lamps)
+    ws = pipeline.Workspace(load_scene(Path(folder) / "scene" / "scene.toml"), Path(folder) / "out",
+                            Reporter(quiet=True))
+    out: dict = {}
     t0 = time.perf_counter()
-    scene = load_scene(big_city(Path(folder) / "scene", n_lamps))
-    t["generate"] = time.perf_counter() - t0
-    ws = pipeline.Workspace(scene, Path(folder) / "out", Reporter(quiet=True))
-    for stage, run in (("preprocess", pipeline.run_preprocess), ("bake", pipeline.run_bake)):
-        t0 = time.perf_counter()
-        run(ws)
-        t[stage] = time.perf_counter() - t0
-    centre = ws.lamps.position[:, :2].mean(axis=0)
-    sample = [ws.lamps.ids[i] for i in np.argsort(np.linalg.norm(ws.lamps.position[:, :2] - centre, axis=1))
-              [:CITY_TRACE_SAMPLE]]
-    t0 = time.perf_counter()
-    ws.light.tracer  # noqa: B018 — the device buffers, facade texels and floor masks, once per city
-    t["trace set-up"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ws.light._trace(sample)  # the lamps' maps and shares
-    t["trace"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pipeline.run_improve(ws)  # I, L_remaining and its facade twin after them: whole city-wide maps rewritten
-    t["improve"] = time.perf_counter() - t0
-    b = ws.prepared.buildings
-    return dict(lamps=len(ws.lamps), blocks=len(b.block_names), triangles=len(b), seconds=t, traced=len(sample),
-                texels=int(ws.aerial_grid().width * ws.aerial_grid().height), peak_mb=peak_rss_mb(),
-                sample=sample, out=str(Path(folder) / "out"), scene=str(scene.path))
+    if stage == "preprocess":
+        pipeline.run_preprocess(ws)
+        b, g = ws.prepared.buildings, ws.aerial_grid()
+        out.update(blocks=len(b.block_names), triangles=len(b), texels=int(g.width * g.height),
+                   tiles=len(ws.tiling(g)), atlas_texels=int(ws.prepared.atlases.n_texels))
+    elif stage == "bake L":
+        ws.update_aerial("L", ws.lamps)
+    elif stage == "bake facades":
+        ws.update_aerial("L_facade", ws.lamps, facade=True)
+    elif stage == "trace":
+        centre = ws.lamps.position[:, :2].mean(axis=0)
+        near = np.argsort(np.linalg.norm(ws.lamps.position[:, :2] - centre, axis=1))[:CITY_TRACE_SAMPLE]
+        out["sample"] = [ws.lamps.ids[i] for i in near]
+        ws.light.tracer  # noqa: B018 — the device buffers, facade texels and floor masks, once per city
+        out["set-up"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        ws.light._trace(out["sample"])  # the lamps' maps and shares
+        out["tracing"] = time.perf_counter() - t1
+    else:
+        pipeline.run_improve(ws)  # I, L_remaining and its facade twin after the traced lamps
+    out.update(seconds=time.perf_counter() - t0, peak_mb=peak_rss_mb())
+    return out
+
+
+def _city_stages(n_lamps: int, folder: str) -> dict:
+    """Generate a big city and run each stage in a fresh process: seconds and peak memory per stage."""
+    import concurrent.futures
+    import multiprocessing
+
+    rows: dict = {"seconds": {}, "peak_mb": {}}
+    for stage in CITY_STAGES:
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            r = pool.submit(_city_stage, stage, n_lamps, folder).result()
+        rows["seconds"][stage], rows["peak_mb"][stage] = r.pop("seconds"), r.pop("peak_mb")
+        rows.update(r)
+    rows.update(lamps=n_lamps, out=str(Path(folder) / "out"), scene=str(Path(folder) / "scene" / "scene.toml"))
+    return rows
 
 
 def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int) -> float:
@@ -709,39 +729,47 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int)
 
 
 def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: list[int] | None = None) -> list[dict]:
-    """A generated city of N lamps and about N/1.2 buildings per size: seconds per stage and peak memory
-    (each size in a fresh process), the growth exponent of each stage in lamps, and the speed-up of
-    tracing on 2 Dask workers over 1."""
-    import concurrent.futures
-    import multiprocessing
-
+    """A generated city of N lamps and about N/1.2 buildings per size: seconds and peak memory per stage
+    (each stage in a fresh process), the growth exponent of each in lamps, and the speed-up of tracing on
+    2 Dask workers over 1."""
     sizes = lamps or ([300, 1000] if quick else [1000, 10_000, 100_000])
     rows = []
-    widths = [8, 8, 10, 12, 8, 12, 9, 9, 11, 9, 9]
-    say(f"a generated city per size; trace: the {CITY_TRACE_SAMPLE} lamps nearest its centre, direct light gathered; "
-        "improve: I, L_remaining and its facade twin brought up to date after them")
-    _print(say, ["lamps", "blocks", "L texels", "preprocess s", "bake s", "trace setup s", "trace s", "lamps/s",
-                 "improve s", "peak MB", "total s"], widths)
+    say(f"a generated city per size, each stage in a fresh process; trace: the {CITY_TRACE_SAMPLE} lamps nearest its "
+        "centre, direct light gathered (set-up: device buffers, facade texels, floor masks); improve: I, "
+        "L_remaining and its facade twin brought up to date after them")
+    head = ["lamps", "blocks", "L texels", "tiles", "atlas texels"]
+    widths = [8, 8, 10, 6, 12] + [13] * len(CITY_STAGES) + [9]
+    lines = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-                try:
-                    r = pool.submit(_city_stages, n, str(Path(tmp) / f"city{n}")).result()
-                except NightbakeError as e:  # what this machine cannot hold: say so, measure the others
-                    say(f"{n:>8} lamps: refused: {e}")
-                    continue
-            t = r["seconds"]
-            _print(say, [r["lamps"], r["blocks"], f"{r['texels'] / 1e6:.1f} M", f"{t['preprocess']:.1f}",
-                         f"{t['bake']:.1f}", f"{t['trace set-up']:.1f}", f"{t['trace']:.1f}",
-                         f"{r['traced'] / t['trace']:.1f}", f"{t['improve']:.1f}", f"{r['peak_mb']:.0f}",
-                         f"{sum(t.values()):.1f}"], widths)
+            try:
+                r = _city_stages(n, str(Path(tmp) / f"city{n}"))
+            except NightbakeError as e:  # what this machine cannot hold: say so, measure the others
+                say(f"{n:>8} lamps: refused: {e}")
+                continue
             rows.append(r)
+            t, mb = r["seconds"], r["peak_mb"]
+            lines.append(([r["lamps"], r["blocks"], f"{r['texels'] / 1e6:.1f} M", r["tiles"],
+                           f"{r['atlas_texels'] / 1e6:.1f} M"], t, mb, r))
+        say("seconds per stage (trace: set-up + tracing, lamps/s):")
+        _print(say, head + list(CITY_STAGES) + ["total s"], widths)
+        for first, t, mb, r in lines:
+            cells = [f"{t[st]:.1f}" if st != "trace" else
+                     f"{r['set-up']:.1f}+{r['tracing']:.1f} ({CITY_TRACE_SAMPLE / r['tracing']:.0f}/s)"
+                     for st in CITY_STAGES]
+            _print(say, first + cells + [f"{sum(t.values()):.1f}"], widths)
+        say("peak memory per stage, MB (a whole L in float32 would be the last column):")
+        _print(say, head + list(CITY_STAGES) + ["whole L MB"], widths)
+        for first, t, mb, r in lines:
+            _print(say, first + [f"{mb[st]:.0f}" for st in CITY_STAGES] + [f"{r['texels'] * 4 / 1e6:.0f}"], widths)
         if len(rows) > 1:
             xs = np.log([r["lamps"] for r in rows])
-            say("growth exponents in lamps (seconds ∝ lamps^a): " + ", ".join(
-                f"{st} a = {np.polyfit(xs, np.log([max(r['seconds'][st], 1e-3) for r in rows]), 1)[0]:.2f}"
-                for st in ("preprocess", "bake", "trace set-up", "improve")) + "; peak memory b = "
-                f"{np.polyfit(xs, np.log([r['peak_mb'] for r in rows]), 1)[0]:.2f}")
+
+            def slope(key: str, st: str) -> float:
+                return float(np.polyfit(xs, np.log([max(r[key][st], 1e-3) for r in rows]), 1)[0])
+            say("growth exponents in lamps (∝ lamps^a; area grows as lamps): seconds " +
+                ", ".join(f"{st} {slope('seconds', st):.2f}" for st in CITY_STAGES) + "; peak memory " +
+                ", ".join(f"{st} {slope('peak_mb', st):.2f}" for st in CITY_STAGES))
         import importlib.util
 
         if importlib.util.find_spec("distributed") is None:
