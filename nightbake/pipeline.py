@@ -332,14 +332,15 @@ def run_export(ws: Workspace, fmt: str = "glb") -> Path:
     ws.light.update()
     folder, grid = ws.out / "export", ws.aerial_grid()
     if fmt == "geotiff":  # photopic lux; every computed lamp, the cached ones at full resolution
-        xs, ys = grid.centres()
-        X, Y = (a.ravel() for a in np.meshgrid(xs, ys))
-        bands = {"E_total": view_lighting(ws.light, close=True).floor_grid(grid).astype(np.float32),
-                 "L": ws.aerial_lighting(remaining=False).floor(X, Y).reshape(grid.shape),
-                 # I of every computed lamp (the view's lighting keeps the cached ones apart)
-                 "I": ws.light.improved_maps(list(ws.light.computed())).floor_lux(X, Y).reshape(grid.shape)}
-        path = write_geotiff(folder / "city_floor_lux.tif", bands, grid, ws.scene.origin, ws.scene.scene.crs,
-                             ws.scene.path)
+        total, L = view_lighting(ws.light, close=True), ws.aerial_lighting(remaining=False)
+        improved = ws.light.improved_maps(list(ws.light.computed()))  # (the view's lighting keeps the cached apart)
+
+        def bands(g: Grid) -> dict[str, np.ndarray]:
+            X, Y = (a.ravel() for a in np.meshgrid(*g.centres()))
+            return {"E_total": total.floor_grid(g), "L": L.floor(X, Y).reshape(g.shape),
+                    "I": improved.floor_lux(X, Y).reshape(g.shape)}
+        path = write_geotiff(folder / "city_floor_lux.tif", ("E_total", "L", "I"), ws.tiling(grid), bands,
+                             ws.scene.origin, ws.scene.scene.crs, ws.scene.path)
     else:
         path = write_glb(baked(ws, view_colour(ws.light, close=True), grid), folder, "city",
                          ".gltf" if fmt == "gltf" else ".glb")

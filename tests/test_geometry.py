@@ -73,3 +73,38 @@ def test_atlases_cover_every_lit_triangle(tmp_path):
     assert abs(total / area[lit].sum() - 1) < 0.05
     # texels of one chart never carry another chart's id
     assert np.all(at.chart[at.owner >= 0] == at.tri_chart[at.owner[at.owner >= 0]])
+
+
+def hang_once(verts, faces, texel_m):
+    """pack_chart, except that the first call anywhere (a marker file says) never returns: a hung xatlas."""
+    import os
+    import time
+    from pathlib import Path
+
+    from nightbake.core.atlas import pack_chart
+
+    marker = Path(os.environ["NIGHTBAKE_TEST_HANG"])
+    if not marker.exists():
+        marker.touch()
+        time.sleep(3600)
+    return pack_chart(verts, faces, texel_m)
+
+
+def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
+    from nightbake.core.atlas import pack_all, pack_chart
+
+    b = load_buildings(write_boxes(tmp_path / "city.ply", [(10.0 * k, 0, 10.0 * k + 6, 6, 5 + k) for k in range(8)]),
+                       np.zeros(2))
+    jobs = []
+    for blk in range(len(b.block_names)):
+        sel = np.flatnonzero((b.block == blk) & (b.material != UNDERSIDE))
+        uniq, inv = np.unique(np.round(b.triangles[sel].reshape(-1, 3), 4), axis=0, return_inverse=True)
+        jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
+    here = [pack_chart(v, f, 0.5) for v, f in jobs]
+    monkeypatch.setenv("NIGHTBAKE_TEST_HANG", str(tmp_path / "hung"))
+    pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, chunk=2, seconds=5.0)
+    assert (tmp_path / "hung").exists() and len(pooled) == len(here) == 8
+    for (w, h, uv, ch), (w2, h2, uv2, ch2) in zip(here, pooled):
+        assert (w, h) == (w2, h2)
+        np.testing.assert_array_equal(uv, uv2)
+        np.testing.assert_array_equal(ch, ch2)

@@ -134,3 +134,18 @@ def test_a_changed_tile_size_lays_the_maps_out_again(tmp_path):
         assert {p.name for p in (ws.out / folder).iterdir()} == kept, name
     for n, a in before.items():
         np.testing.assert_array_equal(again.load(n), a, err_msg=n)
+
+
+def test_the_geotiff_written_tile_by_tile_is_the_one_written_whole(tmp_path):
+    rasterio = pytest.importorskip("rasterio")
+    bands = []
+    for tag, side in (("small", 16), ("one", 4096)):
+        ws = _run(tmp_path, tag, side)
+        with pytest.warns(UserWarning, match="no \\[scene\\] crs"):
+            path = pipeline.run_export(ws, "geotiff")
+        with rasterio.open(path) as src:
+            assert src.descriptions == ("E_total", "L", "I") and src.driver == "GTiff"
+            bands.append(src.read())
+    assert bands[0].shape[0] == 3 and bands[0][2].any()
+    np.testing.assert_array_equal(bands[0], bands[1])
+    np.testing.assert_array_equal(bands[0][1][::-1], ws.load("L"))  # north row first

@@ -106,16 +106,84 @@ class AtlasSet:
         return out
 
 
-def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
-    """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``."""
+def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """xatlas charts of one mesh (welded (v, 3) float32 corners, (m, 3) uint32 faces) packed into one
+    atlas at ``texel_m``: width, height, (m, 3, 2) float32 corner positions in texels and (m,) int64
+    chart of each face (beyond int32: a face xatlas could not chart)."""
     import xatlas
 
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(verts, faces)
+    pack_opts = xatlas.PackOptions()
+    pack_opts.texels_per_unit = 1.0 / texel_m
+    pack_opts.padding = PADDING
+    pack_opts.bilinear = True
+    atlas.generate(xatlas.ChartOptions(), pack_opts)
+    vmap, idx, uv = atlas[0]
+    charts = atlas.get_mesh_vertex_assignment(0)[1][idx[:, 0]].astype(np.int64)
+    uv = (uv * np.array([atlas.width, atlas.height]))[idx].astype(np.float32)
+    return int(atlas.width), int(atlas.height), uv, charts
+
+
+def _pack_many(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart) -> list:
+    return [pack(v, f, texel_m) for v, f in jobs]
+
+
+POOL_MIN_JOBS = 2000   # meshes from which packing goes to worker processes (start-up costs about a second)
+POOL_CHUNK = 500       # meshes per task
+POOL_SECONDS = 120.0   # a task longer than this is taken as hung, and run again in a fresh process
+POOL_TRIES = 3
+
+
+def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart, workers: int | None = None,
+             chunk: int = POOL_CHUNK, seconds: float = POOL_SECONDS, progress=None) -> list:
+    """``pack`` of every (verts, faces) job, in order. Many jobs go to a pool of processes in chunks: it
+    uses the cores, and it survives xatlas, whose task scheduler can miss its shutdown wake-up and wait
+    forever in ``xatlas::Destroy`` (seen once in about 10⁵ atlases): a chunk that overruns ``seconds`` is
+    run again in a fresh process."""
+    import concurrent.futures
+    import multiprocessing
+    import os
+
+    from nightbake.errors import NightbakeError
+
+    workers = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    if len(jobs) < POOL_MIN_JOBS and chunk == POOL_CHUNK:
+        return _pack_many(jobs, texel_m, pack)
+    parts = {k: jobs[k:k + chunk] for k in range(0, len(jobs), chunk)}
+    done: dict[int, list] = {}
+    for attempt in range(POOL_TRIES):
+        pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        futures = {pool.submit(_pack_many, part, texel_m, pack): k for k, part in parts.items() if k not in done}
+        pending = set(futures)
+        try:
+            while pending:
+                finished, pending = concurrent.futures.wait(pending, seconds, concurrent.futures.FIRST_COMPLETED)
+                if not finished:  # none in `seconds`: a hung xatlas; kill the processes, run the rest again
+                    for proc in list(getattr(pool, "_processes", {}).values()):
+                        proc.kill()
+                    break
+                for f in finished:
+                    done[futures[f]] = f.result()
+                if progress:
+                    progress(sum(len(v) for v in done.values()))
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+        if len(done) == len(parts):
+            return [r for k in sorted(done) for r in done[k]]
+    raise NightbakeError(f"xatlas did not finish packing {len(parts) - len(done)} chunks of facades in "
+                         f"{POOL_TRIES} tries of {seconds:g} s each")
+
+
+def build_atlases(b: Buildings, texel_m: float, progress=None) -> AtlasSet:
+    """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``."""
     n = len(b)
     tri_atlas = np.full(n, -1, np.int32)
     tri_uv = np.zeros((n, 3, 2), np.float32)
     tri_chart = np.full(n, -1, np.int32)
     blocks, sides, widths, heights = [], [], [], []
     chart_base = 0
+    meshes, jobs = [], []
     for blk, members in enumerate(index_groups(b.block, len(b.block_names))):
         for side in (EXTERIOR, INTERIOR):
             sel = members[(b.side[members] == side) & (b.material[members] != UNDERSIDE)]
@@ -124,31 +192,24 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
             verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)
             # weld shared corners so xatlas sees connected charts, not a triangle soup
             uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
-            atlas = xatlas.Atlas()
-            atlas.add_mesh(uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32))
-            chart_opts = xatlas.ChartOptions()
-            pack_opts = xatlas.PackOptions()
-            pack_opts.texels_per_unit = 1.0 / texel_m
-            pack_opts.padding = PADDING
-            pack_opts.bilinear = True
-            atlas.generate(chart_opts, pack_opts)
-            vmap, idx, uv = atlas[0]
-            charts = atlas.get_mesh_vertex_assignment(0)[1][idx[:, 0]].astype(np.int64)
-            # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
-            # like undersides, they get no texels
-            charted = charts <= np.iinfo(np.int32).max
-            if not charted.any():
-                continue
-            sel, charts = sel[charted], charts[charted]
-            a = len(blocks)
-            tri_atlas[sel] = a
-            tri_uv[sel] = (uv * np.array([atlas.width, atlas.height]))[idx[charted]].astype(np.float32)
-            tri_chart[sel] = chart_base + charts
-            chart_base += int(charts.max()) + 1
-            blocks.append(blk)
-            sides.append(side)
-            widths.append(atlas.width)
-            heights.append(atlas.height)
+            meshes.append((blk, side, sel))
+            jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
+    for (blk, side, sel), (width, height, uv, charts) in zip(meshes, pack_all(jobs, texel_m, progress=progress)):
+        # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
+        # like undersides, they get no texels
+        charted = charts <= np.iinfo(np.int32).max
+        if not charted.any():
+            continue
+        sel, charts = sel[charted], charts[charted]
+        a = len(blocks)
+        tri_atlas[sel] = a
+        tri_uv[sel] = uv[charted]
+        tri_chart[sel] = chart_base + charts
+        chart_base += int(charts.max()) + 1
+        blocks.append(blk)
+        sides.append(side)
+        widths.append(width)
+        heights.append(height)
     widths_a = np.array(widths, np.int32)
     heights_a = np.array(heights, np.int32)
     offset = np.concatenate([[0], np.cumsum(widths_a.astype(np.int64) * heights_a)]).astype(np.int64)

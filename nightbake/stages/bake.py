@@ -169,30 +169,7 @@ def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, rows: np.ndarra
     return rt.from_device(buf, out.shape, np.float32)
 
 
-REBAKE_SHARE = 0.5  # re-bake the whole map when more of it than this changed (fewer, larger launches)
-
-
-def rebake_near(L: np.ndarray, grid: Grid, lamps: Lamps, points: np.ndarray, r_max: float) -> np.ndarray:
-    """L of ``lamps`` re-baked on every tile within reach of the points (k, 2) where a lamp came, went or
-    changed: the texels a whole bake gives, bit for bit (tiles sum the same lamps in the same order)."""
-    ty, tx = -(-grid.height // TILE), -(-grid.width // TILE)
-    need = np.zeros((ty, tx), bool)
-    span, reach = TILE * grid.texel, r_max + grid.texel
-    lo = np.floor((points - reach - np.array([grid.x0, grid.y0])) / span).astype(np.int64)
-    hi = np.floor((points + reach - np.array([grid.x0, grid.y0])) / span).astype(np.int64)
-    for (c0, r0), (c1, r1) in zip(np.maximum(lo, 0), np.minimum(hi, [tx - 1, ty - 1])):
-        need[r0:r1 + 1, c0:c1 + 1] = True
-    if need.mean() > REBAKE_SHARE:
-        return aerial_map(lamps, grid, r_max)
-    out = L.copy()
-    for r in np.flatnonzero(need.any(axis=1)):
-        row = np.concatenate([[False], need[r], [False]])
-        starts, ends = np.flatnonzero(row[1:] & ~row[:-1]), np.flatnonzero(row[:-1] & ~row[1:])
-        rows = slice(r * TILE, min((r + 1) * TILE, grid.height))
-        for c0, c1 in zip(starts, ends):
-            cols = slice(c0 * TILE, min(c1 * TILE, grid.width))
-            out[rows, cols] = aerial_map(lamps, grid, r_max, rows=rows, cols=cols)
-    return out
+REBAKE_SHARE = 0.5  # re-bake the whole facade twin when more of it than this changed (fewer, larger launches)
 
 
 def rebake_facades_near(base: np.ndarray, lamps: Lamps, texels: FacadeTexels, points: np.ndarray,
