@@ -1,9 +1,11 @@
 """Buildings: blocks from names or touching footprints, courtyard facades, degenerate triangles."""
 
 import numpy as np
+import pytest
 import trimesh
 
 from nightbake.core.atlas import build_atlases
+from nightbake.errors import NightbakeWarning
 from nightbake.core.geometry import EXTERIOR, INTERIOR, ROOF, UNDERSIDE, WALL, load_buildings
 
 from conftest import box_mesh, write_boxes
@@ -75,7 +77,7 @@ def test_atlases_cover_every_lit_triangle(tmp_path):
     assert np.all(at.chart[at.owner >= 0] == at.tri_chart[at.owner[at.owner >= 0]])
 
 
-def hang_once(verts, faces, texel_m):
+def hang_once(verts, faces, texel_m, keep=None):
     """pack_chart, except that the first call anywhere (a marker file says) never returns: a hung xatlas."""
     import os
     import time
@@ -87,7 +89,7 @@ def hang_once(verts, faces, texel_m):
     if not marker.exists():
         marker.touch()
         time.sleep(3600)
-    return pack_chart(verts, faces, texel_m)
+    return pack_chart(verts, faces, texel_m, keep)
 
 
 def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
@@ -102,7 +104,8 @@ def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(
         jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
     here = [pack_chart(v, f, 0.5) for v, f in jobs]
     monkeypatch.setenv("NIGHTBAKE_TEST_HANG", str(tmp_path / "hung"))
-    pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, chunk=2, seconds=5.0)
+    with pytest.warns(NightbakeWarning, match="xatlas hung 1 time in 8 facade atlases"):
+        pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, seconds=5.0, min_jobs=1)
     assert (tmp_path / "hung").exists() and len(pooled) == len(here) == 8
     for (w, h, uv, ch), (w2, h2, uv2, ch2) in zip(here, pooled):
         assert (w, h) == (w2, h2)

@@ -106,10 +106,12 @@ class AtlasSet:
         return out
 
 
-def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float) -> tuple[int, int, np.ndarray, np.ndarray]:
+def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float, keep: list | None = None
+               ) -> tuple[int, int, np.ndarray, np.ndarray]:
     """xatlas charts of one mesh (welded (v, 3) float32 corners, (m, 3) uint32 faces) packed into one
     atlas at ``texel_m``: width, height, (m, 3, 2) float32 corner positions in texels and (m,) int64
-    chart of each face (beyond int32: a face xatlas could not chart)."""
+    chart of each face (beyond int32: a face xatlas could not chart). With ``keep``, the xatlas object
+    is appended to it, for the caller to destroy when it is safe to hang there (:func:`pack_all`)."""
     import xatlas
 
     atlas = xatlas.Atlas()
@@ -122,57 +124,102 @@ def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float) -> tuple[in
     vmap, idx, uv = atlas[0]
     charts = atlas.get_mesh_vertex_assignment(0)[1][idx[:, 0]].astype(np.int64)
     uv = (uv * np.array([atlas.width, atlas.height]))[idx].astype(np.float32)
+    if keep is not None:
+        keep.append(atlas)
     return int(atlas.width), int(atlas.height), uv, charts
 
 
-def _pack_many(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart) -> list:
-    return [pack(v, f, texel_m) for v, f in jobs]
+POOL_MIN_JOBS = 200    # meshes from which packing goes to worker processes (each starts in about a second)
+POOL_SECONDS = 10.0    # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
+POOL_RESTARTS = 1000
 
 
-POOL_MIN_JOBS = 2000   # meshes from which packing goes to worker processes (start-up costs about a second)
-POOL_CHUNK = 500       # meshes per task
-POOL_SECONDS = 120.0   # a task longer than this is taken as hung, and run again in a fresh process
-POOL_TRIES = 3
+def _pack_worker(jobs: list, first: int, texel_m: float, conn, pack) -> None:
+    """In a worker process: pack ``jobs`` (numbered from ``first``), sending each result before its
+    xatlas object is destroyed — the step that can hang."""
+    for k, (verts, faces) in enumerate(jobs, first):
+        keep: list = []
+        conn.send((k, pack(verts, faces, texel_m, keep)))
+        keep.clear()
 
 
 def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart, workers: int | None = None,
-             chunk: int = POOL_CHUNK, seconds: float = POOL_SECONDS, progress=None) -> list:
-    """``pack`` of every (verts, faces) job, in order. Many jobs go to a pool of processes in chunks: it
-    uses the cores, and it survives xatlas, whose task scheduler can miss its shutdown wake-up and wait
-    forever in ``xatlas::Destroy`` (seen once in about 10⁵ atlases): a chunk that overruns ``seconds`` is
-    run again in a fresh process."""
-    import concurrent.futures
+             seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS, progress=None) -> list:
+    """``pack`` of every (verts, faces) job, in order. From ``min_jobs`` on, worker processes share the
+    jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
+    wait forever in ``xatlas::Destroy`` (on this machine about once in 10⁴ atlases). A worker sends each
+    atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
+    atlas, so a hang costs ``seconds`` and loses nothing."""
     import multiprocessing
     import os
+    import time
+    from multiprocessing.connection import wait
 
     from nightbake.errors import NightbakeError
 
-    workers = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
-    if len(jobs) < POOL_MIN_JOBS and chunk == POOL_CHUNK:
-        return _pack_many(jobs, texel_m, pack)
-    parts = {k: jobs[k:k + chunk] for k in range(0, len(jobs), chunk)}
-    done: dict[int, list] = {}
-    for attempt in range(POOL_TRIES):
-        pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-        futures = {pool.submit(_pack_many, part, texel_m, pack): k for k, part in parts.items() if k not in done}
-        pending = set(futures)
-        try:
-            while pending:
-                finished, pending = concurrent.futures.wait(pending, seconds, concurrent.futures.FIRST_COMPLETED)
-                if not finished:  # none in `seconds`: a hung xatlas; kill the processes, run the rest again
-                    for proc in list(getattr(pool, "_processes", {}).values()):
-                        proc.kill()
-                    break
-                for f in finished:
-                    done[futures[f]] = f.result()
-                if progress:
-                    progress(sum(len(v) for v in done.values()))
-        finally:
-            pool.shutdown(wait=False, cancel_futures=True)
-        if len(done) == len(parts):
-            return [r for k in sorted(done) for r in done[k]]
-    raise NightbakeError(f"xatlas did not finish packing {len(parts) - len(done)} chunks of facades in "
-                         f"{POOL_TRIES} tries of {seconds:g} s each")
+    if len(jobs) < min_jobs:
+        return [pack(v, f, texel_m) for v, f in jobs]
+    n = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    ctx = multiprocessing.get_context("spawn")
+    bounds = np.linspace(0, len(jobs), n + 1).astype(int)
+    todo = {w: [int(bounds[w]), int(bounds[w + 1])] for w in range(n) if bounds[w + 1] > bounds[w]}  # next, end
+    out: list = [None] * len(jobs)
+    running: dict = {}  # worker → (process, connection, time of its last news)
+    restarts = 0
+
+    def start(w: int) -> None:
+        here, there = ctx.Pipe(duplex=False)
+        lo, hi = todo[w]
+        proc = ctx.Process(target=_pack_worker, args=(jobs[lo:hi], lo, texel_m, there, pack), daemon=True)
+        proc.start()
+        there.close()
+        running[w] = (proc, here, time.monotonic())
+    try:
+        for w in todo:
+            start(w)
+        done = 0
+        while done < len(jobs):
+            by_conn = {c: w for w, (_, c, _) in running.items()}
+            for conn in wait(list(by_conn), timeout=1.0):
+                w = by_conn[conn]
+                try:
+                    k, result = conn.recv()
+                except (EOFError, OSError):
+                    proc = running[w][0]
+                    proc.join(5.0)
+                    if proc.exitcode:  # an error, not a hang: its traceback is on stderr
+                        raise NightbakeError(f"packing the facade atlases failed in a worker process (exit code "
+                                             f"{proc.exitcode})") from None
+                    continue
+                out[k], todo[w][0] = result, k + 1
+                done += 1
+                running[w] = (running[w][0], conn, time.monotonic())
+            if progress:
+                progress(done)
+            now = time.monotonic()
+            for w, (proc, conn, last) in list(running.items()):
+                lo, hi = todo[w]
+                if lo >= hi:
+                    continue
+                if now - last > seconds + 1e-3 * len(jobs[lo][1]):
+                    proc.kill()
+                    conn.close()
+                    restarts += 1
+                    if restarts > POOL_RESTARTS:
+                        raise NightbakeError(f"xatlas hung {restarts} times packing the facade atlases")
+                    start(w)
+    finally:
+        for proc, conn, _ in running.values():
+            proc.kill()  # a worker whose last atlas hangs in xatlas::Destroy
+            conn.close()
+    if restarts:
+        import warnings
+
+        from nightbake.errors import NightbakeWarning
+
+        warnings.warn(f"xatlas hung {restarts} time{'s' if restarts > 1 else ''} in {len(jobs)} facade atlases; "
+                      f"each cost {seconds:g} s before its worker was restarted", NightbakeWarning, stacklevel=2)
+    return out
 
 
 def build_atlases(b: Buildings, texel_m: float, progress=None) -> AtlasSet:

@@ -73,8 +73,10 @@ class Cluster:
 
 
 @contextlib.contextmanager
-def connect(workers: int | None, scheduler: str | None) -> Iterator[Cluster | None]:
-    """A Cluster for ``--workers N`` or ``--scheduler ADDRESS``; None (in-process) with neither."""
+def connect(workers: int | None, scheduler: str | None, cores_per_worker: int | None = None
+            ) -> Iterator[Cluster | None]:
+    """A Cluster for ``--workers N`` or ``--scheduler ADDRESS``; None (in-process) with neither. A local
+    cluster's workers share this machine's cores (``cores_per_worker`` each, if given)."""
     if workers is None and scheduler is None:
         yield None
         return
@@ -96,7 +98,7 @@ def connect(workers: int | None, scheduler: str | None) -> Iterator[Cluster | No
         raise NightbakeError(f"--workers {workers}: give at least 1")
     cores = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     # each worker's OpenCL device gets its share of the cores: N workers, not N × cores threads
-    share = str(max(1, cores // workers))
+    share = str(cores_per_worker or max(1, cores // workers))
     env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share}  # PoCL 3, PoCL ≥ 4
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env, silence_logs=40) as cluster, distributed.Client(cluster) as client:

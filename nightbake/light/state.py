@@ -13,6 +13,7 @@ so a lamp whose flux (or dimming) changed is rescaled, not traced again.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from functools import cached_property
 
 import numpy as np
@@ -24,6 +25,8 @@ from nightbake.stages.trace import PhotonTracer, TraceSettings
 from nightbake.store import keys as K
 from nightbake.store.manifest import ImprovedEntry, LampState
 from nightbake.store.tiles import TiledMap, TileId, Tiling
+
+SHARES_KEPT = 4096  # computed lamps' shares kept in memory (each some tens of KB)
 
 
 class LightState:
@@ -38,7 +41,7 @@ class LightState:
         ws.manifest.cache = self.cache.record
         self.record = ws.manifest.improved
         self.dir = ws.out / "improved" / "lamps"
-        self._shares: dict[str, Share] = {}
+        self._shares: OrderedDict[str, Share] = OrderedDict()  # the last SHARES_KEPT shares read
 
     # ------------------------------------------------------------------ keys
     @cached_property
@@ -166,14 +169,22 @@ class LightState:
     def _keep_share(self, key: str, lamp_id: str, share: Share, flux: float, stats: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         share.save(self.dir / f"{key}.npz")
-        self._shares[key] = share
+        self._remember(key, share)
         self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats,
                                                  [share.col, share.row, share.floor.shape[1], share.floor.shape[0]])
 
     def share(self, key: str) -> Share:
-        if key not in self._shares:
-            self._shares[key] = Share.load(self.ws.out / self.record.entries[key].file)
-        return self._shares[key]
+        if key in self._shares:
+            self._shares.move_to_end(key)
+            return self._shares[key]
+        share = Share.load(self.ws.out / self.record.entries[key].file)
+        self._remember(key, share)
+        return share
+
+    def _remember(self, key: str, share: Share) -> None:
+        self._shares[key] = share
+        while len(self._shares) > SHARES_KEPT:  # a city's shares do not all fit in memory
+            self._shares.popitem(last=False)
 
     # ------------------------------------------------------------------ the maps
     def floor_map(self, lamp_id: str) -> tuple[np.ndarray, Grid]:
@@ -194,17 +205,24 @@ class LightState:
         ws = self.ws
         computed = self.computed()
         ids = sorted(lamp_ids)
-        shares = [(self.share(self.keys[i]), self.scale(i, self.record.entries[self.keys[i]].flux_lm)) for i in ids]
-        facades = ImprovedMaps.facade_sum(ws.prepared.atlases, shares)
+        facades = ImprovedMaps.facade_sum(ws.prepared.atlases, self.scaled_shares(ids))
         if not ids:
             return ImprovedMaps(ws.prepared.atlases, TiledMap(self.tiling, lambda t: None), facades, None)
         if set(ids) == set(computed) and self.record.key == self.improved_key(computed):
             floor = ws.tiled("I_floor")
         else:
             per_tile = self.tile_shares(ids)
-            floor = TiledMap(self.tiling, lambda t: ImprovedMaps.floor_tile(
-                self.tiling.tile_grid(t), [(self.share(k), s) for _, k, s in per_tile[t]]) if t in per_tile else None)
+            floor = TiledMap(self.tiling, lambda t: self.floor_tile(per_tile, t) if t in per_tile else None)
         return ImprovedMaps(ws.prepared.atlases, floor, facades, ws.tiled("I_coverage"))
+
+    def scaled_shares(self, lamp_ids: list[str]) -> list[tuple[Share, float]]:
+        """The (share, present flux over computed flux) of computed lamps, in the order of their ids."""
+        return [(self.share(k), self.scale(i, self.record.entries[k].flux_lm))
+                for i, k in ((i, self.keys[i]) for i in sorted(lamp_ids))]
+
+    def floor_tile(self, per_tile: dict, t: TileId) -> np.ndarray:
+        """Tile ``t`` of I's floor summed from the shares :meth:`tile_shares` gives it."""
+        return ImprovedMaps.floor_tile(self.tiling.tile_grid(t), [(self.share(k), s) for _, k, s in per_tile.get(t, [])])
 
     @property
     def grid(self) -> Grid:
@@ -278,11 +296,9 @@ class LightState:
         if self.record.key == key and ws.manifest.outputs_intact(names):
             return False
         per_tile = self.tile_shares(list(computed))
-        shares_of = {t: [(self.share(k), s) for _, k, s in v] for t, v in per_tile.items()}
         ws.save_tiles("I_floor", "improved_floor", tiling,
                       {t: K.digest([[k, s] for _, k, s in per_tile.get(t, [])]) for t in tiling},
-                      lambda t: ImprovedMaps.floor_tile(tiling.tile_grid(t), shares_of.get(t, [])), "lux",
-                      lamps=len(computed))
+                      lambda t: self.floor_tile(per_tile, t), "lux", lamps=len(computed))
         masks = K.digest({"geometry": ws.geometry_key, "floor_texel_m": self.settings.floor_texel_m})
         ws.save_tiles("I_coverage", "improved_coverage", tiling,
                       {t: K.digest([masks, tiling.tile_grid(t).transform()]) if t in per_tile else "unused"
@@ -290,9 +306,7 @@ class LightState:
                       lambda t: ws.floor_masks.coverage(tiling.tile_grid(t)) if t in per_tile
                       else np.zeros(tiling.tile_grid(t).shape, np.float32), "free share of the texel")
         b = ws.prepared.buildings
-        shares = [(self.share(k), s) for k, s in ((self.keys[i], self.scale(i, self.record.entries[self.keys[i]].flux_lm))
-                                                  for i in sorted(computed))]
-        for a, img in ImprovedMaps.facade_sum(atlases, shares).items():
+        for a, img in ImprovedMaps.facade_sum(atlases, self.scaled_shares(list(computed))).items():
             ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
                         block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
         self.record.key = key

@@ -682,6 +682,8 @@ def _city_stage(stage: str, n_lamps: int, folder: str) -> dict:
         t1 = time.perf_counter()
         ws.light._trace(out["sample"])  # the lamps' maps and shares
         out["tracing"] = time.perf_counter() - t1
+        p = ws.scene.photons  # the gather's points: sub-texel samples of every floor-slot texel
+        out["samples"] = len(out["sample"]) * ws.light.settings.slot_side ** 2 * p.gather_samples
     else:
         pipeline.run_improve(ws)  # I, L_remaining and its facade twin after the traced lamps
     out.update(seconds=time.perf_counter() - t0, peak_mb=peak_rss_mb())
@@ -703,9 +705,9 @@ def _city_stages(n_lamps: int, folder: str) -> dict:
     return rows
 
 
-def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int) -> float:
-    """Seconds to trace ``lamps`` on a LocalCluster of ``workers`` (started, and warmed with a first
-    lamp, beforehand), from a prepared output folder copied fresh."""
+def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int, cores: int) -> float:
+    """Seconds to trace ``lamps`` on a LocalCluster of ``workers`` of ``cores`` OpenCL threads each
+    (started, and warmed with a first lamp, beforehand), from a prepared output folder copied fresh."""
     import shutil
 
     from nightbake import pipeline
@@ -713,13 +715,13 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int)
     from nightbake.light.cluster import connect, trace_batch
     from nightbake.progress import Reporter
 
-    work = Path(out).with_name(f"out-{workers}w")
+    work = Path(out).with_name(f"out-{workers}w{cores}c")
     shutil.rmtree(work, ignore_errors=True)
     shutil.copytree(out, work, ignore=shutil.ignore_patterns("cache", "improved"))
     (work / "manifest.json").unlink()
     ws = pipeline.Workspace(load_scene(scene), work, Reporter(quiet=True))
     pipeline.run_preprocess(ws)
-    with connect(workers, None) as ws.cluster:
+    with connect(workers, None, cores) as ws.cluster:
         # every worker opens the workspace and builds its tracer (one lamp) before the clock starts
         first = ws.lamps.ids[0]
         ws.cluster.client.run(trace_batch, scene, {}, str(work.resolve()), {first: ws.light.keys[first]})
@@ -738,7 +740,7 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         "centre, direct light gathered (set-up: device buffers, facade texels, floor masks); improve: I, "
         "L_remaining and its facade twin brought up to date after them")
     head = ["lamps", "blocks", "L texels", "tiles", "atlas texels"]
-    widths = [8, 8, 10, 6, 12] + [13] * len(CITY_STAGES) + [9]
+    widths = [8, 8, 10, 6, 12] + [28 if st == "trace" else 13 for st in CITY_STAGES] + [9]
     lines = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
@@ -751,11 +753,12 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
             t, mb = r["seconds"], r["peak_mb"]
             lines.append(([r["lamps"], r["blocks"], f"{r['texels'] / 1e6:.1f} M", r["tiles"],
                            f"{r['atlas_texels'] / 1e6:.1f} M"], t, mb, r))
-        say("seconds per stage (trace: set-up + tracing, lamps/s):")
+        say("seconds per stage (trace: set-up + tracing, lamps/s and gathered floor points/s):")
         _print(say, head + list(CITY_STAGES) + ["total s"], widths)
         for first, t, mb, r in lines:
             cells = [f"{t[st]:.1f}" if st != "trace" else
-                     f"{r['set-up']:.1f}+{r['tracing']:.1f} ({CITY_TRACE_SAMPLE / r['tracing']:.0f}/s)"
+                     f"{r['set-up']:.1f}+{r['tracing']:.1f} ({CITY_TRACE_SAMPLE / r['tracing']:.0f}/s, "
+                     f"{r['samples'] / r['tracing'] / 1e6:.1f} M pt/s)"
                      for st in CITY_STAGES]
             _print(say, first + cells + [f"{sum(t.values()):.1f}"], widths)
         say("peak memory per stage, MB (a whole L in float32 would be the last column):")
@@ -776,14 +779,18 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
             say("tracing on Dask workers: not measured (pip install 'nightbake[cluster]')")
             return rows
         r = rows[0]
-        runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["sample"], w) for _ in range(CLUSTER_RUNS))
-                for w in (1, 2)}
+        # (workers, cores each): the scaling of one-core workers, and one worker on every core (--workers 1)
+        setups = ((1, 1), (2, 1), (1, 2))
+        runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["sample"], *w) for _ in range(CLUSTER_RUNS))
+                for w in setups}
         secs = {w: float(np.median(v)) for w, v in runs.items()}
-        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers (median of "
-            f"{CLUSTER_RUNS} runs, range in brackets): 1 worker {secs[1]:.2f} s ({runs[1][0]:.2f}–{runs[1][-1]:.2f}), "
-            f"2 workers {secs[2]:.2f} s ({runs[2][0]:.2f}–{runs[2][-1]:.2f}): {secs[1] / secs[2]:.2f}× "
-            "(each worker one core)")
-        rows.append(dict(workers=runs))
+        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of {CLUSTER_RUNS} "
+            "runs (range): " + ", ".join(f"{w} worker{'s' if w > 1 else ''} of {c} core{'s' if c > 1 else ''} "
+                                         f"{secs[w, c]:.2f} s ({runs[w, c][0]:.2f}–{runs[w, c][-1]:.2f})"
+                                         for w, c in setups)
+            + f"; 2 one-core workers over 1: {secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: "
+              f"{secs[1, 2] / secs[2, 1]:.2f}×")
+        rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}))
     return rows
 
 
