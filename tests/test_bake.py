@@ -133,3 +133,21 @@ def test_facade_twin_is_pushed_and_pulled(tmp_path):
     paper.light.update()
     assert paper.aerial_lighting().facades is None
     assert not [n for n in paper.manifest.outputs if n.startswith("L_facade")]
+
+
+def test_the_charts_a_lamp_reaches_are_every_chart_within_its_reach(tmp_path, monkeypatch):
+    """The chart grid finds exactly the charts a scan of every chart's box finds, with cells smaller than
+    the reach and points inside, at the edge of and far outside the buildings."""
+    import nightbake.device.facades as facades
+
+    monkeypatch.setattr(facades, "CHART_CELL_M", 3.0)
+    ws = facade_workspace(tmp_path, LAMPS)
+    texels = ws.facade_texels
+    bb = ws.prepared.atlases.chart_box
+    rng = np.random.default_rng(4)
+    for xy in [*rng.uniform(-40, 40, (60, 2)), np.array([500.0, -700.0])]:
+        for r in (2.0, 9.0, 30.0):
+            dx = np.maximum(np.maximum(bb[:, 0] - xy[0], xy[0] - bb[:, 2]), 0.0)
+            dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
+            np.testing.assert_array_equal(texels.charts_in_reach(xy, r), np.flatnonzero(dx * dx + dy * dy <= r * r))
+    assert len(texels.charts_in_reach(np.zeros(2), 30.0)) == len(bb) and texels._chart_grid[3] > 3

@@ -21,6 +21,8 @@ from nightbake.core.geometry import Buildings
 from nightbake.core.lamps import Lamps
 from nightbake.tolerances import UV_DET_EPS
 
+CHART_CELL_M = 32.0  # cell side of the grid that finds the charts near a lamp
+
 
 def ranks(sizes: np.ndarray) -> np.ndarray:
     """0 … size-1 for each of the sizes, concatenated."""
@@ -87,13 +89,43 @@ class FacadeTexels:
 
     # ------------------------------------------------------------------ charts
     def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
-        """Indices of the charts whose triangles come within r_max of a point (horizontally)."""
+        """Indices (ascending) of the charts whose triangles come within r_max of a point (horizontally):
+        the charts of the grid cells the reach overlaps, then their boxes tested exactly."""
         bb = self.atlases.chart_box
-        if not len(bb):
+        cell, x0, y0, cols, rows, start, charts = self._chart_grid
+        if not len(charts):
             return np.zeros(0, np.int64)
-        dx = np.maximum(np.maximum(bb[:, 0] - xy[0], xy[0] - bb[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
-        return np.flatnonzero(dx * dx + dy * dy <= r_max**2)
+        c0, c1 = (int(np.clip(np.floor((xy[0] + s * r_max - x0) / cell), 0, cols - 1)) for s in (-1, 1))
+        r0, r1 = (int(np.clip(np.floor((xy[1] + s * r_max - y0) / cell), 0, rows - 1)) for s in (-1, 1))
+        cand = np.unique(np.concatenate([charts[start[r * cols + c0]:start[r * cols + c1 + 1]]
+                                         for r in range(r0, r1 + 1)]))
+        b = bb[cand]
+        dx = np.maximum(np.maximum(b[:, 0] - xy[0], xy[0] - b[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(b[:, 1] - xy[1], xy[1] - b[:, 3]), 0.0)
+        return cand[dx * dx + dy * dy <= r_max**2]
+
+    @cached_property
+    def _chart_grid(self) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
+        """The charts binned by the cells of a square grid their boxes overlap: cell side (m), corner x,
+        y, columns, rows, CSR starts (cells + 1,) and chart indices — a city's lamps each look at a few
+        cells instead of every chart."""
+        bb = self.atlases.chart_box.astype(np.float64)
+        ok = np.flatnonzero(np.isfinite(bb).all(axis=1))  # a chart without triangles has no box
+        if not len(ok):
+            return 1.0, 0.0, 0.0, 1, 1, np.zeros(2, np.int64), np.zeros(0, np.int64)
+        x0, y0 = bb[ok, 0].min(), bb[ok, 1].min()
+        extent = max(bb[ok, 2].max() - x0, bb[ok, 3].max() - y0)
+        cell = max(CHART_CELL_M, extent / 2048)  # at most 2048² cells
+        c0, c1 = (np.floor((bb[ok, j] - x0) / cell).astype(np.int64) for j in (0, 2))
+        r0, r1 = (np.floor((bb[ok, j] - y0) / cell).astype(np.int64) for j in (1, 3))
+        cols, rows = int(c1.max()) + 1, int(r1.max()) + 1
+        w, n = c1 - c0 + 1, (c1 - c0 + 1) * (r1 - r0 + 1)
+        k = np.repeat(np.arange(len(ok)), n)
+        local = ranks(n)
+        cell_id = (r0[k] + local // w[k]) * cols + c0[k] + local % w[k]
+        order = np.argsort(cell_id, kind="stable")
+        start = np.concatenate([[0], np.cumsum(np.bincount(cell_id, minlength=cols * rows))]).astype(np.int64)
+        return cell, x0, y0, cols, rows, start, ok[k[order]]
 
     def facing_charts(self, xyz: np.ndarray, charts: np.ndarray) -> np.ndarray:
         """Those of ``charts`` with a triangle whose front the point sees (the others get no direct light)."""

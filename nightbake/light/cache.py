@@ -7,8 +7,8 @@
   ``cache/floor_page_P.exr``. A page's sha256 is recorded when it is written; entries
   on a page that no longer matches (an interrupted write) are dropped.
 - Facades: each entry's sparse map in ``cache/facade_lamp_KEY.npz`` (immutable: its
-  name is its key); ``cache/facade_A.exr`` holds, per facade atlas, the sum of the
-  cached lamps the current scene uses.
+  name is its key); ``cache/facade_A.exr`` holds, per facade atlas a cached lamp lights,
+  the sum of the cached lamps the current scene uses.
 - Maps are stored at the flux they were computed with (``flux_lm``); the light state
   scales them to the lamp's present flux.
 
@@ -132,8 +132,12 @@ class PhotonCache:
             self.record.pages[str(p)] = sha256_file(path)
         self._dirty.clear()
         if facade_pages is not None:
-            for a in range(self.atlases.n_atlases):
-                write_exr(self.dir / f"facade_{a}.exr", self.atlases.image(facade_pages, a), attributes={"units": "lux"})
+            for a in range(self.atlases.n_atlases):  # an atlas no cached lamp lights has no page
+                page, path = self.atlases.image(facade_pages, a), self.dir / f"facade_{a}.exr"
+                if page.any():
+                    write_exr(path, page, attributes={"units": "lux"})
+                else:
+                    path.unlink(missing_ok=True)
             for p in self.dir.glob("facade_*.exr"):  # atlases the geometry no longer has
                 if not p.stem[7:].isdigit() or int(p.stem[7:]) >= self.atlases.n_atlases:
                     p.unlink()
