@@ -406,17 +406,16 @@ class Workspace:
         m, folder = self.manifest, self.out / rel
         layout = {"tile": tiling.describe(), "transform": tiling.grid.transform(self.scene.origin)}
 
-        def tiles_of(n: str) -> tuple[Path, dict]:
+        def tiles_of(n: str) -> dict:  # the tiles of output n, if it is laid out as this map
             rec = m.outputs.get(n)
             if rec is None or "tiles" not in rec.info or any(rec.info.get(k) != v for k, v in layout.items()):
-                return folder, {}
-            return self.out / rec.path, rec.info["tiles"]
+                return {}
+            return rec.info["tiles"]
         prev = m.outputs.get(name)
-        stale = prev.info.get("tiles", {}) if prev is not None and prev.path == rel else {}  # whatever its layout
-        here, old = tiles_of(name)
-        if here != folder:
-            old = {}
-        sources = [tiles_of(d) for d in donors]
+        mine = prev is not None and prev.path == rel
+        stale = prev.info.get("tiles", {}) if mine else {}  # whatever its layout: removed unless still used
+        old = tiles_of(name) if mine else {}
+        sources = [(self.out / m.outputs[d].path, tiles_of(d)) for d in donors if d in m.outputs]
         new, made = {}, 0
         for done, (t, key) in enumerate(keys.items(), 1):
             tk = f"{t[0]}_{t[1]}"
