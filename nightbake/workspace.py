@@ -199,6 +199,10 @@ class Workspace:
         """A tiled map output, read a tile at a time."""
         folder = self.need(name)
         info = self.manifest.outputs[name].info
+        if "tiles" not in info:  # one EXR (as an earlier version stored every map): a single tile
+            image = self.load(name)
+            return TiledMap(Tiling(Grid.from_transform(info["transform"]), max(image.shape[:2])), lambda t: image,
+                            len(info["channels"]), keep)
         tiles = info["tiles"]
 
         def load(t: TileId) -> np.ndarray | None:
@@ -413,6 +417,8 @@ class Workspace:
             return rec.info["tiles"]
         prev = m.outputs.get(name)
         mine = prev is not None and prev.path == rel
+        if prev is not None and not mine:  # a map stored elsewhere, or whole by an earlier version
+            self.delete_output(name)
         stale = prev.info.get("tiles", {}) if mine else {}  # whatever its layout: removed unless still used
         old = tiles_of(name) if mine else {}
         sources = [(self.out / m.outputs[d].path, tiles_of(d)) for d in donors if d in m.outputs]

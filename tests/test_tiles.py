@@ -149,3 +149,17 @@ def test_the_geotiff_written_tile_by_tile_is_the_one_written_whole(tmp_path):
     assert bands[0].shape[0] == 3 and bands[0][2].any()
     np.testing.assert_array_equal(bands[0], bands[1])
     np.testing.assert_array_equal(bands[0][1][::-1], ws.load("L"))  # north row first
+
+
+def test_a_map_stored_whole_by_an_earlier_version_is_replaced_by_its_tiles(tmp_path):
+    ws = _run(tmp_path, "old", 16)
+    m = ws.manifest
+    for name, rel in (("L", "aerial_L.exr"), ("I_floor", "improved_floor.exr")):  # as the last version wrote them
+        ws.save_exr(name, rel, ws.load(name), "lux", ws.aerial_grid() if name == "L" else ws.light.grid)
+    m.save()
+    np.testing.assert_array_equal(ws.tiled("L").whole(), ws.load("L"))  # read as one tile meanwhile
+    again = pipeline.Workspace(load_scene(ws.scene.path), ws.out)
+    again.light.ensure_traced(["L3"])
+    pipeline.run_all(again)
+    assert not (ws.out / "aerial_L.exr").exists() and not (ws.out / "improved_floor.exr").exists()
+    assert again.manifest.outputs["L"].info["kind"] == "tiles" and again.manifest.outputs_intact(list(m.outputs))
