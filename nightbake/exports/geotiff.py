@@ -1,6 +1,6 @@
 """Floor maps as a Cloud-Optimized GeoTIFF (rasterio): float32 lux bands with names, the scene's CRS
-and the exact texel transform, written a tile at a time. GeoTIFF rows run north to south, the floor grid's south to north: the
-rows are flipped and the transform starts at the grid's north-west corner."""
+and the exact texel transform, written a tile at a time. GeoTIFF rows run north to south, the floor
+grid's south to north: the rows are flipped and the transform starts at the grid's north-west corner."""
 
 from __future__ import annotations
 

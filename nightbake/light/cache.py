@@ -102,14 +102,21 @@ class PhotonCache:
         x, y = (k % PAGE_SLOTS) * self.side, (k // PAGE_SLOTS) * self.side
         self._page(page)[y:y + self.side, x:x + self.side] = result.floor
         self._dirty.add(page)
-        fname = f"facade_lamp_{key}.npz"
-        with atomic_path(self.dir / fname) as tmp:
-            write_npz(tmp, index=result.facade_index, value=result.facade_value)
+        fname = self.write_facade(key, result)
         self.record.entries[key] = CacheEntry(result.lamp_id, slot, page, [x, y, self.side, self.side],
                                               [result.floor_grid.x0, result.floor_grid.y0], fname,
                                               int(len(result.facade_index)), float(flux_lm))
         self.record.lru.append(key)
         self._facades[key] = (result.facade_index, result.facade_value)
+
+    def write_facade(self, key: str, result: LampPhotons) -> str:
+        """A lamp's sparse facade map, ``facade_lamp_KEY.npz`` (immutable: a cluster's worker may have
+        written it already); returns its name."""
+        fname = f"facade_lamp_{key}.npz"
+        if not (self.dir / fname).is_file():
+            with atomic_path(self.dir / fname) as tmp:
+                write_npz(tmp, index=result.facade_index, value=result.facade_value)
+        return fname
 
     def evict(self, key: str) -> None:
         """Drop an entry (its slot becomes free)."""

@@ -30,8 +30,9 @@ _WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
 
 def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, str]) -> list:
     """On a worker: trace the lamps ``expected`` names (id → the photon-map key the client computed)
-    with this worker's workspace, each with its share of I; refuses a batch whose keys it does not
-    compute the same (a worker that sees other inputs than the client)."""
+    with this worker's workspace, each with its share of I, whose file it writes with the lamp's facade
+    map (the client's serial work shrinks); refuses a batch whose keys it does not compute the same (a
+    worker that sees other inputs than the client)."""
     from nightbake.config import load_scene
     from nightbake.workspace import Workspace
 
@@ -42,7 +43,8 @@ def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, 
         if any(ws.light.keys.get(i) != k for i, k in expected.items()):
             raise NightbakeError("this worker sees other inputs than the client: the output folder and the "
                                  "scene must be on storage every worker sees, at the same path", out)
-    return [(r, ws.light.share_of(r)) for r in ws.light.tracer.trace(ws.lamps.select(expected))]
+    light = ws.light
+    return [(r, light.write_traced(expected[r.lamp_id], r)) for r in light.tracer.trace(ws.lamps.select(expected))]
 
 
 class Cluster:

@@ -115,12 +115,11 @@ class LightState:
         which it holds does not depend on the order they completed."""
         ws, lamps = self.ws, self.ws.lamps
         sub = lamps.select(misses)
-        tr = self.tracer
-        n_ph = self.settings.photons if tr.traces_photons else 0
-        cluster = ws.cluster
+        st, glass, cluster = self.settings, ws.has_glass, ws.cluster  # (a cluster's client builds no tracer)
+        n_ph = st.photons if st.traces_photons(glass) else 0
         where = f" on {cluster.describe()}" if cluster is not None else ""
-        results = (cluster.trace(ws, misses, tr.lamps_per_group()) if cluster is not None else
-                   ((k, r, None) for k, r in enumerate(tr.trace(sub))))
+        results = (cluster.trace(ws, misses, st.lamps_per_group(glass)) if cluster is not None else
+                   ((k, r, None) for k, r in enumerate(self.tracer.trace(sub))))
         waiting: dict[int, object] = {}  # completed, not yet in the cache
         in_cache = 0
         with ws.report.bar(f"tracing {len(misses)} lamps{where}", len(misses)) as up:
@@ -128,7 +127,8 @@ class LightState:
             for done, (k, result, share) in enumerate(results, 1):
                 key, flux = self.keys[result.lamp_id], float(sub.flux[k])
                 if key not in self.record.entries or self.record.entries[key].flux_lm == 0:
-                    self._keep_share(key, result.lamp_id, share or self.share_of(result), flux, result.stats)
+                    self._keep_share(key, result.lamp_id, share or self.share_of(result), flux, result.stats,
+                                     written=share is not None)
                 waiting[k] = result
                 while in_cache in waiting:
                     self._insert(waiting.pop(in_cache), float(sub.flux[in_cache]))
@@ -136,7 +136,7 @@ class LightState:
                 up(done)
             seconds = time.perf_counter() - t0
         rate = f", {len(misses) * n_ph / max(seconds, 1e-9) / 1e6:.2f} M photons/s" if n_ph else ""
-        ws.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({tr.describe()}{where}{rate})")
+        ws.report.info(f"  {len(misses)} lamps computed in {seconds:.2f} s ({st.describe(glass)}{where}{rate})")
         self.cache.flush()
         ws.manifest.save()
 
@@ -144,6 +144,16 @@ class LightState:
         """A traced lamp's share of I (a worker computes it beside the lamp's maps)."""
         return Share.of(result.floor, result.floor_grid, self.settings.improve_texel_m, result.facade_index,
                         result.facade_value, self.ws.prepared.atlases)
+
+    def write_traced(self, key: str, result) -> Share:
+        """On a cluster's worker: a traced lamp's share and its sparse facade map written into the shared
+        folder (the files the client would write, byte for byte), so the client only records them."""
+        share = self.share_of(result)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        share.save(self.dir / f"{key}.npz")
+        self.cache.dir.mkdir(parents=True, exist_ok=True)
+        self.cache.write_facade(key, result)
+        return share
 
     def _insert(self, result, flux: float) -> None:
         key = self.keys[result.lamp_id]
@@ -166,9 +176,12 @@ class LightState:
                 (self.ws.out / entry.file).unlink(missing_ok=True)
                 self._shares.pop(self.keys[i], None)
 
-    def _keep_share(self, key: str, lamp_id: str, share: Share, flux: float, stats: dict) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        share.save(self.dir / f"{key}.npz")
+    def _keep_share(self, key: str, lamp_id: str, share: Share, flux: float, stats: dict,
+                    written: bool = False) -> None:
+        """Record a lamp's share of I (and write its file, unless a cluster's worker ``written`` it)."""
+        if not written:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            share.save(self.dir / f"{key}.npz")
         self._remember(key, share)
         self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats,
                                                  [share.col, share.row, share.floor.shape[1], share.floor.shape[0]])
@@ -222,7 +235,8 @@ class LightState:
 
     def floor_tile(self, per_tile: dict, t: TileId) -> np.ndarray:
         """Tile ``t`` of I's floor summed from the shares :meth:`tile_shares` gives it."""
-        return ImprovedMaps.floor_tile(self.tiling.tile_grid(t), [(self.share(k), s) for _, k, s in per_tile.get(t, [])])
+        shares = [(self.share(k), s) for _, k, s in per_tile.get(t, [])]
+        return ImprovedMaps.floor_tile(self.tiling.tile_grid(t), shares)
 
     @property
     def grid(self) -> Grid:

@@ -75,6 +75,22 @@ class TraceSettings:
         estimator, else glass reflections and diffuse bounces (none in a scene without either)."""
         return self.direct == "photons" or self.diffuse_bounces > 0 or (has_glass and self.specular_depth > 0)
 
+    def lamps_per_group(self, has_glass: bool) -> int:
+        """Lamps computed together: enough photons for a full launch, at most GROUP_LAMPS."""
+        if not self.traces_photons(has_glass):
+            return GROUP_LAMPS
+        return max(1, min(GROUP_LAMPS, BATCH_PHOTONS // max(self.photons, 1)))
+
+    def describe(self, has_glass: bool) -> str:
+        """What computing a lamp means with these settings, in a few words."""
+        if self.direct == "photons":
+            return f"{self.photons:,} photons each"
+        extra = [w for w, on in (("glass", has_glass and self.specular_depth),
+                                 (f"{self.diffuse_bounces} bounces", self.diffuse_bounces)) if on]
+        photons = f", {self.photons:,} photons each for {' and '.join(extra)}" if extra else ""
+        edge = f" ({self.gather_edge} where shadow edges cross)" if self.gather_edge else ""
+        return f"direct light gathered, {self.gather_samples} points a texel{edge}{photons}"
+
     def relevant(self, has_glass: bool) -> dict:
         """The settings a lamp's maps depend on in a scene with (or without) glass: photon settings only
         when photons are traced, gather settings only when direct light is gathered (so changing a
@@ -267,15 +283,7 @@ class PhotonTracer:
         return self.s.traces_photons(self.has_glass)
 
     def describe(self) -> str:
-        """What computing a lamp means with these settings, in a few words."""
-        s = self.s
-        if s.direct == "photons":
-            return f"{s.photons:,} photons each"
-        extra = [w for w, on in (("glass", self.has_glass and s.specular_depth),
-                                 (f"{s.diffuse_bounces} bounces", s.diffuse_bounces)) if on]
-        photons = f", {s.photons:,} photons each for {' and '.join(extra)}" if extra else ""
-        edge = f" ({s.gather_edge} where shadow edges cross)" if s.gather_edge else ""
-        return f"direct light gathered, {s.gather_samples} points a texel{edge}{photons}"
+        return self.s.describe(self.has_glass)
 
     # ------------------------------------------------------------------ per-lamp setup
     @staticmethod
@@ -297,10 +305,7 @@ class PhotonTracer:
 
     # ------------------------------------------------------------------ tracing
     def lamps_per_group(self) -> int:
-        """Lamps computed together: enough photons for a full launch, at most GROUP_LAMPS."""
-        if not self.traces_photons:
-            return GROUP_LAMPS
-        return max(1, min(GROUP_LAMPS, BATCH_PHOTONS // max(self.s.photons, 1)))
+        return self.s.lamps_per_group(self.has_glass)
 
     def trace(self, lamps: Lamps, progress: Callable[[int], None] | None = None) -> Iterator[LampPhotons]:
         """The accurate solution of every lamp of ``lamps``; yields one result per lamp, in order.

@@ -606,6 +606,7 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
 
 CITY_BLOCK_M, CITY_STREET_M = 30.0, 12.0
 CITY_TRACE_SAMPLE = 32  # lamps traced per city: the trace rate, not a whole-city trace
+CLUSTER_SAMPLE = 128    # lamps traced on Dask workers: enough for the rate, not the start, to count
 CITY_FACADE_TEXEL_M = 2.0  # the 100,000-lamp city's atlases: 0.14 G texels (at 1 m, 0.56 G: more than 23 GiB)
 CLUSTER_RUNS = 5        # the trace on 1 and 2 workers is short: its median over this many runs
 
@@ -675,8 +676,9 @@ def _city_stage(stage: str, n_lamps: int, folder: str) -> dict:
         ws.update_aerial("L_facade", ws.lamps, facade=True)
     elif stage == "trace":
         centre = ws.lamps.position[:, :2].mean(axis=0)
-        near = np.argsort(np.linalg.norm(ws.lamps.position[:, :2] - centre, axis=1))[:CITY_TRACE_SAMPLE]
-        out["sample"] = [ws.lamps.ids[i] for i in near]
+        near = np.argsort(np.linalg.norm(ws.lamps.position[:, :2] - centre, axis=1))
+        out["sample"] = [ws.lamps.ids[i] for i in near[:CITY_TRACE_SAMPLE]]
+        out["cluster_sample"] = [ws.lamps.ids[i] for i in near[:CLUSTER_SAMPLE]]
         ws.light.tracer  # noqa: B018 — the device buffers, facade texels and floor masks, once per city
         out["set-up"] = time.perf_counter() - t0
         t1 = time.perf_counter()
@@ -781,11 +783,11 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         r = rows[0]
         # (workers, cores each): the scaling of one-core workers, and one worker on every core (--workers 1)
         setups = ((1, 1), (2, 1), (1, 2))
-        runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["sample"], *w) for _ in range(CLUSTER_RUNS))
-                for w in setups}
+        runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["cluster_sample"], *w)
+                          for _ in range(CLUSTER_RUNS)) for w in setups}
         secs = {w: float(np.median(v)) for w, v in runs.items()}
-        say(f"trace of {len(r['sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of {CLUSTER_RUNS} "
-            "runs (range): " + ", ".join(f"{w} worker{'s' if w > 1 else ''} of {c} core{'s' if c > 1 else ''} "
+        say(f"trace of {len(r['cluster_sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of "
+            f"{CLUSTER_RUNS} runs (range): " + ", ".join(f"{w} worker{'s' if w > 1 else ''} of {c} core{'s' if c > 1 else ''} "
                                          f"{secs[w, c]:.2f} s ({runs[w, c][0]:.2f}–{runs[w, c][-1]:.2f})"
                                          for w, c in setups)
             + f"; 2 one-core workers over 1: {secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: "
