@@ -786,12 +786,11 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         runs = {w: sorted(_cluster_trace_seconds(r["scene"], r["out"], r["cluster_sample"], *w)
                           for _ in range(CLUSTER_RUNS)) for w in setups}
         secs = {w: float(np.median(v)) for w, v in runs.items()}
+        parts = [f"{w} worker{'s' * (w > 1)} of {c} core{'s' * (c > 1)} {secs[w, c]:.2f} s "
+                 f"({runs[w, c][0]:.2f}–{runs[w, c][-1]:.2f})" for w, c in setups]
         say(f"trace of {len(r['cluster_sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of "
-            f"{CLUSTER_RUNS} runs (range): " + ", ".join(f"{w} worker{'s' if w > 1 else ''} of {c} core{'s' if c > 1 else ''} "
-                                         f"{secs[w, c]:.2f} s ({runs[w, c][0]:.2f}–{runs[w, c][-1]:.2f})"
-                                         for w, c in setups)
-            + f"; 2 one-core workers over 1: {secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: "
-              f"{secs[1, 2] / secs[2, 1]:.2f}×")
+            f"{CLUSTER_RUNS} runs (range): {', '.join(parts)}; 2 one-core workers over 1: "
+            f"{secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: {secs[1, 2] / secs[2, 1]:.2f}×")
         rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}))
     return rows
 
