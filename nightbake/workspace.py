@@ -31,7 +31,7 @@ from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
 from nightbake.store.manifest import (ZEROS, AerialRecord, Manifest, OutputRecord, file_intact, sha256_file,
                                       sha256_json, tile_file)
-from nightbake.store.tiles import TiledMap, TileId, Tiling
+from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
@@ -206,8 +206,8 @@ class Workspace:
         tiles = info["tiles"]
 
         def load(t: TileId) -> np.ndarray | None:
-            entry = tiles.get(f"{t[0]}_{t[1]}")
-            return None if entry is None or entry[1] is None else read_exr(folder / tile_file(f"{t[0]}_{t[1]}"))
+            entry = tiles.get(tile_key(t))
+            return None if entry is None or entry[1] is None else read_exr(folder / tile_file(tile_key(t)))
         return TiledMap(Tiling(Grid.from_transform(info["transform"]), info["tile"]["side"]), load,
                         len(info["channels"]), keep)
 
@@ -403,10 +403,10 @@ class Workspace:
 
     def save_tiles(self, name: str, rel: str, tiling: Tiling, keys: dict[TileId, str],
                    produce: Callable[[TileId], np.ndarray], units: str, channels: tuple[str, ...] | None = None,
-                   donors: tuple[str, ...] = (), progress: Callable[[int], None] | None = None, **info) -> int:
+                   donors: tuple[str, ...] = (), progress: Callable[[int], None] | None = None, **info) -> None:
         """Bring the tiled map output ``name`` (folder ``rel``) to the tiles whose keys are ``keys``:
         a tile whose key and file are unchanged is kept, one whose key a ``donors`` map holds is linked from
-        it, the others are ``produce``d (an all-zero tile gets no file). Returns the tiles produced."""
+        it, the others are ``produce``d (an all-zero tile gets no file)."""
         m, folder = self.manifest, self.out / rel
         layout = {"tile": tiling.describe(), "transform": tiling.grid.transform(self.scene.origin)}
 
@@ -422,9 +422,9 @@ class Workspace:
         stale = prev.info.get("tiles", {}) if mine else {}  # whatever its layout: removed unless still used
         old = tiles_of(name) if mine else {}
         sources = [(self.out / m.outputs[d].path, tiles_of(d)) for d in donors if d in m.outputs]
-        new, made = {}, 0
+        new = {}
         for done, (t, key) in enumerate(keys.items(), 1):
-            tk = f"{t[0]}_{t[1]}"
+            tk = tile_key(t)
             path = folder / tile_file(tk)
             hit = next(((src, e) for src, e in ((f, d.get(tk)) for f, d in [(folder, old), *sources])
                         if e is not None and e[0] == key and (e[1] is None or file_intact(src / tile_file(tk), e[1]))),
@@ -438,7 +438,6 @@ class Workspace:
                 new[tk] = list(entry)
             else:
                 pixels = np.ascontiguousarray(produce(t), np.float32)
-                made += 1
                 if pixels.any():
                     write_exr(path, pixels, channels, {"units": units,
                                                        **tiling.tile_grid(t).exr_attributes(self.scene.origin)})
@@ -455,7 +454,6 @@ class Workspace:
         m.outputs[name] = OutputRecord(rel, content, json.loads(json.dumps(
             {"kind": "tiles", **layout, "shape": [g.height, g.width],
              "channels": list(channels or ["Y"]), "dtype": "float32", "units": units, **info, "tiles": new})))
-        return made
 
     def delete_output(self, name: str) -> None:
         """Remove an output's file (a tiled map's tiles and folder) and its record."""

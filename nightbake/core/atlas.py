@@ -144,22 +144,22 @@ def _pack_worker(jobs: list, first: int, texel_m: float, conn, pack) -> None:
 
 
 def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart, workers: int | None = None,
-             seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS, progress=None) -> list:
+             seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS) -> list:
     """``pack`` of every (verts, faces) job, in order. From ``min_jobs`` on, worker processes share the
     jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
     wait forever in ``xatlas::Destroy`` (on this machine about once in 10⁴ atlases). A worker sends each
     atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
     atlas, so a hang costs ``seconds`` and loses nothing."""
     import multiprocessing
-    import os
     import time
     from multiprocessing.connection import wait
 
+    from nightbake.core.budget import cores
     from nightbake.errors import NightbakeError
 
     if len(jobs) < min_jobs:
         return [pack(v, f, texel_m) for v, f in jobs]
-    n = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    n = workers or cores()
     ctx = multiprocessing.get_context("spawn")
     bounds = np.linspace(0, len(jobs), n + 1).astype(int)
     todo = {w: [int(bounds[w]), int(bounds[w + 1])] for w in range(n) if bounds[w + 1] > bounds[w]}  # next, end
@@ -194,8 +194,6 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
                 out[k], todo[w][0] = result, k + 1
                 done += 1
                 running[w] = (running[w][0], conn, time.monotonic())
-            if progress:
-                progress(done)
             now = time.monotonic()
             for w, (proc, conn, last) in list(running.items()):
                 lo, hi = todo[w]
@@ -222,7 +220,7 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     return out
 
 
-def build_atlases(b: Buildings, texel_m: float, progress=None) -> AtlasSet:
+def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``."""
     n = len(b)
     tri_atlas = np.full(n, -1, np.int32)
@@ -241,7 +239,7 @@ def build_atlases(b: Buildings, texel_m: float, progress=None) -> AtlasSet:
             uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
             meshes.append((blk, side, sel))
             jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
-    for (blk, side, sel), (width, height, uv, charts) in zip(meshes, pack_all(jobs, texel_m, progress=progress)):
+    for (blk, side, sel), (width, height, uv, charts) in zip(meshes, pack_all(jobs, texel_m)):
         # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
         # like undersides, they get no texels
         charted = charts <= np.iinfo(np.int32).max

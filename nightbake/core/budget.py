@@ -36,6 +36,11 @@ def memory_bytes() -> int:
         return 8 << 30
 
 
+def cores() -> int:
+    """CPU cores this process may run on."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
 def size(n: float) -> str:
     """Bytes as a short human figure."""
     for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):

@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from nightbake.core import budget
 from nightbake.errors import NightbakeError
 
 _WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
@@ -98,9 +98,8 @@ def connect(workers: int | None, scheduler: str | None, cores_per_worker: int | 
         return
     if workers < 1:
         raise NightbakeError(f"--workers {workers}: give at least 1")
-    cores = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     # each worker's OpenCL device gets its share of the cores: N workers, not N × cores threads
-    share = str(cores_per_worker or max(1, cores // workers))
+    share = str(cores_per_worker or max(1, budget.cores() // workers))
     env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share}  # PoCL 3, PoCL ≥ 4
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env, silence_logs=40) as cluster, distributed.Client(cluster) as client:

@@ -149,8 +149,7 @@ class LightState:
         """On a cluster's worker: a traced lamp's share and its sparse facade map written into the shared
         folder (the files the client would write, byte for byte), so the client only records them."""
         share = self.share_of(result)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        share.save(self.dir / f"{key}.npz")
+        self._save_share(key, share)
         self.cache.dir.mkdir(parents=True, exist_ok=True)
         self.cache.write_facade(key, result)
         return share
@@ -180,11 +179,13 @@ class LightState:
                     written: bool = False) -> None:
         """Record a lamp's share of I (and write its file, unless a cluster's worker ``written`` it)."""
         if not written:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            share.save(self.dir / f"{key}.npz")
+            self._save_share(key, share)
         self._remember(key, share)
-        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats,
-                                                 [share.col, share.row, share.floor.shape[1], share.floor.shape[0]])
+        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats, share.window)
+
+    def _save_share(self, key: str, share: Share) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        share.save(self.dir / f"{key}.npz")
 
     def share(self, key: str) -> Share:
         if key in self._shares:
@@ -255,8 +256,7 @@ class LightState:
             k = self.keys[i]
             e = self.record.entries[k]
             if e.window is None:  # kept by an earlier version: read it from the share
-                sh = self.share(k)
-                e.window = [sh.col, sh.row, sh.floor.shape[1], sh.floor.shape[0]]
+                e.window = self.share(k).window
             col, row, w, h = e.window
             for t in self.tiling.overlapping(col - c0, row - r0, w, h):
                 out.setdefault(t, []).append((i, k, self.scale(i, e.flux_lm)))

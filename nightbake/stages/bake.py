@@ -17,7 +17,6 @@ L below a wall point with its height.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
 
@@ -30,7 +29,7 @@ from nightbake.photometry.profile import pack
 from nightbake.core.raster import Grid
 from nightbake.tolerances import MIN_LAMP_HEIGHT
 
-BAND_ROWS = 1024   # rows per kernel launch (progress, bounded launches); a multiple of TILE
+BAND_ROWS = 1024   # rows per kernel launch (bounded launches); a multiple of TILE
 
 
 def lamp_illuminance(lamps: Lamps, i: int, x: np.ndarray, y: np.ndarray, r_max: float) -> np.ndarray:
@@ -44,8 +43,8 @@ def lamp_illuminance(lamps: Lamps, i: int, x: np.ndarray, y: np.ndarray, r_max: 
     return np.where(r2 <= r_max * r_max, e, 0.0)
 
 
-def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, int], None] | None = None,
-               rows: slice | None = None, cols: slice | None = None) -> np.ndarray:
+def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None,
+               cols: slice | None = None) -> np.ndarray:
     """(H, W) float32 aerial light map L in lux, computed in OpenCL.
 
     ``rows``/``cols`` (starting on multiples of TILE) bake only that window of the
@@ -94,8 +93,6 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, progress: Callable[[int, 
             launched += 1
         if launched:
             cl.enqueue_copy(rt.queue, out[r0:r0 + band], dev_out)
-        if progress:
-            progress(r0 + band, height)
     return out
 
 

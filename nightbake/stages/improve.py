@@ -114,6 +114,11 @@ class Share:
         return cls(round(floor_grid.x0 / improve_texel), round(floor_grid.y0 / improve_texel), small,
                    np.concatenate(idx), np.concatenate(val))
 
+    @property
+    def window(self) -> list[int]:
+        """[column, row, width, height] of its floor map on I's lattice."""
+        return [self.col, self.row, self.floor.shape[1], self.floor.shape[0]]
+
     def save(self, path: Path) -> None:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:

@@ -280,7 +280,7 @@ class Manifest:
                        for t, (_, sha) in rec.info["tiles"].items()):
                     return False
                 continue
-            if not (rec.sha256 == ZEROS and rec.info.get("zeros")) and not file_intact(self.dir / rec.path, rec.sha256):
+            if not rec.info.get("zeros") and not file_intact(self.dir / rec.path, rec.sha256):
                 return False
         return True
 

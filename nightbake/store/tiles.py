@@ -27,6 +27,11 @@ from nightbake.core.raster import Grid
 TileId = tuple[int, int]  # (tile row, tile column)
 
 
+def tile_key(t: TileId) -> str:
+    """How the manifest names a tile: "ROW_COL"."""
+    return f"{t[0]}_{t[1]}"
+
+
 @dataclass(frozen=True)
 class Tiling:
     """The tiles of ``side`` texels of a grid, row-major from its (xmin, ymin) corner."""
