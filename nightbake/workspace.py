@@ -23,6 +23,7 @@ from nightbake.core.geometry import GLASS
 from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
 from nightbake.core.lamps import Lamps, load_lamps
 from nightbake.core.raster import Grid
+from nightbake.device.facades import FacadeTexels, Surfaces
 from nightbake.errors import NightbakeError
 from nightbake.light.lighting import AerialLighting
 from nightbake.photometry import TABLE
@@ -36,7 +37,7 @@ from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
     "lamps": ("domain_key", "light", "tints"),
-    "prepared": ("device", "facade_texels", "floor_masks", "has_glass", "light"),
+    "prepared": ("device", "surfaces", "facade_texels", "floor_masks", "has_glass", "light"),
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
 }
@@ -144,10 +145,14 @@ class Workspace:
         return DeviceScene(self.prepared.bvh, self.prepared.buildings.triangles)
 
     @cached_property
-    def facade_texels(self):
-        from nightbake.device.facades import FacadeTexels
+    def surfaces(self) -> Surfaces:
+        return Surfaces(self.prepared.buildings)
 
-        return FacadeTexels(self.prepared.buildings, self.prepared.atlases)
+    @cached_property
+    def facade_texels(self) -> FacadeTexels:
+        """The facade texels of the whole city on the device (for tracing; the facade bake and improve go
+        page by page)."""
+        return FacadeTexels(self.prepared.buildings, self.prepared.atlases, self.surfaces)
 
     @cached_property
     def floor_masks(self):
@@ -155,7 +160,7 @@ class Workspace:
         from nightbake.device.floor import FloorMasks
 
         p = self.scene.photons
-        return FloorMasks(self.facade_texels, TriangleGrid(self.prepared.buildings.triangles), p.floor_texel_m,
+        return FloorMasks(self.surfaces, TriangleGrid(self.prepared.buildings.triangles), p.floor_texel_m,
                           p.splat_radius_m)
 
     @cached_property
@@ -243,14 +248,6 @@ class Workspace:
                 self.manifest.output_path(name).unlink(missing_ok=True)
                 self.manifest.forget_output(name)
 
-    def save_facades(self, prefix: str, folder: str, flat: np.ndarray, donor: str | None = None, **info) -> None:
-        """A flat (T,) facade map as one EXR per atlas, ``folder/facade_A.exr`` (none for an unlit atlas);
-        an atlas the ``donor`` map holds as it is is linked from it."""
-        a = self.prepared.atlases
-        for k in range(a.n_atlases):
-            self.save_exr(f"{prefix}_{k}", f"{folder}/facade_{k}.exr", a.image(flat, k), "lux", atlas=k,
-                          donor=f"{donor}_{k}" if donor else None, sparse=True, **info)
-
     def load_facades(self, prefix: str) -> np.ndarray:
         """The flat (T,) float32 facade map saved by :meth:`save_facades`."""
         a = self.prepared.atlases
@@ -324,35 +321,50 @@ class Workspace:
         m.save()
         return old is None or old.sha256 != m.outputs[name].sha256
 
+    def facade_pages(self) -> np.ndarray:
+        """(P + 1,) first atlas of each page the facade stages work in: [tiles] texels² texels a page."""
+        return self.prepared.atlases.pages(self.scene.tiles.texels ** 2)
+
     def _update_facade_twin(self, name: str, folder: str, lamps: Lamps, donor: str | None) -> bool:
-        """The facade twin of L (or of the remaining lamps), one EXR per atlas, re-baked on the blocks within
-        reach of the lamps that changed since it was made — or since ``donor`` was, when it was never made."""
-        s, m = self.scene, self.manifest
+        """The facade twin of L (or of the remaining lamps), one EXR per atlas, baked page by page: a page
+        whose lamps in reach are those it was baked with keeps its files, one whose lamps ``donor``'s page
+        had is linked from it, the others are baked (the atlases of a page hold its key)."""
+        s, m, a = self.scene, self.manifest, self.prepared.atlases
         r_max = s.aerial.r_max_m
         base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
         sig = K.aerial_signatures(lamps)
-        now = {i: [float(lamps.position[k, 0]), float(lamps.position[k, 1]), sig[i]] for k, i in enumerate(lamps.ids)}
+        starts = self.facade_pages()
+        wrote = False
 
-        def usable(n: str) -> AerialRecord | None:
-            rec = m.aerial.get(n)
-            return rec if rec is not None and rec.base == base and m.outputs_intact(self.facade_names(n)) else None
-        rec, start = usable(name), name
-        if rec is None and donor is not None:
-            rec, start = usable(donor), donor
-        changed = [] if rec is None else [i for i in {*rec.lamps, *now} if rec.lamps.get(i) != now.get(i)]
-        if rec is not None and start == name and not changed:
-            return False
-        if rec is None:
-            flat = bake.facade_map(lamps, self.facade_texels, r_max)
-        else:
-            points = np.array([v[:2] for i in changed for v in (rec.lamps.get(i), now.get(i)) if v is not None])
-            flat = self.load_facades(start)
-            if len(points):
-                flat = bake.rebake_facades_near(flat, lamps, self.facade_texels, points, r_max)
-        self.save_facades(name, folder, flat, donor)  # (no lamp count: an atlas far from any change keeps its file)
-        m.aerial[name] = AerialRecord(base, now)
+        def holds(n: str, k: int, key: str) -> bool:  # output n's atlas k is of this page key
+            rec = m.outputs.get(f"{n}_{k}")
+            return rec is not None and rec.info.get("page") == key and m.outputs_intact([f"{n}_{k}"])
+        with self.report.bar(f"facade map {name}, {len(lamps)} lamps, {a.n_atlases} atlases in {len(starts) - 1} "
+                             "pages", len(starts) - 1) as up:
+            for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):
+                # a hair wider than r_max: the kernel decides per texel in float32
+                near = bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
+                key = K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
+                                               for k in near]])
+                atlases = range(a0, a1)
+                if all(holds(name, k, key) for k in atlases):
+                    pass
+                elif donor is not None and all(holds(donor, k, key) for k in atlases):
+                    for k in atlases:
+                        self.adopt_exr(f"{name}_{k}", f"{folder}/facade_{k}.exr", f"{donor}_{k}", atlas=k, page=key)
+                    wrote = True
+                else:
+                    page = a.page(a0, a1)
+                    tx = FacadeTexels(self.prepared.buildings.subset(page.triangles), page.atlases)
+                    flat = bake.facade_map(lamps.subset(near), tx, r_max)
+                    for k in atlases:
+                        self.save_exr(f"{name}_{k}", f"{folder}/facade_{k}.exr", page.atlases.image(flat, k - a0),
+                                      "lux", donor=f"{donor}_{k}" if donor else None, sparse=True, atlas=k, page=key)
+                    wrote = True
+                up(1)
+        m.aerial[name] = AerialRecord(base, {})
         m.save()
-        return True
+        return wrote
 
     def aerial_lighting(self, remaining: bool = True, spectrum: str | None = None) -> AerialLighting:
         """L and the facade light of the lamps never computed (``remaining``), or of every lamp; of the
@@ -399,6 +411,24 @@ class Workspace:
             link_or_copy(m.output_path(donor), path)
         else:
             write_exr(path, a, channels, attrs)
+        m.record_output(name, path, **meta)
+
+    def adopt_exr(self, name: str, rel: str, donor: str, **info) -> None:
+        """Record output ``name`` at ``rel`` as the very pixels of output ``donor`` (its file linked, not
+        read), with ``info``: what :meth:`save_exr` records for those pixels."""
+        m, path = self.manifest, self.out / rel
+        d = m.outputs[donor]
+        content = K.digest({"held": d.info["held"], "rel": rel, "info": info})
+        rec = m.outputs.get(name)
+        if rec is not None and rec.info.get("content") == content and m.outputs_intact([name]):
+            return
+        meta = {k: d.info[k] for k in ("shape", "channels", "dtype", "units", "transform") if k in d.info}
+        meta.update(content=content, held=d.info["held"], **info)
+        if d.info.get("zeros"):
+            path.unlink(missing_ok=True)
+            m.outputs[name] = OutputRecord(rel, ZEROS, json.loads(json.dumps({**meta, "zeros": True})))
+            return
+        link_or_copy(m.output_path(donor), path)
         m.record_output(name, path, **meta)
 
     def save_tiles(self, name: str, rel: str, tiling: Tiling, keys: dict[TileId, str],

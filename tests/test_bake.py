@@ -151,3 +151,51 @@ def test_the_charts_a_lamp_reaches_are_every_chart_within_its_reach(tmp_path, mo
             dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
             np.testing.assert_array_equal(texels.charts_in_reach(xy, r), np.flatnonzero(dx * dx + dy * dy <= r * r))
     assert len(texels.charts_in_reach(np.zeros(2), 30.0)) == len(bb) and texels._chart_grid[3] > 3
+
+
+def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
+    """Pages of a few atlases (64² texels) give the bits of one bake over every facade texel; moving a
+    lamp bakes again only the pages within its reach, and L_facade_remaining links the pages no traced
+    lamp reaches from L_facade."""
+    from nightbake import pipeline
+    from nightbake.config import load_scene
+    from nightbake.stages.bake import facade_map
+
+    from conftest import write_scene
+
+    boxes = [(20.0 * i, 20.0 * j, 20.0 * i + 8, 20.0 * j + 8, 6.0 + i + j) for j in range(5) for i in range(5)]
+    lamps = [dict(id=f"P{k}", x=14.0 + 20.0 * (k % 4), y=4.0 + 20.0 * (k // 4), z=7.0, flux_lm=8000.0,
+                  profile="cosine:2") for k in range(8)]
+    extra = "[aerial]\nr_max_m = 18.0\n[tiles]\ntexels = 64\n[photons]\nper_lamp = 2000\nfacade_texel_m = 1.0\n"
+    ws = pipeline.Workspace(load_scene(write_scene(tmp_path / "s", lamps, boxes=boxes, extra=extra)), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    pipeline.run_bake(ws)
+    starts = ws.facade_pages()
+    assert len(starts) > 5 and np.diff(starts).max() > 1  # pages, some of several atlases
+    whole = facade_map(ws.lamps, ws.facade_texels, 18.0)
+    assert whole.any()
+    np.testing.assert_array_equal(ws.load_facades("L_facade"), whole)
+
+    files = {n: r.info["page"] for n, r in ws.manifest.outputs.items() if n.startswith("L_facade_")}
+    lamps[0]["x"] += 3.0
+    ws = pipeline.Workspace(load_scene(write_scene(tmp_path / "s", lamps, boxes=boxes, extra=extra)), tmp_path / "out")
+    pipeline.run_bake(ws)
+    np.testing.assert_array_equal(ws.load_facades("L_facade"), facade_map(ws.lamps, ws.facade_texels, 18.0))
+    after = {n: r.info["page"] for n, r in ws.manifest.outputs.items() if n.startswith("L_facade_")}
+    moved = ws.lamps.position[0, :2]
+    a = ws.prepared.atlases
+    for k in range(a.n_atlases):  # a page far from the lamp keeps its key (and its file)
+        page = int(np.searchsorted(starts, k, side="right")) - 1
+        box = a.page_box(int(starts[page]), int(starts[page + 1]))
+        far = box is None or (np.maximum(np.maximum(box[:2] - moved, moved - box[2:]), 0) ** 2).sum() > (18.0 + 3.5) ** 2
+        if far:
+            assert after[f"L_facade_{k}"] == files[f"L_facade_{k}"]
+    assert after != files
+
+    ws.light.ensure_traced(["P5"])
+    rest = ws.lamps.subset([k for k in range(8) if k != 5])
+    np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"), facade_map(rest, ws.facade_texels, 18.0))
+    linked = [k for k in range(a.n_atlases) if (ws.out / f"aerial_facades/facade_{k}.exr").is_file()
+              and (ws.out / f"aerial_facades/facade_{k}.exr").stat().st_ino
+              == (ws.out / f"aerial_facades_remaining/facade_{k}.exr").stat().st_ino]
+    assert 0 < len(linked) < a.n_atlases

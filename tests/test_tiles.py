@@ -7,6 +7,7 @@ import pytest
 
 from nightbake import pipeline
 from nightbake.config import load_scene
+from nightbake.core.imageio import read_exr
 from nightbake.core.raster import Grid
 from nightbake.stages.bake import aerial_map
 from nightbake.store.manifest import tile_file
@@ -86,6 +87,15 @@ def test_maps_and_views_do_not_depend_on_the_tile_size(tmp_path):
     np.testing.assert_array_equal(L.whole(), aerial_map(small.lamps, small.aerial_grid(), 20.0))
     for name in ("L", "L_remaining", "I_floor"):
         np.testing.assert_array_equal(small.load(name), one.load(name), err_msg=name)
+    facades = [n for n in small.manifest.outputs if n.rpartition("_")[0] in ("L_facade", "L_facade_remaining",
+                                                                            "I_facade")]
+    assert len(facades) == 3 * small.prepared.atlases.n_atlases and len(small.facade_pages()) > 2
+    for name in facades:  # the facade maps, baked and summed in pages of 16² texels
+        np.testing.assert_array_equal(small.load(name), one.load(name), err_msg=name)
+    pages = sorted(p.name for p in (small.out / "cache").glob("facade_*.exr"))
+    assert pages == sorted(p.name for p in (one.out / "cache").glob("facade_*.exr")) and pages
+    for name in pages:
+        np.testing.assert_array_equal(read_exr(small.out / "cache" / name), read_exr(one.out / "cache" / name))
     lit = small.load("I_floor") > 0  # the coverage is kept on the tiles a share reaches
     np.testing.assert_array_equal(small.load("I_coverage")[lit], one.load("I_coverage")[lit])
     assert small.load("I_floor").any() and not np.array_equal(small.load("L"), small.load("L_remaining"))

@@ -6,11 +6,19 @@ light maps address facade texels with a single index. ``owner`` rasterises
 which triangle covers each texel centre, and ``chart`` which chart, so that
 splats and lookups never bleed between charts that are neighbours only in UV
 space.
+
+The atlases are in the Morton order of their blocks, so that a run of consecutive
+atlases — a **page** (:meth:`AtlasSet.pages`) — covers a compact part of the city:
+the stages that light facades work page by page, reading a page's texels from the
+prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -18,6 +26,47 @@ from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, in
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
+TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
+
+
+class TexelArrays:
+    """The per-texel arrays of an atlas set (``owner``, ``chart``, (T,) int32): held in memory, or read by
+    range from the uncompressed .npz they were saved in (a city's are gigabytes; a stage reads the pages
+    it works on). The file is kept open, so a newer file renamed into its place does not change them."""
+
+    def __init__(self, held: dict[str, np.ndarray] | None = None, path: Path | None = None):
+        self.held, self.path, self._where, self._fd = dict(held or {}), path, {}, None
+        if path is not None:
+            from nightbake.core.imageio import npz_members
+
+            self._fd = os.open(path, os.O_RDONLY)
+            self._where = {k: v for k, v in npz_members(path).items() if k in TEXEL_ARRAYS}
+
+    def __getstate__(self) -> dict:  # pickled by path (a cluster's worker opens the file itself)
+        return {"held": self.held if self.path is None else {}, "path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["held"], state["path"])
+
+    def __del__(self) -> None:
+        if getattr(self, "_fd", None) is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def whole(self, name: str) -> np.ndarray:
+        """The whole (T,) array, read once and kept."""
+        if name not in self.held:
+            offset, dtype, shape = self._where[name]
+            self.held[name] = self.range(name, 0, shape[0])
+        return self.held[name]
+
+    def range(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Texels ``start:stop`` of the array (a copy when read from the file)."""
+        if name in self.held:
+            return self.held[name][start:stop]
+        offset, dtype, _ = self._where[name]
+        n = max(stop - start, 0) * dtype.itemsize
+        return np.frombuffer(os.pread(self._fd, n, offset + start * dtype.itemsize), dtype).copy()
 
 
 @dataclass(frozen=True)
@@ -32,10 +81,18 @@ class AtlasSet:
     tri_uv: np.ndarray      # (n, 3, 2) float32 corner positions in texels (x right, y down the rows)
     tri_chart: np.ndarray   # (n,) int32 chart id, unique over the scene
     tri_texel_area: np.ndarray  # (n,) float32 m² of surface per texel (xatlas keeps scale, ~texel_m²)
-    owner: np.ndarray       # (T,) int32 triangle covering each texel centre, -1 none
-    chart: np.ndarray       # (T,) int32 chart of each texel, -1 none
     chart_rect: np.ndarray  # (C, 5) int32 per chart: atlas, x0, y0, width, height of its texels
     chart_box: np.ndarray   # (C, 4) float32 per chart: xmin, ymin, xmax, ymax of its triangles, m
+    texels: TexelArrays     # owner: (T,) int32 triangle covering each texel centre, -1 none;
+                            # chart: (T,) int32 chart of each texel, -1 none
+
+    @property
+    def owner(self) -> np.ndarray:
+        return self.texels.whole("owner")
+
+    @property
+    def chart(self) -> np.ndarray:
+        return self.texels.whole("chart")
 
     @property
     def n_charts(self) -> int:
@@ -48,6 +105,50 @@ class AtlasSet:
     @property
     def n_atlases(self) -> int:
         return len(self.block)
+
+    def pages(self, max_texels: int) -> np.ndarray:
+        """(P + 1,) first atlas of each page: runs of consecutive atlases of at most ``max_texels`` texels
+        (an atlas larger than that is a page alone)."""
+        starts, a = [0], 0
+        while a < self.n_atlases:
+            a = max(int(np.searchsorted(self.offset, self.offset[a] + max_texels, side="right")) - 1, a + 1)
+            starts.append(min(a, self.n_atlases))
+        return np.array(starts if self.n_atlases else [0], np.int64)
+
+    def chart_range(self, a0: int, a1: int) -> tuple[int, int]:
+        """The charts of atlases ``a0:a1``: consecutive, as charts are numbered in atlas order."""
+        c0, c1 = (int(np.searchsorted(self.chart_rect[:, 0], a, side="left")) for a in (a0, a1))
+        return c0, c1
+
+    def page_box(self, a0: int, a1: int) -> np.ndarray | None:
+        """(4,) xmin, ymin, xmax, ymax (m) of the triangles of atlases ``a0:a1``; None without any."""
+        c0, c1 = self.chart_range(a0, a1)
+        bb = self.chart_box[c0:c1]
+        bb = bb[np.isfinite(bb).all(axis=1)]
+        return None if not len(bb) else np.r_[bb[:, :2].min(axis=0), bb[:, 2:].max(axis=0)].astype(np.float64)
+
+    def page(self, a0: int, a1: int) -> AtlasPage:
+        """Atlases ``a0:a1`` as an atlas set of their own (local atlas, chart, triangle and texel indices),
+        their texels read from the file."""
+        tri = np.flatnonzero((self.tri_atlas >= a0) & (self.tri_atlas < a1))
+        c0, c1 = self.chart_range(a0, a1)
+        t0, t1 = int(self.offset[a0]), int(self.offset[a1])
+        owner, chart = (self.texels.range(k, t0, t1) for k in TEXEL_ARRAYS)
+        rect = self.chart_rect[c0:c1].copy()
+        rect[:, 0] -= a0
+        tc = self.tri_chart[tri]
+        local = AtlasSet(self.texel_m, self.block[a0:a1], self.side[a0:a1], self.width[a0:a1], self.height[a0:a1],
+                         self.offset[a0:a1 + 1] - t0, (self.tri_atlas[tri] - a0).astype(np.int32), self.tri_uv[tri],
+                         np.where(tc >= 0, tc - c0, -1).astype(np.int32), self.tri_texel_area[tri], rect,
+                         self.chart_box[c0:c1],
+                         TexelArrays({"owner": np.where(owner >= 0, np.searchsorted(tri, owner), -1).astype(np.int32),
+                                      "chart": np.where(chart >= 0, chart - c0, -1).astype(np.int32)}))
+        return AtlasPage(a0, t0, tri, local)
+
+    def atlas_texels(self, name: str, a: int) -> np.ndarray:
+        """(height, width) of a per-texel array (``owner``, ``chart``) over atlas ``a`` alone."""
+        return self.texels.range(name, int(self.offset[a]), int(self.offset[a + 1])).reshape(self.height[a],
+                                                                                               self.width[a])
 
     def image(self, flat: np.ndarray, a: int) -> np.ndarray:
         """View atlas ``a`` of a flat (T, ...) array as (height, width, ...)."""
@@ -104,6 +205,52 @@ class AtlasSet:
         nearest = off + np.clip(np.round(fy), 0, h - 1).astype(np.int64) * w + np.clip(np.round(fx), 0, w - 1)
         out[ok] = np.where(wsum > WEIGHT_EPS, acc / np.maximum(wsum, DIV_EPS), values[nearest.astype(np.int64)])
         return out
+
+
+@dataclass(frozen=True)
+class AtlasPage:
+    """A page of an atlas set: its atlases as a set of their own."""
+
+    first: int              # its first atlas in the whole set
+    texel0: int             # its first texel in the whole set's flat array
+    triangles: np.ndarray   # (n,) int64 the whole set's index of each of its triangles (ascending)
+    atlases: AtlasSet       # its atlases, charts, triangles and texels, numbered from 0
+
+
+def atlas_sums(offset: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]], a0: int = 0,
+               a1: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """The sum of sparse flat maps, atlas by atlas: for each atlas in ``a0:a1`` that one of the ``parts``
+    ((k,) int64 flat indices, (k,) values) touches, (atlas, (texels,) float64 sum), summed in the order
+    of the parts — the bits of one sum over the whole flat array, without holding it (``offset`` (A + 1,)
+    the atlases' starts)."""
+    a1 = len(offset) - 1 if a1 is None else a1
+    idx = np.concatenate([np.asarray(i, np.int64) for i, _ in parts] + [np.zeros(0, np.int64)])
+    val = np.concatenate([np.asarray(v, np.float64) for _, v in parts] + [np.zeros(0)])
+    keep = (idx >= offset[a0]) & (idx < offset[a1])
+    idx, val = idx[keep], val[keep]
+    atlas = np.searchsorted(offset, idx, side="right") - 1
+    order = np.argsort(atlas, kind="stable")  # stable: each atlas keeps the order of the parts
+    atlas, idx, val = atlas[order], idx[order], val[order]
+    cuts = np.flatnonzero(np.diff(atlas)) + 1
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(atlas)]):
+        if hi > lo:
+            a = int(atlas[lo])
+            yield a, np.bincount(idx[lo:hi] - offset[a], val[lo:hi], int(offset[a + 1] - offset[a]))
+
+
+def morton_order(xy: np.ndarray) -> np.ndarray:
+    """Indices sorting points (k, 2) along a Morton (Z-order) curve over their bounding box: runs of
+    consecutive points are compact patches."""
+    xy = np.asarray(xy, np.float64)
+    if not len(xy):
+        return np.zeros(0, np.int64)
+    lo, span = xy.min(axis=0), max(float(np.ptp(xy, axis=0).max()), 1e-9)
+    q = np.clip((xy - lo) / span * 65535, 0, 65535).astype(np.uint64)
+    code = np.zeros(len(xy), np.uint64)
+    for bit in range(16):
+        for axis in range(2):
+            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(2 * bit + axis)
+    return np.argsort(code, kind="stable")
 
 
 def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float, keep: list | None = None
@@ -229,7 +376,10 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     blocks, sides, widths, heights = [], [], [], []
     chart_base = 0
     meshes, jobs = [], []
-    for blk, members in enumerate(index_groups(b.block, len(b.block_names))):
+    groups = index_groups(b.block, len(b.block_names))
+    centre = np.array([b.triangles[g, :, :2].reshape(-1, 2).mean(axis=0) if len(g) else (0.0, 0.0) for g in groups])
+    for blk in morton_order(centre.reshape(-1, 2)):  # pages of consecutive atlases are compact patches
+        members = groups[blk]
         for side in (EXTERIOR, INTERIOR):
             sel = members[(b.side[members] == side) & (b.material[members] != UNDERSIDE)]
             if len(sel) == 0:
@@ -251,7 +401,7 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
         tri_uv[sel] = uv[charted]
         tri_chart[sel] = chart_base + charts
         chart_base += int(charts.max()) + 1
-        blocks.append(blk)
+        blocks.append(int(blk))
         sides.append(side)
         widths.append(width)
         heights.append(height)
@@ -268,7 +418,7 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     chart = np.where(owner >= 0, tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
     rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, chart, widths_a, heights_a, offset, chart_base)
     return AtlasSet(texel_m, np.array(blocks, np.int32), np.array(sides, np.uint8), widths_a, heights_a, offset,
-                    tri_atlas, tri_uv, tri_chart, texel_area, owner, chart, rect, box)
+                    tri_atlas, tri_uv, tri_chart, texel_area, rect, box, TexelArrays({"owner": owner, "chart": chart}))
 
 
 def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tri_uv: np.ndarray,
@@ -312,7 +462,7 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
 
 
 def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, height: np.ndarray,
-               offset: np.ndarray, chunk: int = 4_000_000) -> np.ndarray:
+               offset: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
     """(T,) int32: a triangle whose UV triangle holds each texel centre, -1 none.
 
     Texel centres on an edge shared by two triangles go to either; both lie in one chart.

@@ -8,7 +8,7 @@ the block's footprint). Roofs go with the exterior facades; undersides
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +63,11 @@ class Buildings:
         shapely.prepare(union)
         xb, yb = np.broadcast_arrays(x, np.asarray(y, np.float64))
         return shapely.contains_xy(union, xb, yb)
+
+    def subset(self, tri: np.ndarray) -> Buildings:
+        """The triangles ``tri`` (k,) alone (blocks and footprints as they are)."""
+        return replace(self, triangles=self.triangles[tri], normals=self.normals[tri], material=self.material[tri],
+                       block=self.block[tri], side=self.side[tri])
 
     @staticmethod
     def empty() -> Buildings:

@@ -68,23 +68,35 @@ def chart_blocks(a: AtlasSet, charts: np.ndarray) -> np.ndarray:
     return np.stack([charts[k], rx[k] + BLOCK * (local % bw[k]), ry[k] + BLOCK * (local // bw[k])], axis=1)
 
 
-class FacadeTexels:
-    """A scene's facade texels as the lighting kernels read them (uploaded once)."""
+class Surfaces:
+    """A scene's triangles as the kernels read them (uploaded once): what the floor masks need."""
 
-    def __init__(self, buildings: Buildings, atlases: AtlasSet):
-        self.b, self.atlases = buildings, atlases
-        rt = self.rt = runtime()
+    def __init__(self, buildings: Buildings):
+        self.b = buildings
+        rt = runtime()
         nrm = np.zeros((max(len(buildings), 1), 4), np.float32)
         if len(buildings):
             nrm[:, :3] = buildings.normals
             nrm[:, 3] = buildings.material.astype(np.int32).view(np.float32)
         self.tri_normal = rt.to_device(nrm)  # xyz: normal, w: material (int bits)
+        self.frames = rt.to_device(surface_frames(buildings))
+
+
+class FacadeTexels:
+    """A scene's facade texels as the lighting kernels read them (uploaded once) — or those of one page
+    of its atlases (:meth:`AtlasSet.page`, with the page's triangles)."""
+
+    def __init__(self, buildings: Buildings, atlases: AtlasSet, surfaces: Surfaces | None = None):
+        self.b, self.atlases = buildings, atlases
+        rt = self.rt = runtime()
+        self.surfaces = surfaces or Surfaces(buildings)
+        self.tri_normal = self.surfaces.tri_normal
         a = atlases
         self.width, self.offset, self.chart = (rt.to_device(x) for x in (
             a.width.astype(np.int32), a.offset[:-1].astype(np.int64), a.chart.astype(np.int32)))
         self.chart_rect = rt.to_device(a.chart_rect.astype(np.int32).ravel())
         # TEXEL_ARGS of kernels/gather.cl: surfaces, their UV maps, the atlases' owners and charts
-        self.bufs = [rt.to_device(surface_frames(buildings)), rt.to_device(uv_inverse(a)), self.width, self.offset,
+        self.bufs = [self.surfaces.frames, rt.to_device(uv_inverse(a)), self.width, self.offset,
                      rt.to_device(a.owner.astype(np.int32)), self.chart, self.chart_rect]
 
     # ------------------------------------------------------------------ charts

@@ -21,7 +21,7 @@ from nightbake.core import budget
 from nightbake.core.raster import Grid
 from nightbake.core.shadows import TriangleGrid
 from nightbake.device.contract import BLOCK
-from nightbake.device.facades import FacadeTexels
+from nightbake.device.facades import Surfaces
 from nightbake.device.runtime import runtime
 
 BAND_TEXELS = 1 << 22  # fine texels per band of a whole-grid mask (bounded memory)
@@ -35,9 +35,9 @@ class FloorMasks:
 
     TILE = 128
 
-    def __init__(self, texels: FacadeTexels, tri_grid: TriangleGrid, texel: float, splat_radius: float,
+    def __init__(self, surfaces: Surfaces, tri_grid: TriangleGrid, texel: float, splat_radius: float,
                  capacity: int = 1024):
-        self.tx, self.tri_grid, self.capacity = texels, tri_grid, capacity
+        self.surf, self.tri_grid, self.capacity = surfaces, tri_grid, capacity
         self.texel = texel
         self.R = int(np.ceil(splat_radius / texel))
         budget.require(capacity * (self.TILE + 2 * self.R) ** 2, "mask texels held", f"[photons] splat_radius_m = "
@@ -56,7 +56,7 @@ class FloorMasks:
         import pyopencl.cltypes as clt
 
         n = len(corners)
-        if not len(self.tx.b):  # an empty floor: nothing is under a building
+        if not len(self.surf.b):  # an empty floor: nothing is under a building
             return np.zeros((n, side, side), np.uint8)
         rt = runtime()
         half = side * texel / 2
@@ -69,7 +69,7 @@ class FloorMasks:
         rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
                   rt.to_device(np.asarray(corners, np.int32)), np.float32(texel),
                   clt.make_float2(*origin), rt.to_device(start), rt.to_device(tri),
-                  self.tx.bufs[0], self.tx.tri_normal, mask)
+                  self.surf.frames, self.surf.tri_normal, mask)
         return rt.from_device(mask, (n, side, side), np.uint8)
 
     # ------------------------------------------------------------------ lattice tiles

@@ -171,7 +171,7 @@ def _buildings(w: _Writer, b: Baked, folder: Path, scale: float) -> list[int]:
     at = b.atlases
     textures, hdrs = {}, {}
     for a in range(at.n_atlases):
-        lux = dilate(at.image(b.facade_rgb, a), at.image(at.chart, a) >= 0)
+        lux = dilate(at.image(b.facade_rgb, a), at.atlas_texels("chart", a) >= 0)
         hdrs[a] = f"lightmaps/facade_{a}.exr"
         write_exr(folder / hdrs[a], lux, attributes={"units": "lux, linear Rec.709", "atlas": a})
         textures[a] = w.texture(encode(lux, scale), f"facade_{a}")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.core.atlas import AtlasSet
+from nightbake.core.atlas import AtlasSet, atlas_sums
 from nightbake.core.imageio import atomic_path, read_exr, write_exr, write_npz
 from nightbake.core.raster import Grid
 from nightbake.stages.trace import LampPhotons
@@ -85,11 +85,16 @@ class PhotonCache:
                 self._facades[key] = (z["index"], z["value"])
         return self._facades[key]
 
+    def facade_parts(self, scaled: list[tuple[str, float]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Entries' sparse facade maps (flat indices, float64 lux) times their scales, in the order given."""
+        return [(self.facade(k)[0], s * self.facade(k)[1].astype(np.float64)) for k, s in scaled]
+
     def facade_sum(self, scaled: list[tuple[str, float]]) -> np.ndarray:
         """(T,) float32: the sum of entries' facade maps times their scales, in the order given."""
-        idx = [np.zeros(0, np.int64)] + [self.facade(k)[0] for k, _ in scaled]
-        val = [np.zeros(0)] + [s * self.facade(k)[1].astype(np.float64) for k, s in scaled]
-        return np.bincount(np.concatenate(idx), np.concatenate(val), self.atlases.n_texels).astype(np.float32)
+        out = np.zeros(self.atlases.n_texels, np.float32)
+        for a, img in atlas_sums(self.atlases.offset, self.facade_parts(scaled)):
+            out[self.atlases.offset[a]:self.atlases.offset[a + 1]] = img
+        return out
 
     # ------------------------------------------------------------------ updates
     def insert(self, key: str, result: LampPhotons, flux_lm: float) -> None:
@@ -129,24 +134,24 @@ class PhotonCache:
         (self.dir / e.facade_file).unlink(missing_ok=True)
         self._facades.pop(key, None)
 
-    def flush(self, facade_pages: np.ndarray | None = None) -> None:
-        """Write the changed floor pages (atomically, recording their hashes) and, if given, the
-        facade pages (a flat (T,) map)."""
+    def flush(self, facade_parts: list[tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+        """Write the changed floor pages (atomically, recording their hashes) and, if given, the facade
+        pages: the sum of the sparse maps ``facade_parts`` (:meth:`facade_parts`), atlas by atlas."""
         self.dir.mkdir(parents=True, exist_ok=True)
         for p in sorted(self._dirty):
             path = self.dir / f"floor_page_{p}.exr"
             write_exr(path, self._pages[p], attributes={"units": "lux"})
             self.record.pages[str(p)] = sha256_file(path)
         self._dirty.clear()
-        if facade_pages is not None:
-            for a in range(self.atlases.n_atlases):  # an atlas no cached lamp lights has no page
-                page, path = self.atlases.image(facade_pages, a), self.dir / f"facade_{a}.exr"
+        if facade_parts is not None:
+            lit = set()
+            for a, flat in atlas_sums(self.atlases.offset, facade_parts):
+                page = flat.astype(np.float32).reshape(self.atlases.height[a], self.atlases.width[a])
                 if page.any():
-                    write_exr(path, page, attributes={"units": "lux"})
-                else:
-                    path.unlink(missing_ok=True)
-            for p in self.dir.glob("facade_*.exr"):  # atlases the geometry no longer has
-                if not p.stem[7:].isdigit() or int(p.stem[7:]) >= self.atlases.n_atlases:
+                    write_exr(self.dir / f"facade_{a}.exr", page, attributes={"units": "lux"})
+                    lit.add(f"facade_{a}")
+            for p in self.dir.glob("facade_*.exr"):  # an atlas no cached lamp lights has no page
+                if p.stem not in lit:
                     p.unlink()
 
     # ------------------------------------------------------------------ internals

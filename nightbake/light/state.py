@@ -181,7 +181,8 @@ class LightState:
         if not written:
             self._save_share(key, share)
         self._remember(key, share)
-        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats, share.window)
+        self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats, share.window,
+                                                 share.atlases(self.ws.prepared.atlases))
 
     def _save_share(self, key: str, share: Share) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -207,32 +208,48 @@ class LightState:
         image, grid = self.cache.floor(key)
         return image * np.float32(self.scale(lamp_id, self.cache.entry(key).flux_lm)), grid
 
+    def cached_scales(self, cached: list[str]) -> list[tuple[str, float]]:
+        """(key, present flux over computed flux) of cached lamps, in the order of their ids."""
+        return [(self.keys[i], self.scale(i, self.cache.entry(self.keys[i]).flux_lm)) for i in sorted(cached)]
+
     def facade_flat(self, cached: list[str]) -> np.ndarray:
         """(T,) float32 facade lux of cached lamps at their present flux (summed in lamp order)."""
-        order = sorted(cached)
-        return self.cache.facade_sum([(self.keys[i], self.scale(i, self.cache.entry(self.keys[i]).flux_lm))
-                                      for i in order])
+        return self.cache.facade_sum(self.cached_scales(cached))
 
     def improved_maps(self, lamp_ids: list[str]) -> ImprovedMaps:
         """The sum of the computed lamps' shares at their present flux, in the order of their ids: the
-        stored I when they are all the computed lamps, else summed per tile as it is read."""
+        stored I when they are all the computed lamps, else summed per tile and atlas as it is read."""
         ws = self.ws
-        computed = self.computed()
-        ids = sorted(lamp_ids)
-        facades = ImprovedMaps.facade_sum(ws.prepared.atlases, self.scaled_shares(ids))
+        atlases = ws.prepared.atlases
+        ids, computed = sorted(lamp_ids), self.computed()
+        stored = bool(ids) and set(ids) == set(computed) and self.record.key == self.improved_key(computed)
+
+        def facade(a: int) -> np.ndarray:
+            if stored:
+                return ws.load(f"I_facade_{a}")
+            shares = [(self.share(k), s) for _, k, s in self.atlas_shares(ids, a, a + 1)]
+            return ImprovedMaps.facade_sums(atlases, shares, a, a + 1)[a]
         if not ids:
-            return ImprovedMaps(ws.prepared.atlases, TiledMap(self.tiling, lambda t: None), facades, None)
-        if set(ids) == set(computed) and self.record.key == self.improved_key(computed):
+            return ImprovedMaps(atlases, TiledMap(self.tiling, lambda t: None), facade, None)
+        if stored:
             floor = ws.tiled("I_floor")
         else:
             per_tile = self.tile_shares(ids)
             floor = TiledMap(self.tiling, lambda t: self.floor_tile(per_tile, t) if t in per_tile else None)
-        return ImprovedMaps(ws.prepared.atlases, floor, facades, ws.tiled("I_coverage"))
+        return ImprovedMaps(atlases, floor, facade, ws.tiled("I_coverage"))
 
-    def scaled_shares(self, lamp_ids: list[str]) -> list[tuple[Share, float]]:
-        """The (share, present flux over computed flux) of computed lamps, in the order of their ids."""
-        return [(self.share(k), self.scale(i, self.record.entries[k].flux_lm))
-                for i, k in ((i, self.keys[i]) for i in sorted(lamp_ids))]
+    def atlas_shares(self, lamp_ids: list[str], a0: int, a1: int) -> list[tuple[str, str, float]]:
+        """The (lamp id, key, flux scale) of the given computed lamps whose share lights one of the facade
+        atlases ``a0:a1``, in the order of their ids."""
+        out = []
+        for i in sorted(lamp_ids):
+            k = self.keys[i]
+            e = self.record.entries[k]
+            if e.atlases is None:  # kept by an earlier version: read it from the share
+                e.atlases = self.share(k).atlases(self.ws.prepared.atlases)
+            if e.atlases[0] < a1 and e.atlases[1] > a0:
+                out.append((i, k, self.scale(i, e.flux_lm)))
+        return out
 
     def floor_tile(self, per_tile: dict, t: TileId) -> np.ndarray:
         """Tile ``t`` of I's floor summed from the shares :meth:`tile_shares` gives it."""
@@ -288,11 +305,11 @@ class LightState:
         wrote |= ws.update_aerial("L_remaining", aerial)
         if ws.unoccluded_facades:
             wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
-        cached = self.cached_lamps()
-        pages = K.digest([(i, self.keys[i], self.scale(i, self.cache.entry(self.keys[i]).flux_lm)) for i in sorted(cached)])
-        self.cache.flush(self.facade_flat(cached) if self.cache.record.facade_key != pages else None)
+        scales = self.cached_scales(self.cached_lamps())
+        pages = K.digest([[k, s] for k, s in scales])
+        self.cache.flush(self.cache.facade_parts(scales) if self.cache.record.facade_key != pages else None)
         self.cache.record.facade_key = pages
-        in_cache = set(cached)
+        in_cache = set(self.cached_lamps())
         m.lamps = {i: LampState("cached" if i in in_cache else "improved" if i in computed else "aerial", computed.get(i))
                    for i in lamps.ids}
         m.photons = {i: {**self.record.entries[k].stats, "flux_lm": float(lamps.flux[lamps.index_of(i)]),
@@ -319,10 +336,13 @@ class LightState:
                        for t in tiling},
                       lambda t: ws.floor_masks.coverage(tiling.tile_grid(t)) if t in per_tile
                       else np.zeros(tiling.tile_grid(t).shape, np.float32), "free share of the texel")
-        b = ws.prepared.buildings
-        for a, img in ImprovedMaps.facade_sum(atlases, self.scaled_shares(list(computed))).items():
-            ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
-                        block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
+        b, starts = ws.prepared.buildings, ws.facade_pages()
+        for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):  # page by page: a city's do not fit
+            shares = [(self.share(k), s) for _, k, s in self.atlas_shares(list(computed), a0, a1)]
+            sums = ImprovedMaps.facade_sums(atlases, shares, a0, a1)
+            for a, img in sums.items():
+                ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
+                            block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
         self.record.key = key
         ws.manifest.save()
         return True

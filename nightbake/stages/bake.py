@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from nightbake.core import budget
-from nightbake.device.contract import AERIAL_TILE as TILE, BLOCK, LANES
+from nightbake.device.contract import AERIAL_TILE as TILE
 from nightbake.device.runtime import runtime
 from nightbake.device.facades import FacadeTexels
 from nightbake.core.lamps import Lamps
@@ -123,33 +123,20 @@ def tile_lamps(lamps: Lamps, idx: np.ndarray, grid: Grid, row0: int, col0: int, 
     return start.astype(np.int32), idx[lamp[order]].astype(np.int32)
 
 
-def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, rows: np.ndarray | None = None,
-               base: np.ndarray | None = None) -> np.ndarray:
-    """(T,) float32 lux over the scene's flat atlas array: the facade twin of L, every lamp's exact
-    unoccluded illuminance E = Φ i(θ, φ) cos θ / d² at each facade texel centre within its reach.
-
-    With ``rows`` (blocks of :attr:`FacadeTexels.blocks`), only those blocks are computed, onto a copy
-    of ``base``: the same texels as a whole bake gives, bit for bit (each block sums its lamps in
-    lamp order)."""
-    blk, _, lo, hi = texels.blocks
-    out = np.zeros(texels.atlases.n_texels, np.float32) if base is None else base.copy()
+def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float) -> np.ndarray:
+    """(T,) float32 lux over the flat array of ``texels``' atlases (a scene's, or a page's): the facade twin
+    of L, every lamp's exact unoccluded illuminance E = Φ i(θ, φ) cos θ / d² at each facade texel centre
+    within its reach. Each block sums its lamps in lamp order, so a page gives the very bits of the same
+    texels of a whole bake, with any superset of the lamps that reach it."""
+    blk = texels.blocks[0]
+    out = np.zeros(texels.atlases.n_texels, np.float32)
     if not len(blk) or not len(lamps):
         return out
-    wanted = None if rows is None else np.zeros(len(blk), bool)
-    if wanted is not None:
-        wanted[rows] = True
-        out[_texel_in_blocks(texels, rows)] = 0.0
-        # only the lamps whose reach meets one of these blocks can light them
-        near = _lamps_near_boxes(lamps, lo[rows], hi[rows], r_max)
-    else:
-        near = np.arange(len(lamps))
     pairs = []
-    for i in near:
-        r = texels.lit_blocks(lamps, int(i), r_max)
-        if wanted is not None:
-            r = r[wanted[r]]
+    for i in range(len(lamps)):
+        r = texels.lit_blocks(lamps, i, r_max)
         pairs.append(np.stack([r, np.full(len(r), i)], axis=1))
-    pairs = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    pairs = np.concatenate(pairs)
     if not len(pairs):
         return out
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
@@ -166,50 +153,13 @@ def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, rows: np.ndarra
     return rt.from_device(buf, out.shape, np.float32)
 
 
-REBAKE_SHARE = 0.5  # re-bake the whole facade twin when more of it than this changed (fewer, larger launches)
-
-
-def rebake_facades_near(base: np.ndarray, lamps: Lamps, texels: FacadeTexels, points: np.ndarray,
-                        r_max: float) -> np.ndarray:
-    """The facade twin of ``lamps`` re-baked on the blocks within reach of the points (k, 2)."""
-    _, _, lo, hi = texels.blocks
-    near = np.zeros(len(lo), bool)
-    for q in points:
-        dx = np.maximum(np.maximum(lo[:, 0] - q[0], q[0] - hi[:, 0]), 0.0)
-        dy = np.maximum(np.maximum(lo[:, 1] - q[1], q[1] - hi[:, 1]), 0.0)
-        near |= dx * dx + dy * dy <= r_max**2
-    if not near.any():
-        return base.copy()
-    if near.mean() > REBAKE_SHARE:
-        return facade_map(lamps, texels, r_max)
-    return facade_map(lamps, texels, r_max, rows=np.flatnonzero(near), base=base)
-
-
-def _texel_in_blocks(texels: FacadeTexels, rows: np.ndarray) -> np.ndarray:
-    """(T,) bool: the texels of the given blocks that their chart owns."""
-    a = texels.atlases
-    blk = texels.blocks[0][rows]
-    k = np.repeat(np.arange(len(blk)), LANES)
-    x = blk[k, 1] + np.tile(np.arange(LANES) % BLOCK, len(blk))
-    y = blk[k, 2] + np.tile(np.arange(LANES) // BLOCK, len(blk))
-    at, rx, ry, rw, rh = (a.chart_rect[blk[k, 0], j].astype(np.int64) for j in range(5))
-    ok = (x < rx + rw) & (y < ry + rh)
-    t = a.offset[at[ok]] + y[ok] * a.width[at[ok]] + x[ok]
-    mine = a.chart[t] == blk[k[ok], 0]
-    out = np.zeros(a.n_texels, bool)
-    out[t[mine]] = True
-    return out
-
-
-def _lamps_near_boxes(lamps: Lamps, lo: np.ndarray, hi: np.ndarray, r_max: float) -> np.ndarray:
-    """Indices of the lamps within r_max (horizontally) of the union box of the boxes."""
-    if not len(lo):
+def lamps_near_box(lamps: Lamps, box: np.ndarray | None, r_max: float) -> np.ndarray:
+    """Indices (ascending) of the lamps within r_max (horizontally) of a box (xmin, ymin, xmax, ymax)."""
+    if box is None or not len(lamps):
         return np.zeros(0, np.int64)
     p = lamps.position
-    x0, y0 = lo[:, 0].min(), lo[:, 1].min()
-    x1, y1 = hi[:, 0].max(), hi[:, 1].max()
-    dx = np.maximum(np.maximum(x0 - p[:, 0], p[:, 0] - x1), 0.0)
-    dy = np.maximum(np.maximum(y0 - p[:, 1], p[:, 1] - y1), 0.0)
+    dx = np.maximum(np.maximum(box[0] - p[:, 0], p[:, 0] - box[2]), 0.0)
+    dy = np.maximum(np.maximum(box[1] - p[:, 1], p[:, 1] - box[3]), 0.0)
     return np.flatnonzero(dx * dx + dy * dy <= r_max**2)
 
 

@@ -21,12 +21,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from nightbake.core.atlas import AtlasSet
+from nightbake.core.atlas import AtlasSet, atlas_sums
 from nightbake.core.imageio import atomic_path
 from nightbake.core.raster import Grid
 from nightbake.store.tiles import TiledMap
@@ -68,7 +69,7 @@ def down_facade(values: np.ndarray, atlases: AtlasSet, a: int) -> np.ndarray:
     img = np.zeros((ch * f, cw * f), np.float32)
     cov = np.zeros((ch * f, cw * f), np.float32)
     img[:h, :w] = values if values.ndim == 2 else atlases.image(values, a)
-    cov[:h, :w] = atlases.image(atlases.chart, a) >= 0
+    cov[:h, :w] = atlases.atlas_texels("chart", a) >= 0
     e, c = _box(img * cov, f), _box(cov, f)
     return np.where(c > 0, e / np.maximum(c, 1e-12), 0.0).astype(np.float32)
 
@@ -119,6 +120,13 @@ class Share:
         """[column, row, width, height] of its floor map on I's lattice."""
         return [self.col, self.row, self.floor.shape[1], self.floor.shape[0]]
 
+    def atlases(self, atlases: AtlasSet) -> list[int]:
+        """[first, last + 1] of the facade atlases it lights ([0, 0]: none)."""
+        if not len(self.facade_index):
+            return [0, 0]
+        a = np.searchsorted(coarse_offsets(atlases), self.facade_index[[0, -1]], side="right") - 1
+        return [int(a[0]), int(a[1]) + 1]
+
     def save(self, path: Path) -> None:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
@@ -141,13 +149,20 @@ class ImprovedMaps:
     kept only on the tiles some computed lamp reaches (elsewhere I is zero).
     """
 
-    def __init__(self, atlases: AtlasSet, floor: TiledMap, facades: dict[int, np.ndarray],
+    def __init__(self, atlases: AtlasSet, floor: TiledMap, facade: Callable[[int], np.ndarray],
                  coverage: TiledMap | None):
-        self.atlases, self.floor, self.facades, self.coverage = atlases, floor, facades, coverage
+        """``facade``: the (h, w) improved atlas a, asked for the atlases a view sees (and kept)."""
+        self.atlases, self.floor, self.coverage = atlases, floor, coverage
+        self._facade, self._facades = facade, {}
 
     @property
     def grid(self) -> Grid:
         return self.floor.grid
+
+    def facade(self, a: int) -> np.ndarray:
+        if a not in self._facades:
+            self._facades[a] = self._facade(a)
+        return self._facades[a]
 
     @staticmethod
     def floor_tile(tile: Grid, shares: list[tuple[Share, float]]) -> np.ndarray:
@@ -165,14 +180,13 @@ class ImprovedMaps:
         return floor.astype(np.float32)
 
     @staticmethod
-    def facade_sum(atlases: AtlasSet, shares: list[tuple[Share, float]]) -> dict[int, np.ndarray]:
-        """Improved facade atlas → (h, w) float32 sum of the shares' facade values, in the order given."""
-        coff = coarse_offsets(atlases)
-        idx = np.concatenate([sh.facade_index for sh, _ in shares] + [np.zeros(0, np.int64)])
-        val = np.concatenate([scale * sh.facade_value.astype(np.float64) for sh, scale in shares] + [np.zeros(0)])
-        flat = np.bincount(idx, weights=val, minlength=int(coff[-1]))  # sums in the order given
-        return {a: flat[coff[a]:coff[a + 1]].reshape(coarse_shape(atlases, a)).astype(np.float32)
-                for a in range(atlases.n_atlases)}
+    def facade_sums(atlases: AtlasSet, shares: list[tuple[Share, float]], a0: int, a1: int) -> dict[int, np.ndarray]:
+        """Improved facade atlas a in ``a0:a1`` → (h, w) float32 sum of the shares' facade values, in the
+        order given."""
+        parts = [(sh.facade_index, scale * sh.facade_value.astype(np.float64)) for sh, scale in shares]
+        sums = dict(atlas_sums(coarse_offsets(atlases), parts, a0, a1))
+        return {a: sums[a].reshape(coarse_shape(atlases, a)).astype(np.float32) if a in sums
+                else np.zeros(coarse_shape(atlases, a), np.float32) for a in range(a0, a1)}
 
     def floor_lux(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Illuminance on the free floor at local points (piecewise constant over I's texels)."""
@@ -194,6 +208,6 @@ class ImprovedMaps:
         a, row, col = facade_coarse_index(self.atlases, tri, u, v)
         for at in np.unique(a[a >= 0]):
             sel = a == at
-            img = self.facades[int(at)]
+            img = self.facade(int(at))
             e[sel] = img[np.clip(row[sel], 0, img.shape[0] - 1), np.clip(col[sel], 0, img.shape[1] - 1)]
         return e

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core import budget, bvh as bvh_mod
-from nightbake.core.atlas import PADDING, AtlasSet, build_atlases
+from nightbake.core.atlas import PADDING, AtlasSet, TexelArrays, build_atlases
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError, NightbakeWarning
 from nightbake.core.geometry import UNDERSIDE, Buildings, load_buildings
@@ -26,7 +26,7 @@ from nightbake.core.imageio import LUMA, read_image, srgb_to_linear, write_npz
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
 
-PREPARED_VERSION = 3  # bump when prepared.npz changes shape: older folders are preprocessed again
+PREPARED_VERSION = 4  # bump when prepared.npz changes shape: older folders are preprocessed again
 MIN_TARGET_PIXELS = 16
 FAR_M = 1e5  # data farther apart than this is not one city block: say where each part lies
 
@@ -138,7 +138,7 @@ class Prepared:
                                    int(z["bvh_depth"]))
             a = AtlasSet(float(z["atlas_texel"]), z["atlas_block"], z["atlas_side"], z["atlas_width"],
                          z["atlas_height"], z["atlas_offset"], z["tri_atlas"], z["tri_uv"], z["tri_chart"],
-                         z["tri_texel_area"], z["owner"], z["chart"], z["chart_rect"], z["chart_box"])
+                         z["tri_texel_area"], z["chart_rect"], z["chart_box"], TexelArrays(path=path))
             return cls(b, tree, a)
 
 

@@ -274,7 +274,7 @@ class PhotonTracer:
                           facade_albedo=facade_albedo, roof_albedo=roof_albedo, glass_ior=glass_ior,
                           specular_depth=settings.specular_depth, diffuse_bounces=settings.diffuse_bounces)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
-        self.masks = masks if masks is not None else FloorMasks(self.texels, TriangleGrid(buildings.triangles),
+        self.masks = masks if masks is not None else FloorMasks(self.texels.surfaces, TriangleGrid(buildings.triangles),
                                                                 settings.floor_texel_m, settings.splat_radius_m)
         self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
 

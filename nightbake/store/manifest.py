@@ -173,6 +173,7 @@ class ImprovedEntry(Record):
     flux_lm: float
     stats: dict = field(default_factory=dict)
     window: list[int] | None = None  # [column, row, width, height] of its floor share on I's lattice
+    atlases: list[int] | None = None  # [first, last + 1] of the facade atlases its share lights
 
 
 @dataclass
@@ -242,17 +243,17 @@ class Manifest:
     def _section(data: dict, name: str) -> dict:
         return {k: SECTIONS[name].from_json(v) for k, v in data.get(name, {}).items()}
 
-    def to_json(self) -> dict:
-        out = {"schema": SCHEMA, "scene": self.scene, "versions": versions(), "parameters": self.parameters,
-               "inputs": self.inputs, "products": self.products, "stages": self.stages, "outputs": self.outputs,
-               "aerial": self.aerial, "cache": self.cache, "improved": self.improved, "lamps": self.lamps,
-               "photons": self.photons, "views": self.views}
-        return json.loads(json.dumps(out, default=_default))
+    def _sections(self) -> dict:
+        return {"schema": SCHEMA, "scene": self.scene, "versions": versions(), "parameters": self.parameters,
+                "inputs": self.inputs, "products": self.products, "stages": self.stages, "outputs": self.outputs,
+                "aerial": self.aerial, "cache": self.cache, "improved": self.improved, "lamps": self.lamps,
+                "photons": self.photons, "views": self.views}
 
     def save(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        with atomic_path(self.path) as tmp:
-            tmp.write_text(json.dumps(self.to_json(), indent=1) + "\n", encoding="utf-8")
+        with atomic_path(self.path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+            json.dump(self._sections(), f, indent=1, default=_default)  # streamed: a city's is large
+            f.write("\n")
 
     # ------------------------------------------------------------------ outputs
     def record_output(self, name: str, path: Path, **info: Any) -> str:
