@@ -249,7 +249,8 @@ class Workspace:
                 self.manifest.forget_output(name)
 
     def load_facades(self, prefix: str) -> np.ndarray:
-        """The flat (T,) float32 facade map saved by :meth:`save_facades`."""
+        """A facade map saved one EXR per atlas (``PREFIX_A``) as one flat (T,) float32 array (views and
+        studies: the facade stages work page by page)."""
         a = self.prepared.atlases
         out = np.zeros(a.n_texels, np.float32)
         for k, name in enumerate(self.facade_names(prefix)):
@@ -348,8 +349,9 @@ class Workspace:
                                                for k in near]])
                 atlases = range(a0, a1)
                 if all(holds(name, k, key) for k in atlases):
-                    pass
-                elif donor is not None and all(holds(donor, k, key) for k in atlases):
+                    up(1)
+                    continue
+                if donor is not None and all(holds(donor, k, key) for k in atlases):
                     for k in atlases:
                         self.adopt_exr(f"{name}_{k}", f"{folder}/facade_{k}.exr", f"{donor}_{k}", atlas=k, page=key)
                     wrote = True

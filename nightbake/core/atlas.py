@@ -27,6 +27,7 @@ from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
+CHUNK_TEXELS = 1 << 22  # texels a step of the atlas building holds temporaries for
 
 
 class TexelArrays:
@@ -415,7 +416,10 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     texel_area = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
                           texel_m**2).astype(np.float32)
     owner = _rasterise(tri_uv, tri_atlas, widths_a, heights_a, offset)
-    chart = np.where(owner >= 0, tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
+    chart = np.full(len(owner), -1, np.int32)
+    for t0 in range(0, len(owner), CHUNK_TEXELS):  # in chunks: a city has 10⁸ texels
+        o = owner[t0:t0 + CHUNK_TEXELS]
+        chart[t0:t0 + len(o)] = np.where(o >= 0, tri_chart[np.maximum(o, 0)], -1)
     rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, chart, widths_a, heights_a, offset, chart_base)
     return AtlasSet(texel_m, np.array(blocks, np.int32), np.array(sides, np.uint8), widths_a, heights_a, offset,
                     tri_atlas, tri_uv, tri_chart, texel_area, rect, box, TexelArrays({"owner": owner, "chart": chart}))
@@ -437,19 +441,20 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
     np.minimum.at(lo, tri_chart[has], b.triangles[has, :, :2].min(axis=1))
     np.maximum.at(hi, tri_chart[has], b.triangles[has, :, :2].max(axis=1))
     box[:] = np.concatenate([lo, hi], axis=1)
-    texels = np.flatnonzero(chart >= 0)
-    c = chart[texels]
-    a = np.searchsorted(offset, texels, side="right") - 1
-    local = texels - offset[a]
-    x, y = local % width[a], local // width[a]
     x0 = np.full(n_charts, np.iinfo(np.int64).max)
     y0 = np.full(n_charts, np.iinfo(np.int64).max)
     x1 = np.full(n_charts, -1)
     y1 = np.full(n_charts, -1)
-    np.minimum.at(x0, c, x)
-    np.minimum.at(y0, c, y)
-    np.maximum.at(x1, c, x)
-    np.maximum.at(y1, c, y)
+    for t0 in range(0, len(chart), CHUNK_TEXELS):  # in chunks: ~40 bytes a texel of temporaries
+        texels = t0 + np.flatnonzero(chart[t0:t0 + CHUNK_TEXELS] >= 0)
+        c = chart[texels]
+        a = np.searchsorted(offset, texels, side="right") - 1
+        local = texels - offset[a]
+        x, y = local % width[a], local // width[a]
+        np.minimum.at(x0, c, x)
+        np.minimum.at(y0, c, y)
+        np.maximum.at(x1, c, x)
+        np.maximum.at(y1, c, y)
     for k in np.flatnonzero(x1 < 0):  # a chart too small to hold a texel centre: the texel it lies in
         t = np.flatnonzero(tri_chart == k)[0]
         p = tri_uv[t].mean(axis=0)
@@ -462,7 +467,7 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
 
 
 def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, height: np.ndarray,
-               offset: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+               offset: np.ndarray, chunk: int = CHUNK_TEXELS // 4) -> np.ndarray:
     """(T,) int32: a triangle whose UV triangle holds each texel centre, -1 none.
 
     Texel centres on an edge shared by two triangles go to either; both lie in one chart.

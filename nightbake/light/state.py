@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from functools import cached_property
 
 import numpy as np
@@ -223,12 +224,12 @@ class LightState:
         atlases = ws.prepared.atlases
         ids, computed = sorted(lamp_ids), self.computed()
         stored = bool(ids) and set(ids) == set(computed) and self.record.key == self.improved_key(computed)
+        lighting = self.atlas_shares(ids)
 
         def facade(a: int) -> np.ndarray:
             if stored:
                 return ws.load(f"I_facade_{a}")
-            shares = [(self.share(k), s) for _, k, s in self.atlas_shares(ids, a, a + 1)]
-            return ImprovedMaps.facade_sums(atlases, shares, a, a + 1)[a]
+            return ImprovedMaps.facade_sums(atlases, lighting(a, a + 1), a, a + 1)[a]
         if not ids:
             return ImprovedMaps(atlases, TiledMap(self.tiling, lambda t: None), facade, None)
         if stored:
@@ -238,18 +239,23 @@ class LightState:
             floor = TiledMap(self.tiling, lambda t: self.floor_tile(per_tile, t) if t in per_tile else None)
         return ImprovedMaps(atlases, floor, facade, ws.tiled("I_coverage"))
 
-    def atlas_shares(self, lamp_ids: list[str], a0: int, a1: int) -> list[tuple[str, str, float]]:
-        """The (lamp id, key, flux scale) of the given computed lamps whose share lights one of the facade
-        atlases ``a0:a1``, in the order of their ids."""
-        out = []
+    def atlas_shares(self, lamp_ids: list[str]) -> Callable[[int, int], list[tuple[Share, float]]]:
+        """For the given computed lamps, a function of an atlas range ``a0, a1`` that gives the (share, flux
+        scale) of those whose share lights one of its facade atlases, in the order of their ids."""
+        rows, spans = [], []
         for i in sorted(lamp_ids):
             k = self.keys[i]
             e = self.record.entries[k]
             if e.atlases is None:  # kept by an earlier version: read it from the share
                 e.atlases = self.share(k).atlases(self.ws.prepared.atlases)
-            if e.atlases[0] < a1 and e.atlases[1] > a0:
-                out.append((i, k, self.scale(i, e.flux_lm)))
-        return out
+            rows.append((k, self.scale(i, e.flux_lm)))
+            spans.append(e.atlases)
+        spans = np.array(spans, np.int64).reshape(-1, 2)
+
+        def lighting(a0: int, a1: int) -> list[tuple[Share, float]]:
+            return [(self.share(rows[j][0]), rows[j][1])
+                    for j in np.flatnonzero((spans[:, 0] < a1) & (spans[:, 1] > a0))]
+        return lighting
 
     def floor_tile(self, per_tile: dict, t: TileId) -> np.ndarray:
         """Tile ``t`` of I's floor summed from the shares :meth:`tile_shares` gives it."""
@@ -336,11 +342,9 @@ class LightState:
                        for t in tiling},
                       lambda t: ws.floor_masks.coverage(tiling.tile_grid(t)) if t in per_tile
                       else np.zeros(tiling.tile_grid(t).shape, np.float32), "free share of the texel")
-        b, starts = ws.prepared.buildings, ws.facade_pages()
+        b, starts, lighting = ws.prepared.buildings, ws.facade_pages(), self.atlas_shares(list(computed))
         for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):  # page by page: a city's do not fit
-            shares = [(self.share(k), s) for _, k, s in self.atlas_shares(list(computed), a0, a1)]
-            sums = ImprovedMaps.facade_sums(atlases, shares, a0, a1)
-            for a, img in sums.items():
+            for a, img in ImprovedMaps.facade_sums(atlases, lighting(a0, a1), a0, a1).items():
                 ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
                             block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
         self.record.key = key
