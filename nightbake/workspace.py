@@ -37,7 +37,7 @@ from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
     "lamps": ("domain_key", "light", "tints"),
-    "prepared": ("device", "surfaces", "facade_texels", "floor_masks", "has_glass", "light"),
+    "prepared": ("device", "surfaces", "floor_masks", "has_glass", "light"),
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
 }
@@ -147,12 +147,6 @@ class Workspace:
     @cached_property
     def surfaces(self) -> Surfaces:
         return Surfaces(self.prepared.buildings)
-
-    @cached_property
-    def facade_texels(self) -> FacadeTexels:
-        """The facade texels of the whole city on the device (for tracing; the facade bake and improve go
-        page by page)."""
-        return FacadeTexels(self.prepared.buildings, self.prepared.atlases, self.surfaces)
 
     @cached_property
     def floor_masks(self):

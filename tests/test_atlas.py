@@ -50,7 +50,7 @@ def test_a_page_is_its_atlases_alone(city):
         page = at.page(int(a0), int(a1))
         p = page.atlases
         c0, c1 = at.chart_range(int(a0), int(a1))
-        assert page.texel0 == at.offset[a0] and p.n_texels == at.offset[a1] - at.offset[a0]
+        assert page.offset[0] == at.offset[a0] and p.n_texels == at.offset[a1] - at.offset[a0]
         np.testing.assert_array_equal(p.chart_rect[:, 1:], at.chart_rect[c0:c1, 1:])
         np.testing.assert_array_equal(p.chart_rect[:, 0] + a0, at.chart_rect[c0:c1, 0])
         owner, chart = at.owner[at.offset[a0]:at.offset[a1]], at.chart[at.offset[a0]:at.offset[a1]]
@@ -60,10 +60,29 @@ def test_a_page_is_its_atlases_alone(city):
         assert np.all(at.tri_atlas[page.triangles] - a0 == p.tri_atlas)
         for k in range(a1 - a0):
             flat = np.arange(p.n_texels, dtype=np.float32)
-            np.testing.assert_array_equal(p.image(flat, k), at.image(np.r_[np.zeros(page.texel0), flat], a0 + k))
+            np.testing.assert_array_equal(p.image(flat, k), at.image(np.r_[np.zeros(page.offset[0]), flat], a0 + k))
         seen.append(page.triangles)
     lit = np.flatnonzero(at.tri_atlas >= 0)
     np.testing.assert_array_equal(np.sort(np.concatenate(seen)), lit)  # every charted triangle in one page
+
+
+def test_any_atlases_selected_are_their_atlases_alone(city):
+    """A selection of atlases that are not consecutive: owners, charts and texels renumbered, and its flat
+    texel indices mapped back to the whole set's."""
+    b, at = city
+    pick = np.array([1, 4, 5, 9, at.n_atlases - 1])
+    sel = at.select(pick)
+    p = sel.atlases
+    assert p.n_atlases == len(pick) and p.n_charts == len(sel.charts)
+    np.testing.assert_array_equal(at.chart_rect[sel.charts, 1:], p.chart_rect[:, 1:])
+    np.testing.assert_array_equal(pick[p.chart_rect[:, 0]], at.chart_rect[sel.charts, 0])
+    for k, a in enumerate(pick):
+        own, ch = p.atlas_texels("owner", k), p.atlas_texels("chart", k)
+        np.testing.assert_array_equal(np.where(own >= 0, sel.triangles[own], -1), at.atlas_texels("owner", a))
+        np.testing.assert_array_equal(np.where(ch >= 0, sel.charts[ch], -1), at.atlas_texels("chart", a))
+    idx = np.flatnonzero(p.owner >= 0)
+    np.testing.assert_array_equal(at.owner[sel.flat(idx)], sel.triangles[p.owner[idx]])
+    np.testing.assert_array_equal(sel.charts[p.tri_chart], at.tri_chart[sel.triangles])
 
 
 def test_consecutive_atlases_are_compact_patches(city):

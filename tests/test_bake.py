@@ -85,6 +85,13 @@ def test_facade_factor():
 
 # ----------------------------------------------------------------------------- the facade twin of L
 
+def whole_texels(ws):
+    """Every facade texel of the scene on the device (the stages go page by page)."""
+    from nightbake.device.facades import FacadeTexels
+
+    return FacadeTexels(ws.prepared.buildings, ws.prepared.atlases)
+
+
 def facade_workspace(tmp_path, lamps, extra=""):
     from nightbake import pipeline
     from nightbake.config import load_scene
@@ -125,7 +132,7 @@ def test_facade_twin_is_pushed_and_pulled(tmp_path):
     ws.light.ensure_traced(["A"])
     rest = ws.lamps.subset([1, 2])
     np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"),
-                                  facade_map(rest, ws.facade_texels, ws.scene.aerial.r_max_m))
+                                  facade_map(rest, whole_texels(ws), ws.scene.aerial.r_max_m))
     # compose reads the untraced lamps' facade light from it, not from the paper's dimming of L
     light = ws.aerial_lighting()
     assert light.facades is not None
@@ -142,7 +149,7 @@ def test_the_charts_a_lamp_reaches_are_every_chart_within_its_reach(tmp_path, mo
 
     monkeypatch.setattr(facades, "CHART_CELL_M", 3.0)
     ws = facade_workspace(tmp_path, LAMPS)
-    texels = ws.facade_texels
+    texels = whole_texels(ws)
     bb = ws.prepared.atlases.chart_box
     rng = np.random.default_rng(4)
     for xy in [*rng.uniform(-40, 40, (60, 2)), np.array([500.0, -700.0])]:
@@ -150,7 +157,7 @@ def test_the_charts_a_lamp_reaches_are_every_chart_within_its_reach(tmp_path, mo
             dx = np.maximum(np.maximum(bb[:, 0] - xy[0], xy[0] - bb[:, 2]), 0.0)
             dy = np.maximum(np.maximum(bb[:, 1] - xy[1], xy[1] - bb[:, 3]), 0.0)
             np.testing.assert_array_equal(texels.charts_in_reach(xy, r), np.flatnonzero(dx * dx + dy * dy <= r * r))
-    assert len(texels.charts_in_reach(np.zeros(2), 30.0)) == len(bb) and texels._chart_grid[3] > 3
+    assert len(texels.charts_in_reach(np.zeros(2), 30.0)) == len(bb) and texels.chart_grid._grid[3] > 3
 
 
 def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
@@ -172,7 +179,7 @@ def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
     pipeline.run_bake(ws)
     starts = ws.facade_pages()
     assert len(starts) > 5 and np.diff(starts).max() > 1  # pages, some of several atlases
-    whole = facade_map(ws.lamps, ws.facade_texels, 18.0)
+    whole = facade_map(ws.lamps, whole_texels(ws), 18.0)
     assert whole.any()
     np.testing.assert_array_equal(ws.load_facades("L_facade"), whole)
 
@@ -180,7 +187,7 @@ def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
     lamps[0]["x"] += 3.0
     ws = pipeline.Workspace(load_scene(write_scene(tmp_path / "s", lamps, boxes=boxes, extra=extra)), tmp_path / "out")
     pipeline.run_bake(ws)
-    np.testing.assert_array_equal(ws.load_facades("L_facade"), facade_map(ws.lamps, ws.facade_texels, 18.0))
+    np.testing.assert_array_equal(ws.load_facades("L_facade"), facade_map(ws.lamps, whole_texels(ws), 18.0))
     after = {n: r.info["page"] for n, r in ws.manifest.outputs.items() if n.startswith("L_facade_")}
     moved = ws.lamps.position[0, :2]
     a = ws.prepared.atlases
@@ -194,7 +201,7 @@ def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
 
     ws.light.ensure_traced(["P5"])
     rest = ws.lamps.subset([k for k in range(8) if k != 5])
-    np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"), facade_map(rest, ws.facade_texels, 18.0))
+    np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"), facade_map(rest, whole_texels(ws), 18.0))
     linked = [k for k in range(a.n_atlases) if (ws.out / f"aerial_facades/facade_{k}.exr").is_file()
               and (ws.out / f"aerial_facades/facade_{k}.exr").stat().st_ino
               == (ws.out / f"aerial_facades_remaining/facade_{k}.exr").stat().st_ino]

@@ -179,10 +179,15 @@ def test_glass_reflects_with_the_fresnel_fraction(tmp_path, deg):
 
 
 def test_maps_are_bit_identical_however_the_work_is_split(tmp_path, monkeypatch):
-    boxes = [(5, -5, 15, 5, 12)]
-    lamps = [dict(id=f"L{i}", x=float(i * 7 - 10), y=float(i % 3), z=8.0, flux_lm=9000.0, profile="cosine:2")
+    """In any order, in groups or one lamp at a time (each group reads only the atlases within its reach),
+    in any chunks of photons: the same bits."""
+    boxes = [(5, -5, 15, 5, 12), (-45, -5, -35, 5, 9), (40, -5, 50, 5, 15)]
+    lamps = [dict(id=f"L{i}", x=float(i * 16 - 22), y=float(i % 3), z=8.0, flux_lm=9000.0, profile="cosine:2")
              for i in range(4)]
-    ws = workspace(tmp_path, lamps, boxes=boxes, names=["b/0"], photons={"per_lamp": 30000})
+    ws = workspace(tmp_path, lamps, boxes=boxes, names=["b/0", "c/0", "d/0"], extra="[aerial]\nr_max_m = 25.0\n",
+                   photons={"per_lamp": 30000, "diffuse_bounces": 1})
+    reach = [ws.light.tracer.neighbourhood(ws.lamps.subset(k)).sel.index.tolist() for k in ([0], [3], [0, 1, 2, 3])]
+    assert reach[0] != reach[1] and len(reach[2]) == 3
 
     def run(order, together=True):
         sub = ws.lamps.subset(order)
@@ -200,7 +205,9 @@ def test_maps_are_bit_identical_however_the_work_is_split(tmp_path, monkeypatch)
             assert np.array_equal(fl, other[k][0])
             assert np.array_equal(fi, other[k][1]) and np.array_equal(fv, other[k][2])
             assert st == other[k][3]
-    ws2 = workspace(tmp_path / "seed", lamps, boxes=boxes, names=["b/0"], photons={"per_lamp": 30000, "seed": 2})
+    assert sum(len(v[1]) for v in base.values()) > 0  # photons landed on the facades
+    ws2 = workspace(tmp_path / "seed", lamps, boxes=boxes, names=["b/0", "c/0", "d/0"],
+                    extra="[aerial]\nr_max_m = 25.0\n", photons={"per_lamp": 30000, "diffuse_bounces": 1, "seed": 2})
     r2 = next(ws2.light.tracer.trace(ws2.lamps.subset([0])))
     assert not np.array_equal(r2.floor, base["L0"][0])
     assert abs(r2.stats["floor"] / base["L0"][3]["floor"] - 1) < 0.02  # same light, other noise

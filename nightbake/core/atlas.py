@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -118,8 +119,7 @@ class AtlasSet:
 
     def chart_range(self, a0: int, a1: int) -> tuple[int, int]:
         """The charts of atlases ``a0:a1``: consecutive, as charts are numbered in atlas order."""
-        c0, c1 = (int(np.searchsorted(self.chart_rect[:, 0], a, side="left")) for a in (a0, a1))
-        return c0, c1
+        return int(self._atlas_charts[a0]), int(self._atlas_charts[a1])
 
     def page_box(self, a0: int, a1: int) -> np.ndarray | None:
         """(4,) xmin, ymin, xmax, ymax (m) of the triangles of atlases ``a0:a1``; None without any."""
@@ -128,23 +128,57 @@ class AtlasSet:
         bb = bb[np.isfinite(bb).all(axis=1)]
         return None if not len(bb) else np.r_[bb[:, :2].min(axis=0), bb[:, 2:].max(axis=0)].astype(np.float64)
 
-    def page(self, a0: int, a1: int) -> AtlasPage:
-        """Atlases ``a0:a1`` as an atlas set of their own (local atlas, chart, triangle and texel indices),
-        their texels read from the file."""
-        tri = np.flatnonzero((self.tri_atlas >= a0) & (self.tri_atlas < a1))
-        c0, c1 = self.chart_range(a0, a1)
-        t0, t1 = int(self.offset[a0]), int(self.offset[a1])
-        owner, chart = (self.texels.range(k, t0, t1) for k in TEXEL_ARRAYS)
-        rect = self.chart_rect[c0:c1].copy()
-        rect[:, 0] -= a0
-        tc = self.tri_chart[tri]
-        local = AtlasSet(self.texel_m, self.block[a0:a1], self.side[a0:a1], self.width[a0:a1], self.height[a0:a1],
-                         self.offset[a0:a1 + 1] - t0, (self.tri_atlas[tri] - a0).astype(np.int32), self.tri_uv[tri],
-                         np.where(tc >= 0, tc - c0, -1).astype(np.int32), self.tri_texel_area[tri], rect,
-                         self.chart_box[c0:c1],
+    def page(self, a0: int, a1: int) -> AtlasSelection:
+        """Atlases ``a0:a1`` as an atlas set of their own (:meth:`select`)."""
+        return self.select(np.arange(a0, a1))
+
+    def select(self, atlases: np.ndarray) -> AtlasSelection:
+        """Some atlases (ascending indices) as an atlas set of their own: local atlas, chart, triangle and
+        texel indices, in the order of the whole set's; their texels read from the file, run by run."""
+        atl = np.asarray(atlases, np.int64)
+        t_start, tri_order = self._atlas_triangles
+        c_start = self._atlas_charts
+        tri = np.sort(tri_order[np.concatenate([np.arange(t_start[a], t_start[a + 1]) for a in atl]
+                                               + [np.zeros(0, np.int64)])])
+        n_charts = c_start[atl + 1] - c_start[atl]
+        base = np.concatenate([[0], np.cumsum(n_charts)])  # each atlas's first local chart
+        charts = np.repeat(c_start[atl] - base[:-1], n_charts) + np.arange(base[-1])
+        local_atlas = np.full(self.n_atlases, -1, np.int64)
+        local_atlas[atl] = np.arange(len(atl))
+        sizes = (self.offset[atl + 1] - self.offset[atl]).astype(np.int64)
+        # texels of consecutive atlases in one read each
+        runs = np.flatnonzero(np.r_[True, np.diff(atl) != 1]) if len(atl) else np.zeros(0, np.int64)
+        stops = np.r_[runs[1:], len(atl)]
+        owner, chart = ([self.texels.range(k, int(self.offset[atl[r0]]), int(self.offset[atl[r1 - 1] + 1]))
+                         for r0, r1 in zip(runs, stops)] for k in TEXEL_ARRAYS)
+        owner = np.concatenate(owner + [np.zeros(0, np.int32)])
+        chart = np.concatenate(chart + [np.zeros(0, np.int32)]).astype(np.int64)
+        shift = np.repeat(c_start[atl] - base[:-1], sizes)  # global chart → local, texel by texel
+        rect = self.chart_rect[charts].copy()
+        rect[:, 0] = local_atlas[rect[:, 0]]
+        tc = self.tri_chart[tri].astype(np.int64)
+        tc_shift = (c_start[self.tri_atlas[tri]] - base[local_atlas[self.tri_atlas[tri]]])
+        local = AtlasSet(self.texel_m, self.block[atl], self.side[atl], self.width[atl], self.height[atl],
+                         np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+                         local_atlas[self.tri_atlas[tri]].astype(np.int32), self.tri_uv[tri],
+                         np.where(tc >= 0, tc - tc_shift, -1).astype(np.int32), self.tri_texel_area[tri], rect,
+                         self.chart_box[charts],
                          TexelArrays({"owner": np.where(owner >= 0, np.searchsorted(tri, owner), -1).astype(np.int32),
-                                      "chart": np.where(chart >= 0, chart - c0, -1).astype(np.int32)}))
-        return AtlasPage(a0, t0, tri, local)
+                                      "chart": np.where(chart >= 0, chart - shift, -1).astype(np.int32)}))
+        return AtlasSelection(atl, tri, charts, self.offset[atl].astype(np.int64), local)
+
+    @cached_property
+    def _atlas_triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR of the triangles of each atlas: (A + 1,) starts into (n,) triangle indices."""
+        tri = np.flatnonzero(self.tri_atlas >= 0)
+        tri = tri[np.argsort(self.tri_atlas[tri], kind="stable")]
+        start = np.concatenate([[0], np.cumsum(np.bincount(self.tri_atlas[tri], minlength=self.n_atlases))])
+        return start.astype(np.int64), tri
+
+    @cached_property
+    def _atlas_charts(self) -> np.ndarray:
+        """(A + 1,) first chart of each atlas (charts are numbered in atlas order)."""
+        return np.searchsorted(self.chart_rect[:, 0], np.arange(self.n_atlases + 1), side="left").astype(np.int64)
 
     def atlas_texels(self, name: str, a: int) -> np.ndarray:
         """(height, width) of a per-texel array (``owner``, ``chart``) over atlas ``a`` alone."""
@@ -209,13 +243,20 @@ class AtlasSet:
 
 
 @dataclass(frozen=True)
-class AtlasPage:
-    """A page of an atlas set: its atlases as a set of their own."""
+class AtlasSelection:
+    """Some atlases of a set as a set of their own (:meth:`AtlasSet.select`)."""
 
-    first: int              # its first atlas in the whole set
-    texel0: int             # its first texel in the whole set's flat array
+    index: np.ndarray       # (k,) int64 the whole set's index of each of its atlases (ascending)
     triangles: np.ndarray   # (n,) int64 the whole set's index of each of its triangles (ascending)
+    charts: np.ndarray      # (c,) int64 the whole set's index of each of its charts (ascending)
+    offset: np.ndarray      # (k,) int64 where each of its atlases starts in the whole set's flat array
     atlases: AtlasSet       # its atlases, charts, triangles and texels, numbered from 0
+
+    def flat(self, idx: np.ndarray) -> np.ndarray:
+        """The whole set's flat texel indices of its flat texel indices ``idx`` (order kept)."""
+        idx = np.asarray(idx, np.int64)
+        a = np.searchsorted(self.atlases.offset, idx, side="right") - 1
+        return self.offset[a] + idx - self.atlases.offset[a]
 
 
 def atlas_sums(offset: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]], a0: int = 0,

@@ -82,29 +82,17 @@ class Surfaces:
         self.frames = rt.to_device(surface_frames(buildings))
 
 
-class FacadeTexels:
-    """A scene's facade texels as the lighting kernels read them (uploaded once) — or those of one page
-    of its atlases (:meth:`AtlasSet.page`, with the page's triangles)."""
+class ChartGrid:
+    """The charts of an atlas set binned on a grid of cells (host only): the charts near a point."""
 
-    def __init__(self, buildings: Buildings, atlases: AtlasSet, surfaces: Surfaces | None = None):
-        self.b, self.atlases = buildings, atlases
-        rt = self.rt = runtime()
-        self.surfaces = surfaces or Surfaces(buildings)
-        self.tri_normal = self.surfaces.tri_normal
-        a = atlases
-        self.width, self.offset, self.chart = (rt.to_device(x) for x in (
-            a.width.astype(np.int32), a.offset[:-1].astype(np.int64), a.chart.astype(np.int32)))
-        self.chart_rect = rt.to_device(a.chart_rect.astype(np.int32).ravel())
-        # TEXEL_ARGS of kernels/gather.cl: surfaces, their UV maps, the atlases' owners and charts
-        self.bufs = [self.surfaces.frames, rt.to_device(uv_inverse(a)), self.width, self.offset,
-                     rt.to_device(a.owner.astype(np.int32)), self.chart, self.chart_rect]
+    def __init__(self, atlases: AtlasSet):
+        self.atlases = atlases
 
-    # ------------------------------------------------------------------ charts
     def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
         """Indices (ascending) of the charts whose triangles come within r_max of a point (horizontally):
         the charts of the grid cells the reach overlaps, then their boxes tested exactly."""
         bb = self.atlases.chart_box
-        cell, x0, y0, cols, rows, start, charts = self._chart_grid
+        cell, x0, y0, cols, rows, start, charts = self._grid
         if not len(charts):
             return np.zeros(0, np.int64)
         c0, c1 = (int(np.clip(np.floor((xy[0] + s * r_max - x0) / cell), 0, cols - 1)) for s in (-1, 1))
@@ -117,7 +105,7 @@ class FacadeTexels:
         return cand[dx * dx + dy * dy <= r_max**2]
 
     @cached_property
-    def _chart_grid(self) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
+    def _grid(self) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
         """The charts binned by the cells of a square grid their boxes overlap: cell side (m), corner x,
         y, columns, rows, CSR starts (cells + 1,) and chart indices — a city's lamps each look at a few
         cells instead of every chart."""
@@ -138,6 +126,28 @@ class FacadeTexels:
         order = np.argsort(cell_id, kind="stable")
         start = np.concatenate([[0], np.cumsum(np.bincount(cell_id, minlength=cols * rows))]).astype(np.int64)
         return cell, x0, y0, cols, rows, start, ok[k[order]]
+
+
+class FacadeTexels:
+    """A scene's facade texels as the lighting kernels read them (uploaded once) — or those of one page
+    of its atlases (:meth:`AtlasSet.page`, with the page's triangles)."""
+
+    def __init__(self, buildings: Buildings, atlases: AtlasSet, surfaces: Surfaces | None = None):
+        self.b, self.atlases, self.chart_grid = buildings, atlases, ChartGrid(atlases)
+        rt = self.rt = runtime()
+        self.surfaces = surfaces or Surfaces(buildings)
+        self.tri_normal = self.surfaces.tri_normal
+        a = atlases
+        self.width, self.offset, self.chart = (rt.to_device(x) for x in (
+            a.width.astype(np.int32), a.offset[:-1].astype(np.int64), a.chart.astype(np.int32)))
+        self.chart_rect = rt.to_device(a.chart_rect.astype(np.int32).ravel())
+        # TEXEL_ARGS of kernels/gather.cl: surfaces, their UV maps, the atlases' owners and charts
+        self.bufs = [self.surfaces.frames, rt.to_device(uv_inverse(a)), self.width, self.offset,
+                     rt.to_device(a.owner.astype(np.int32)), self.chart, self.chart_rect]
+
+    # ------------------------------------------------------------------ charts
+    def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
+        return self.chart_grid.charts_in_reach(xy, r_max)
 
     def facing_charts(self, xyz: np.ndarray, charts: np.ndarray) -> np.ndarray:
         """Those of ``charts`` with a triangle whose front the point sees (the others get no direct light)."""

@@ -79,7 +79,7 @@ class LightState:
         if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
             albedo = (np.ascontiguousarray(m.floor_image.whole() @ LUMA.astype(np.float32)), m.floor_image.grid)
         return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, albedo, m.floor_albedo, m.facade_albedo,
-                            m.roof_albedo, m.glass_ior, ws.facade_texels, ws.floor_masks)
+                            m.roof_albedo, m.glass_ior, ws.surfaces, ws.floor_masks)
 
     def ensure_traced(self, lamp_ids: list[str]) -> dict:
         """Make sure the lamps are computed and in the cache: trace the misses (each keeps its share of I,

@@ -27,9 +27,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from nightbake.core import budget
-from nightbake.core.atlas import AtlasSet
+from nightbake.core.atlas import AtlasSelection, AtlasSet
 from nightbake.device.runtime import Deferred, runtime
-from nightbake.device.facades import FacadeTexels
+from nightbake.device.facades import ChartGrid, FacadeTexels, Surfaces
 from nightbake.device.floor import FloorMasks
 from nightbake.config import PhotonsTable
 from nightbake.core.geometry import GLASS, Buildings
@@ -156,6 +156,15 @@ def gather_pattern(n: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Neighbourhood:
+    """The facade atlases within reach of a group of lamps (:meth:`PhotonTracer.neighbourhood`)."""
+
+    sel: AtlasSelection   # the atlases, numbered from 0 (their flat indices map back with ``sel.flat``)
+    texels: FacadeTexels  # their texels on the device
+    splat: list           # the splat kernel's buffers: by the scene's triangles, then the atlases'
+
+
+@dataclass(frozen=True)
 class FacadeLayout:
     """Where a group of lamps keeps its facade maps: for lamp i, the texel rectangles of the charts
     in its reach, one after another (``chart_local[i, c]``: start of chart c's rectangle, -1 when
@@ -174,9 +183,8 @@ class FacadeLayout:
         return self.chart_local.shape[1]
 
     @classmethod
-    def of(cls, tracer: PhotonTracer, lamps: Lamps) -> FacadeLayout:
-        """The charts in each lamp's reach (photons may land on any of them: bounces, glass)."""
-        tx, r_max = tracer.texels, tracer.s.r_max_m
+    def of(cls, tx: FacadeTexels, lamps: Lamps, r_max: float) -> FacadeLayout:
+        """The charts (of ``tx``) in each lamp's reach (photons may land on any of them: bounces, glass)."""
         rects = tx.atlases.chart_rect
         nl = len(lamps)
         local = np.full((nl, max(len(rects), 1)), -1, np.int64)
@@ -244,26 +252,18 @@ class PhotonTracer:
     def __init__(self, buildings: Buildings, atlases: AtlasSet, device, settings: TraceSettings,
                  albedo: tuple[np.ndarray, Grid] | None = None, floor_albedo: float = 0.2,
                  facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5,
-                 texels: FacadeTexels | None = None, masks: FloorMasks | None = None):
+                 surfaces: Surfaces | None = None, masks: FloorMasks | None = None):
         self.b, self.atlases, self.dev, self.s = buildings, atlases, device, settings
         self.rt = runtime()
         rt = self.rt
-        self.texels = texels if texels is not None else FacadeTexels(buildings, atlases)
-        self.tri_normal = self.texels.tri_normal
-        a = atlases
-        width, offset, chart = self.texels.width, self.texels.offset, self.texels.chart
-        # the facade splat's normalisers, once per scene (chart-aware kernel sums)
+        self.surfaces = surfaces if surfaces is not None else Surfaces(buildings)
+        self.tri_normal = self.surfaces.tri_normal
+        self.chart_grid = ChartGrid(atlases)
         r_t = settings.splat_radius_m / settings.facade_texel_m
         self.facade_kernel = (math.ceil(r_t), 1.0 / r_t**2)
-        norm = rt.empty((max(a.n_texels, 1),), np.float32)
-        if a.n_texels:
-            texel_atlas = np.repeat(np.arange(a.n_atlases, dtype=np.int32), np.diff(a.offset))
-            rt.launch(rt.kernel("photons", "facade_normaliser"), (a.n_texels,), np.int64(a.n_texels), rt.to_device(texel_atlas), width,
-                rt.to_device(a.height.astype(np.int32)), offset, chart, np.int32(self.facade_kernel[0]),
-                np.float32(self.facade_kernel[1]), norm)
-        self.atlas_bufs = [rt.to_device(a.tri_uv.astype(np.float32).ravel()), rt.to_device(a.tri_chart.astype(np.int32)),
-                           rt.to_device(a.tri_texel_area.astype(np.float32)), width, offset, chart,
-                           self.texels.chart_rect, norm]
+        # the splat reads these by the triangle a photon hit, anywhere in the scene
+        self.tri_uv = rt.to_device(atlases.tri_uv.astype(np.float32).ravel())
+        self.tri_texel_area = rt.to_device(atlases.tri_texel_area.astype(np.float32))
         self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
         self.edge_pattern = rt.to_device(gather_pattern(max(settings.gather_edge, 1)))
         img, g = albedo if albedo is not None else (np.zeros(1), Grid(0.0, 0.0, 1.0, 0, 0))  # none: floor_albedo
@@ -274,7 +274,7 @@ class PhotonTracer:
                           facade_albedo=facade_albedo, roof_albedo=roof_albedo, glass_ior=glass_ior,
                           specular_depth=settings.specular_depth, diffuse_bounces=settings.diffuse_bounces)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
-        self.masks = masks if masks is not None else FloorMasks(self.texels.surfaces, TriangleGrid(buildings.triangles),
+        self.masks = masks if masks is not None else FloorMasks(self.surfaces, TriangleGrid(buildings.triangles),
                                                                 settings.floor_texel_m, settings.splat_radius_m)
         self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
 
@@ -284,6 +284,31 @@ class PhotonTracer:
 
     def describe(self) -> str:
         return self.s.describe(self.has_glass)
+
+    def neighbourhood(self, lamps: Lamps) -> Neighbourhood:
+        """The facade atlases within reach of the lamps, on the device: all that their gather and their
+        photons' splat read (a photon landing beyond its lamp's reach is not kept)."""
+        rt, a = self.rt, self.atlases
+        charts = [self.chart_grid.charts_in_reach(q[:2], self.s.r_max_m) for q in lamps.position]
+        sel = a.select(np.unique(a.chart_rect[np.concatenate(charts + [np.zeros(0, np.int64)]), 0]))
+        local = sel.atlases
+        tx = FacadeTexels(self.b.subset(sel.triangles), local)
+        budget.require(local.n_texels, "facade texels within reach", f"{len(lamps)} lamps at a time with [aerial] "
+                       f"r_max_m = {self.s.r_max_m:g} and [photons] facade_texel_m = {self.s.facade_texel_m:g}",
+                       budget.BYTES_PER_ATLAS_TEXEL, "lower [aerial] r_max_m or raise [photons] facade_texel_m")
+        if not self.traces_photons:
+            return Neighbourhood(sel, tx, [])
+        # the facade splat's normalisers (chart-aware kernel sums; each depends on its own atlas only)
+        norm = rt.empty((max(local.n_texels, 1),), np.float32)
+        if local.n_texels:
+            texel_atlas = np.repeat(np.arange(local.n_atlases, dtype=np.int32), np.diff(local.offset))
+            rt.launch(rt.kernel("photons", "facade_normaliser"), (local.n_texels,), np.int64(local.n_texels),
+                      rt.to_device(texel_atlas), tx.width, rt.to_device(local.height.astype(np.int32)), tx.offset,
+                      tx.chart, np.int32(self.facade_kernel[0]), np.float32(self.facade_kernel[1]), norm)
+        tri_chart = np.full(max(len(self.b), 1), -1, np.int32)  # the scene's triangles → charts near the lamps
+        tri_chart[sel.triangles] = local.tri_chart
+        return Neighbourhood(sel, tx, [self.tri_uv, rt.to_device(tri_chart), self.tri_texel_area, tx.width, tx.offset,
+                                       tx.chart, tx.chart_rect, norm])
 
     # ------------------------------------------------------------------ per-lamp setup
     @staticmethod
@@ -333,10 +358,9 @@ class PhotonTracer:
         """Refuse a trace whose slots cannot be held or indexed, or whose rays would take days."""
         s, side = self.s, self.s.slot_side
         photons = s.photons * (1 + s.diffuse_bounces) if self.traces_photons else 0
-        facades = group * self.atlases.n_texels * 12 if self.traces_photons else 0  # sums (int64) and maps
         budget.require(group * side**2, "floor-slot texels", f"[photons] floor_texel_m = {s.floor_texel_m:g} "
                        f"(slots of {side}² texels to reach [aerial] r_max_m = {s.r_max_m:g}, {group} lamps at a time)",
-                       budget.BYTES_PER_SLOT_TEXEL + facades / max(group * side**2, 1),
+                       budget.BYTES_PER_SLOT_TEXEL,
                        "raise [photons] floor_texel_m or lower [aerial] r_max_m")
         budget.require(n_lamps * (photons + side**2 * (s.gather_samples + s.gather_edge)), "rays",
                        f"[photons] per_lamp = {s.photons} and the slots of {side}² texels for {n_lamps} lamps", 0,
@@ -348,14 +372,17 @@ class PhotonTracer:
         s = self.s
         origin = s.slot_origin(lamps.position[:, :2])
         slot_idx = np.rint(origin / s.floor_texel_m).astype(np.int64)
-        gather = (self._gather_floor(lamps, slot_idx), self._gather_facade(lamps)) if s.direct == "gather" else None
+        near = self.neighbourhood(lamps)
+        gather = (self._gather_floor(lamps, slot_idx), self._gather_facade(lamps, near.texels)) \
+            if s.direct == "gather" else None
         photons = None
         if self.traces_photons:
-            layout = FacadeLayout.of(self, lamps)
-            photons = (layout, *self._photons(lamps, slot_idx, layout, store_direct=s.direct == "photons"))
-        return lamps, origin, gather, photons
+            layout = FacadeLayout.of(near.texels, lamps, s.r_max_m)
+            photons = (layout, *self._photons(lamps, slot_idx, layout, near, store_direct=s.direct == "photons"))
+        return lamps, origin, near, gather, photons
 
-    def _finish_group(self, lamps: Lamps, origin: np.ndarray, gather, photons) -> Iterator[LampPhotons]:
+    def _finish_group(self, lamps: Lamps, origin: np.ndarray, near: Neighbourhood, gather, photons
+                      ) -> Iterator[LampPhotons]:
         s = self.s
         nl, side = len(lamps), s.slot_side
         area = s.floor_texel_m**2
@@ -368,21 +395,21 @@ class PhotonTracer:
             floor += gather[0].result()
             facades = gather[1].result()
             gathered[:, 0] = floor.sum(axis=(1, 2), dtype=np.float64) * area
-            gathered[:, 1] = [self.texels.flux(*f) for f in facades]
+            gathered[:, 1] = [near.texels.flux(*f) for f in facades]
         if photons is not None:
             layout, p_floor, p_facade, ledger, counts = photons
             floor += p_floor
-            facades = [merge_sparse(a, b) for a, b in zip(facades, layout.sparse(self.atlases, p_facade))]
+            facades = [merge_sparse(a, b) for a, b in zip(facades, layout.sparse(near.sel.atlases, p_facade))]
         for i, (idx, val) in enumerate(facades):
             grid = Grid(float(origin[i, 0]), float(origin[i, 1]), s.floor_texel_m, side, side)
             stats = {"estimator": s.direct, "photons": int(s.photons) if photons is not None else 0,
                      **{name: float(v) for name, v in zip(LEDGER_ENERGIES, ledger[i])},
                      "floor": float(floor[i].sum(dtype=np.float64) * area),
-                     "facades": self.texels.flux(idx, val) if photons is not None else float(gathered[i, 1]),
+                     "facades": near.texels.flux(idx, val) if photons is not None else float(gathered[i, 1]),
                      "gathered_floor": float(gathered[i, 0]), "gathered_facades": float(gathered[i, 1]),
                      "photons_on_floor": int(counts[i, 0]), "photons_on_facades": int(counts[i, 1]),
                      "flux_lm": float(lamps.flux[i])}
-            yield LampPhotons(lamps.ids[i], floor[i], grid, idx, val, stats)
+            yield LampPhotons(lamps.ids[i], floor[i], grid, near.sel.flat(idx), val, stats)
 
     @property
     def tri_grid(self) -> TriangleGrid:
@@ -427,10 +454,10 @@ class PhotonTracer:
                       np.int32(s.gather_edge), self.edge_pattern, *bvh, out, edge)
         return rt.fetch(out, (nl, side, side), np.float32)
 
-    def _gather_facade(self, lamps: Lamps) -> Deferred:
-        """Each lamp's direct light gathered on the facade texels it may light (deferred): a list of
-        (flat texels (k,) int64, lux (k,) float32) per lamp, in the order of its blocks."""
-        rt, s, tx = self.rt, self.s, self.texels
+    def _gather_facade(self, lamps: Lamps, tx: FacadeTexels) -> Deferred:
+        """Each lamp's direct light gathered on the facade texels (of ``tx``) it may light (deferred): a list
+        of (flat texels (k,) int64, lux (k,) float32) per lamp, in the order of its blocks."""
+        rt, s = self.rt, self.s
         rows = [tx.lit_blocks(lamps, i, s.r_max_m) for i in range(len(lamps))]
         lamp = np.repeat(np.arange(len(lamps)), [len(r) for r in rows])
         blk = tx.blocks[0][np.concatenate(rows + [np.zeros(0, np.int64)])]
@@ -442,11 +469,11 @@ class PhotonTracer:
             bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
             rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n), blocks, np.float32(s.r_max_m),
                       np.float32(s.facade_texel_m), *lamp_args, np.int32(s.gather_samples), self.pattern,
-                      np.int32(s.gather_edge), *bvh, self.tri_normal, *tx.bufs, out, edge)
+                      np.int32(s.gather_edge), *bvh, tx.tri_normal, *tx.bufs, out, edge)
             if s.gather_edge:
                 rt.launch(rt.kernel("gather", "gather_facade_edges"), (LANES * n,), np.int32(n), blocks,
                           np.float32(s.r_max_m), *lamp_args, np.int32(s.gather_edge), self.edge_pattern, *bvh,
-                          self.tri_normal, *tx.bufs, out, edge)
+                          tx.tri_normal, *tx.bufs, out, edge)
         idx = tx.block_texels(blk).ravel()
 
         def per_lamp(val: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -456,7 +483,8 @@ class PhotonTracer:
 
         return rt.fetch(out, (max(LANES * n, 1),), np.float32, per_lamp)
 
-    def _photons(self, lamps: Lamps, slot_idx: np.ndarray, layout: FacadeLayout, store_direct: bool):
+    def _photons(self, lamps: Lamps, slot_idx: np.ndarray, layout: FacadeLayout, near: Neighbourhood,
+                 store_direct: bool):
         """Photon maps of the lamps: floor (n, side, side) and facades (layout.size,) float32 lux, the
         ledger (n, len(LEDGER_ENERGIES)) lm and the photons stored on floor and facades (n, 2)."""
         rt, s, n_ph = self.rt, self.s, self.s.photons
@@ -507,7 +535,7 @@ class PhotonTracer:
             rt.launch(k_bin, (n * D,), np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, slot_buf, inv_q,
                   np.int32(side), np.float32(s.floor_texel_m), norm, floor_acc)
             rt.launch(k_facade, (n * D,), np.int32(n * D), np.int32(D), *table, hit_a, hit_prim, inv_q,
-                     *self.atlas_bufs, np.int32(layout.n_charts), chart_local_buf, np.int32(self.facade_kernel[0]),
+                     *near.splat, np.int32(layout.n_charts), chart_local_buf, np.int32(self.facade_kernel[0]),
                      np.float32(self.facade_kernel[1]), facade_acc)
             # integer sums of the ledger in groups that never straddle two chunks
             ranges = np.concatenate([np.stack([np.arange(st, st + c, LEDGER_GROUP),
