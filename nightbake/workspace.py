@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.config import Scene
+from nightbake.core.atlas import AtlasMaps
 from nightbake.core.geometry import GLASS
 from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
 from nightbake.core.lamps import Lamps, load_lamps
@@ -372,9 +373,9 @@ class Workspace:
         L = self.tiled(("L_remaining" if remaining else "L") + group)
         facades = None
         if self.unoccluded_facades:
-            facades = self.load_facades(("L_facade_remaining" if remaining else "L_facade") + group)
-        return AerialLighting(L, self.typical_lamp_height(), b.triangles, b.normals, facades,
-                              self.prepared.atlases)
+            prefix = ("L_facade_remaining" if remaining else "L_facade") + group
+            facades = AtlasMaps(self.prepared.atlases, lambda a: self.load(f"{prefix}_{a}"))
+        return AerialLighting(L, self.typical_lamp_height(), b.triangles, b.normals, facades)
 
     def typical_lamp_height(self) -> float:
         return float(np.median(self.lamps.position[:, 2])) if len(self.lamps) else 8.0

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from nightbake.core.atlas import TexelArrays, atlas_sums, build_atlases, morton_order
+from nightbake.core.atlas import AtlasMaps, TexelArrays, atlas_sums, build_atlases, morton_order
 from nightbake.core.geometry import load_buildings
 from nightbake.core.imageio import write_npz
 
@@ -129,3 +129,21 @@ def test_atlas_sums_are_the_bits_of_one_whole_sum():
             assert not want.any()
     page = dict(atlas_sums(offset, parts, 7, 19))
     assert set(page) <= set(range(7, 19)) and all(np.array_equal(page[a], got[a]) for a in page)
+
+
+def test_a_map_read_atlas_by_atlas_looks_up_each_texel_centre(city):
+    """At a texel's centre the bilinear lookup within its chart is the texel's value; only the atlases hit
+    are read, and no more than ``keep`` are held."""
+    b, at = city
+    rng = np.random.default_rng(6)
+    flat = rng.uniform(1, 2, at.n_texels).astype(np.float32)
+    read = []
+    maps = AtlasMaps(at, lambda a: read.append(a) or at.image(flat, a), keep=3)
+    idx = np.flatnonzero(at.owner >= 0)
+    idx = idx[at.tri_atlas[at.owner[idx]] < 10]  # texels of the first ten atlases
+    tri, uv, _ = at.texel_points(idx, b.triangles)
+    got = maps.lookup(tri, uv[:, 0], uv[:, 1])
+    np.testing.assert_allclose(got, flat[idx], rtol=1e-4)
+    assert sorted(read) == list(range(10)) and len(maps._kept) == 3
+    assert maps.lookup(np.flatnonzero(at.tri_atlas < 0)[:3], np.zeros(3), np.zeros(3)).tolist() == [0.0] * min(
+        3, int((at.tri_atlas < 0).sum()))

@@ -16,7 +16,8 @@ prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -207,41 +208,6 @@ class AtlasSet:
         p = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
         return o, np.stack([u, v], axis=1), p
 
-    def lookup(self, values: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Bilinear lookup of flat texel ``values`` (T,) at surface points, within each point's chart.
-
-        ``tri`` (k,) triangle indices, ``u, v`` (k,) barycentrics of the hit. Texels of
-        other charts get no weight; a point with no valid neighbour reads its nearest texel.
-        """
-        tri = np.asarray(tri, np.int64)
-        a = self.tri_atlas[tri]
-        ok = a >= 0
-        out = np.zeros(len(tri), np.float64)
-        if not ok.any():
-            return out
-        tri, a, u, v = tri[ok], a[ok], np.asarray(u)[ok], np.asarray(v)[ok]
-        uv = self.tri_uv[tri]
-        p = (1 - u - v)[:, None] * uv[:, 0] + u[:, None] * uv[:, 1] + v[:, None] * uv[:, 2]
-        fx, fy = p[:, 0] - 0.5, p[:, 1] - 0.5
-        x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-        ax, ay = fx - x0, fy - y0
-        w, h, off = self.width[a], self.height[a], self.offset[a]
-        chart = self.tri_chart[tri]
-        acc = np.zeros(len(tri))
-        wsum = np.zeros(len(tri))
-        for dx, dy, wt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay),
-                           (1, 1, ax * ay)):
-            xi, yi = x0 + dx, y0 + dy
-            inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            idx = np.where(inside, off + yi * w + xi, 0)
-            good = inside & (self.chart[idx] == chart)
-            acc += np.where(good, wt * values[idx], 0.0)
-            wsum += np.where(good, wt, 0.0)
-        nearest = off + np.clip(np.round(fy), 0, h - 1).astype(np.int64) * w + np.clip(np.round(fx), 0, w - 1)
-        out[ok] = np.where(wsum > WEIGHT_EPS, acc / np.maximum(wsum, DIV_EPS), values[nearest.astype(np.int64)])
-        return out
-
-
 @dataclass(frozen=True)
 class AtlasSelection:
     """Some atlases of a set as a set of their own (:meth:`AtlasSet.select`)."""
@@ -257,6 +223,62 @@ class AtlasSelection:
         idx = np.asarray(idx, np.int64)
         a = np.searchsorted(self.atlases.offset, idx, side="right") - 1
         return self.offset[a] + idx - self.atlases.offset[a]
+
+
+class AtlasMaps:
+    """A facade map read atlas by atlas as points ask for it: ``read(a)`` gives atlas a's (h, w) lux, or
+    None for an unlit one. The last ``keep`` atlases read are kept (a view of a city sees many)."""
+
+    def __init__(self, atlases: AtlasSet, read: Callable[[int], np.ndarray | None], keep: int = 4096):
+        self.atlases, self._read, self.keep = atlases, read, keep
+        self._kept: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+    def atlas(self, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """Atlas a's (texels,) values and charts."""
+        if a in self._kept:
+            self._kept.move_to_end(a)
+            return self._kept[a]
+        img = self._read(a)
+        n = int(self.atlases.offset[a + 1] - self.atlases.offset[a])
+        got = (np.zeros(n, np.float32) if img is None else np.asarray(img).ravel(),
+               self.atlases.atlas_texels("chart", a).ravel())
+        self._kept[a] = got
+        while len(self._kept) > self.keep:
+            self._kept.popitem(last=False)
+        return got
+
+    def lookup(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Bilinear lookup at surface points, within each point's chart: ``tri`` (k,) triangle indices,
+        ``u, v`` (k,) barycentrics of the hit. Texels of other charts get no weight; a point with no
+        valid neighbour reads its nearest texel; a point on no atlas (an underside) reads 0."""
+        at = self.atlases
+        tri = np.asarray(tri, np.int64)
+        a_of = at.tri_atlas[tri]
+        out = np.zeros(len(tri), np.float64)
+        for a in np.unique(a_of[a_of >= 0]):
+            sel = np.flatnonzero(a_of == a)
+            values, chart = self.atlas(int(a))
+            t, uu, vv = tri[sel], np.asarray(u)[sel], np.asarray(v)[sel]
+            uv = at.tri_uv[t]
+            p = (1 - uu - vv)[:, None] * uv[:, 0] + uu[:, None] * uv[:, 1] + vv[:, None] * uv[:, 2]
+            fx, fy = p[:, 0] - 0.5, p[:, 1] - 0.5
+            x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+            ax, ay = fx - x0, fy - y0
+            w, h = int(at.width[a]), int(at.height[a])
+            mine = at.tri_chart[t]
+            acc, wsum = np.zeros(len(t)), np.zeros(len(t))
+            for dx, dy, wt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay),
+                               (1, 1, ax * ay)):
+                xi, yi = x0 + dx, y0 + dy
+                inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+                idx = np.where(inside, yi * w + xi, 0)
+                good = inside & (chart[idx] == mine)
+                acc += np.where(good, wt * values[idx], 0.0)
+                wsum += np.where(good, wt, 0.0)
+            nearest = np.clip(np.round(fy), 0, h - 1).astype(np.int64) * w + np.clip(np.round(fx), 0, w - 1).astype(
+                np.int64)
+            out[sel] = np.where(wsum > WEIGHT_EPS, acc / np.maximum(wsum, DIV_EPS), values[nearest])
+        return out
 
 
 def atlas_sums(offset: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]], a0: int = 0,

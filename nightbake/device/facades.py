@@ -2,9 +2,10 @@
 
 The kernels that light facade texels (the gather of direct light, the unoccluded facade map of
 untraced lamps) work on blocks of 4 × 4 texels of one chart, sixteen lanes at a time. This module
-uploads once per scene what they need — each triangle's vertices, material and normal, its UV →
-barycentric map, the atlases' texel owners and charts — and finds, for a lamp, the blocks it can
-light: in its reach, in a chart it sees the front of, not above a full cut-off optic.
+uploads what they need for some atlases — a page, or those near a group of lamps — (each triangle's
+vertices, material and normal, its UV → barycentric map, the atlases' texel owners and charts) and
+finds, for a lamp, the blocks it can light: in its reach, in a chart it sees the front of, not
+above a full cut-off optic.
 """
 
 from __future__ import annotations

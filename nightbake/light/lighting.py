@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nightbake.core.atlas import AtlasMaps
 from nightbake.core.raster import Grid
 from nightbake.stages.bake import facade_factor
 from nightbake.store.tiles import TiledMap
@@ -27,8 +28,7 @@ class AerialLighting:
     lamp_height: float     # typical mounting height, m (facade dimming)
     triangles: np.ndarray  # (n, 3, 3) building triangles
     normals: np.ndarray    # (n, 3)
-    facades: np.ndarray | None = None  # (T,) float32 lux over the flat atlas array
-    atlases: object = None             # AtlasSet, with ``facades``
+    facades: AtlasMaps | None = None  # the twin, read atlas by atlas
 
     @property
     def grid(self) -> Grid:
@@ -39,7 +39,7 @@ class AerialLighting:
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
         if self.facades is not None:
-            return self.atlases.lookup(self.facades, tri, u, v)
+            return self.facades.lookup(tri, u, v)
         # the paper: L read a step in front of the wall, on the lit side, dimmed with height
         q = p[:, :2] + 0.1 * self.normals[tri, :2]
         return self.floor(q[:, 0], q[:, 1]) * facade_factor(p[:, 2], self.lamp_height)
@@ -58,7 +58,7 @@ class TotalLighting:
     aerial: AerialLighting
     improved: object               # ImprovedMaps: the computed lamps not in the cache
     cached_floor: list             # [(image (n, n) lux, Grid)] of the cached lamps, at their present flux
-    C_facade: np.ndarray           # (T,) lux of the cached lamps over the flat atlas array
+    C_facade: AtlasMaps            # lux of the cached lamps, atlas by atlas
 
     def floor(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -76,7 +76,7 @@ class TotalLighting:
         return self.floor(X.ravel(), Y.ravel()).reshape(grid.shape)
 
     def surface(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return (self.aerial.surface(tri, u, v, p) + self.improved.atlases.lookup(self.C_facade, tri, u, v)
+        return (self.aerial.surface(tri, u, v, p) + self.C_facade.lookup(tri, u, v)
                 + self.improved.facade_lux(tri, u, v))
 
 
@@ -121,7 +121,7 @@ def view_lighting(state, close: bool, spectrum: str | None = None) -> TotalLight
     improved = state.improved_maps([i for i in computed if i not in cached_set])
     floors = [state.floor_map(i) for i in cached]
     return TotalLighting(ws.aerial_lighting(remaining=True, spectrum=spectrum), improved, floors,
-                         state.facade_flat(cached))
+                         state.facade_atlases(cached))
 
 
 def view_colour(state, close: bool) -> ColourLighting:

@@ -19,6 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
+from nightbake.core.atlas import AtlasMaps, atlas_sums
 from nightbake.core.raster import Grid
 from nightbake.light.cache import PhotonCache
 from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share
@@ -216,6 +217,13 @@ class LightState:
     def facade_flat(self, cached: list[str]) -> np.ndarray:
         """(T,) float32 facade lux of cached lamps at their present flux (summed in lamp order)."""
         return self.cache.facade_sum(self.cached_scales(cached))
+
+    def facade_atlases(self, cached: list[str]) -> AtlasMaps:
+        """The same, atlas by atlas: only the atlases the cached lamps light are held."""
+        atlases = self.ws.prepared.atlases
+        sums = {a: flat.astype(np.float32) for a, flat in
+                atlas_sums(atlases.offset, self.cache.facade_parts(self.cached_scales(cached)))}
+        return AtlasMaps(atlases, sums.get, keep=len(sums) + 1)
 
     def improved_maps(self, lamp_ids: list[str]) -> ImprovedMaps:
         """The sum of the computed lamps' shares at their present flux, in the order of their ids: the

@@ -9,7 +9,7 @@ splatted with a constant-radius kernel into
 - the lamp's **floor photon map**: a square slot around the lamp, aligned to
   the improved-map grid so that it mips down onto it exactly, and
 - its **facade photon map**: the texels of the facade atlases within reach,
-  kept sparse.
+  kept sparse. A group of lamps reads only those atlases (:class:`Neighbourhood`).
 
 Both hold illuminance in lux. Energies are summed as 64-bit integers of a
 per-lamp quantum, so the maps are bit-identical whatever the batching.
