@@ -147,3 +147,24 @@ def test_a_map_read_atlas_by_atlas_looks_up_each_texel_centre(city):
     assert sorted(read) == list(range(10)) and len(maps._kept) == 3
     assert maps.lookup(np.flatnonzero(at.tri_atlas < 0)[:3], np.zeros(3), np.zeros(3)).tolist() == [0.0] * min(
         3, int((at.tri_atlas < 0).sum()))
+
+
+def test_atlases_built_run_by_run_and_on_disk_are_the_atlases_built_whole(city, tmp_path, monkeypatch):
+    """Rasterised a few atlases at a time into files, the owners, charts and chart rectangles are those
+    of one pass in memory, and the prepared file's bytes are the same."""
+    import nightbake.core.atlas as atlas
+
+    b, _ = city
+    monkeypatch.setattr(atlas, "CHUNK_TEXELS", 1 << 40)
+    whole = build_atlases(b, 1.0)
+    monkeypatch.setattr(atlas, "CHUNK_TEXELS", 700)
+    runs = build_atlases(b, 1.0, scratch=tmp_path)
+    assert len(atlas.atlas_runs(runs.offset, 700)) > 20 and len(list(tmp_path.glob(".*.partial-*.npy"))) == 2
+    for name in ("owner", "chart"):
+        np.testing.assert_array_equal(runs.texels.whole(name), whole.texels.whole(name))
+    np.testing.assert_array_equal(runs.chart_rect, whole.chart_rect)
+    write_npz(tmp_path / "a.npz", owner=whole.owner, chart=whole.chart)
+    write_npz(tmp_path / "b.npz", owner=runs.texels.chunked("owner"), chart=runs.texels.chunked("chart"))
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    runs.texels.discard()
+    assert not list(tmp_path.glob(".*.partial-*.npy"))

@@ -21,11 +21,15 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
+
+if TYPE_CHECKING:
+    from nightbake.core.imageio import Chunked
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
@@ -34,42 +38,98 @@ CHUNK_TEXELS = 1 << 22  # texels a step of the atlas building holds temporaries 
 
 class TexelArrays:
     """The per-texel arrays of an atlas set (``owner``, ``chart``, (T,) int32): held in memory, or read by
-    range from the uncompressed .npz they were saved in (a city's are gigabytes; a stage reads the pages
-    it works on). The file is kept open, so a newer file renamed into its place does not change them."""
+    range from files — the uncompressed .npz they were saved in, or one .npy each (``files``: name →
+    path) while preprocess makes them. A city's are gigabytes; a stage reads the pages it works on. The
+    files are kept open, so a newer file renamed into their place does not change them."""
 
-    def __init__(self, held: dict[str, np.ndarray] | None = None, path: Path | None = None):
-        self.held, self.path, self._where, self._fd = dict(held or {}), path, {}, None
+    def __init__(self, held: dict[str, np.ndarray] | None = None, path: Path | None = None,
+                 files: dict[str, Path] | None = None):
+        from nightbake.core.imageio import npy_member, npz_members
+
+        self.held, self.path, self.files = dict(held or {}), path, dict(files or {})
+        self._where: dict[str, tuple[int, int, np.dtype, tuple]] = {}  # name → (fd, offset, dtype, shape)
+        self._fds: list[int] = []
         if path is not None:
-            from nightbake.core.imageio import npz_members
+            fd = self._open(path)
+            self._where = {k: (fd, *v) for k, v in npz_members(path).items() if k in TEXEL_ARRAYS}
+        for k, f in self.files.items():
+            self._where[k] = (self._open(f), *npy_member(f))
 
-            self._fd = os.open(path, os.O_RDONLY)
-            self._where = {k: v for k, v in npz_members(path).items() if k in TEXEL_ARRAYS}
+    def _open(self, path: Path) -> int:
+        self._fds.append(os.open(path, os.O_RDONLY))
+        return self._fds[-1]
 
     def __getstate__(self) -> dict:  # pickled by path (a cluster's worker opens the file itself)
-        return {"held": self.held if self.path is None else {}, "path": self.path}
+        return {"held": self.held if self.path is None and not self.files else {}, "path": self.path,
+                "files": self.files}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["held"], state["path"])
+        self.__init__(state["held"], state["path"], state["files"])
 
     def __del__(self) -> None:
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)
-            self._fd = None
+        for fd in getattr(self, "_fds", []):
+            os.close(fd)
+        self._fds = []
+
+    def discard(self) -> None:
+        """Remove its .npy files (it can still read them while it lives)."""
+        for f in self.files.values():
+            Path(f).unlink(missing_ok=True)
+
+    def size(self, name: str) -> int:
+        return len(self.held[name]) if name in self.held else int(self._where[name][3][0])
 
     def whole(self, name: str) -> np.ndarray:
         """The whole (T,) array, read once and kept."""
         if name not in self.held:
-            offset, dtype, shape = self._where[name]
-            self.held[name] = self.range(name, 0, shape[0])
+            self.held[name] = self.range(name, 0, self.size(name))
         return self.held[name]
 
     def range(self, name: str, start: int, stop: int) -> np.ndarray:
-        """Texels ``start:stop`` of the array (a copy when read from the file)."""
+        """Texels ``start:stop`` of the array (a copy when read from a file)."""
         if name in self.held:
             return self.held[name][start:stop]
-        offset, dtype, _ = self._where[name]
+        fd, offset, dtype, _ = self._where[name]
         n = max(stop - start, 0) * dtype.itemsize
-        return np.frombuffer(os.pread(self._fd, n, offset + start * dtype.itemsize), dtype).copy()
+        return np.frombuffer(os.pread(fd, n, offset + start * dtype.itemsize), dtype).copy()
+
+    def chunked(self, name: str) -> Chunked:
+        """The array as pieces of CHUNK_TEXELS, for :func:`write_npz` to write without holding it."""
+        from nightbake.core.imageio import Chunked
+
+        n = self.size(name)
+        dtype = self.held[name].dtype if name in self.held else self._where[name][2]
+        return Chunked(dtype, (n,), lambda: (self.range(name, t, min(t + CHUNK_TEXELS, n))
+                                             for t in range(0, n, CHUNK_TEXELS)))
+
+
+class _TexelWriter:
+    """Owner and chart arrays made run by run of atlases: held, or appended to one .npy each in
+    ``scratch`` (temporary names a killed run's successor removes)."""
+
+    def __init__(self, scratch: Path | None, n: int):
+        from nightbake.core.imageio import PARTIAL
+
+        self.parts: dict[str, list] = {k: [] for k in TEXEL_ARRAYS}
+        self.paths = {} if scratch is None else {k: scratch / f".{k}{PARTIAL}{os.getpid()}.npy" for k in TEXEL_ARRAYS}
+        self.files = {k: open(p, "wb") for k, p in self.paths.items()}
+        for f in self.files.values():
+            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.int32)),
+                                                     "fortran_order": False, "shape": (int(n),)})
+
+    def write(self, **arrays: np.ndarray) -> None:
+        for k, a in arrays.items():
+            if k in self.files:
+                self.files[k].write(np.ascontiguousarray(a, np.int32).tobytes())
+            else:
+                self.parts[k].append(a.astype(np.int32))
+
+    def arrays(self) -> TexelArrays:
+        for f in self.files.values():
+            f.close()
+        if self.paths:
+            return TexelArrays(files=self.paths)
+        return TexelArrays({k: np.concatenate(v + [np.zeros(0, np.int32)]) for k, v in self.parts.items()})
 
 
 @dataclass(frozen=True)
@@ -112,11 +172,7 @@ class AtlasSet:
     def pages(self, max_texels: int) -> np.ndarray:
         """(P + 1,) first atlas of each page: runs of consecutive atlases of at most ``max_texels`` texels
         (an atlas larger than that is a page alone)."""
-        starts, a = [0], 0
-        while a < self.n_atlases:
-            a = max(int(np.searchsorted(self.offset, self.offset[a] + max_texels, side="right")) - 1, a + 1)
-            starts.append(min(a, self.n_atlases))
-        return np.array(starts if self.n_atlases else [0], np.int64)
+        return atlas_runs(self.offset, max_texels)
 
     def chart_range(self, a0: int, a1: int) -> tuple[int, int]:
         """The charts of atlases ``a0:a1``: consecutive, as charts are numbered in atlas order."""
@@ -281,6 +337,17 @@ class AtlasMaps:
         return out
 
 
+def atlas_runs(offset: np.ndarray, max_texels: int) -> np.ndarray:
+    """(P + 1,) first atlas of each run of consecutive atlases of at most ``max_texels`` texels (an atlas
+    larger than that is a run alone), for atlases starting at ``offset`` (A + 1,)."""
+    n = len(offset) - 1
+    starts, a = [0], 0
+    while a < n:
+        a = max(int(np.searchsorted(offset, offset[a] + max_texels, side="right")) - 1, a + 1)
+        starts.append(min(a, n))
+    return np.array(starts if n else [0], np.int64)
+
+
 def atlas_sums(offset: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]], a0: int = 0,
                a1: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """The sum of sparse flat maps, atlas by atlas: for each atlas in ``a0:a1`` that one of the ``parts``
@@ -431,8 +498,10 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     return out
 
 
-def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
-    """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``."""
+def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> AtlasSet:
+    """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``. Their owner and
+    chart rasters are made a run of atlases at a time, and with ``scratch`` (a folder) written there, not
+    held: the set reads them from the files."""
     n = len(b)
     tri_atlas = np.full(n, -1, np.int32)
     tri_uv = np.zeros((n, 3, 2), np.float32)
@@ -478,20 +547,47 @@ def build_atlases(b: Buildings, texel_m: float) -> AtlasSet:
     uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     texel_area = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
                           texel_m**2).astype(np.float32)
-    owner = _rasterise(tri_uv, tri_atlas, widths_a, heights_a, offset)
-    chart = np.full(len(owner), -1, np.int32)
-    for t0 in range(0, len(owner), CHUNK_TEXELS):  # in chunks: a city has 10⁸ texels
-        o = owner[t0:t0 + CHUNK_TEXELS]
-        chart[t0:t0 + len(o)] = np.where(o >= 0, tri_chart[np.maximum(o, 0)], -1)
-    rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, chart, widths_a, heights_a, offset, chart_base)
+    writer, extent = _TexelWriter(scratch, int(offset[-1])), _ChartExtent(chart_base)
+    t_start = np.concatenate([[0], np.cumsum(np.bincount(tri_atlas[tri_atlas >= 0], minlength=len(widths_a)))])
+    tri_order = np.argsort(np.where(tri_atlas >= 0, tri_atlas, len(widths_a)), kind="stable")
+    runs = atlas_runs(offset, CHUNK_TEXELS)
+    for a0, a1 in zip(runs[:-1], runs[1:]):  # a run of atlases at a time: a city has 10⁸ texels
+        tris = np.sort(tri_order[t_start[a0]:t_start[a1]])
+        owner = _rasterise(tri_uv, tri_atlas, widths_a, heights_a, offset, tris, int(offset[a0]), int(offset[a1]))
+        chart = np.where(owner >= 0, tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
+        extent.add(chart, int(offset[a0]), offset, widths_a)
+        writer.write(owner=owner, chart=chart)
+    rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, extent, widths_a, heights_a)
     return AtlasSet(texel_m, np.array(blocks, np.int32), np.array(sides, np.uint8), widths_a, heights_a, offset,
-                    tri_atlas, tri_uv, tri_chart, texel_area, rect, box, TexelArrays({"owner": owner, "chart": chart}))
+                    tri_atlas, tri_uv, tri_chart, texel_area, rect, box, writer.arrays())
+
+
+class _ChartExtent:
+    """The texel rectangle of every chart, grown run by run of its texels."""
+
+    def __init__(self, n_charts: int):
+        self.x0 = np.full(n_charts, np.iinfo(np.int64).max)
+        self.y0 = np.full(n_charts, np.iinfo(np.int64).max)
+        self.x1 = np.full(n_charts, -1)
+        self.y1 = np.full(n_charts, -1)
+
+    def add(self, chart: np.ndarray, t0: int, offset: np.ndarray, width: np.ndarray) -> None:
+        """Charts (k,) of the texels t0 … t0 + k of the flat array."""
+        texels = t0 + np.flatnonzero(chart >= 0)
+        c = chart[texels - t0]
+        a = np.searchsorted(offset, texels, side="right") - 1
+        local = texels - offset[a]
+        x, y = local % width[a], local // width[a]
+        np.minimum.at(self.x0, c, x)
+        np.minimum.at(self.y0, c, y)
+        np.maximum.at(self.x1, c, x)
+        np.maximum.at(self.y1, c, y)
 
 
 def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tri_uv: np.ndarray,
-                  chart: np.ndarray, width: np.ndarray, height: np.ndarray, offset: np.ndarray,
-                  n_charts: int) -> tuple[np.ndarray, np.ndarray]:
+                  extent: _ChartExtent, width: np.ndarray, height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Texel rectangle (atlas, x0, y0, w, h) and xy box of every chart."""
+    n_charts = len(extent.x0)
     rect = np.zeros((n_charts, 5), np.int32)
     box = np.zeros((n_charts, 4), np.float32)
     if n_charts == 0:
@@ -504,20 +600,7 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
     np.minimum.at(lo, tri_chart[has], b.triangles[has, :, :2].min(axis=1))
     np.maximum.at(hi, tri_chart[has], b.triangles[has, :, :2].max(axis=1))
     box[:] = np.concatenate([lo, hi], axis=1)
-    x0 = np.full(n_charts, np.iinfo(np.int64).max)
-    y0 = np.full(n_charts, np.iinfo(np.int64).max)
-    x1 = np.full(n_charts, -1)
-    y1 = np.full(n_charts, -1)
-    for t0 in range(0, len(chart), CHUNK_TEXELS):  # in chunks: ~40 bytes a texel of temporaries
-        texels = t0 + np.flatnonzero(chart[t0:t0 + CHUNK_TEXELS] >= 0)
-        c = chart[texels]
-        a = np.searchsorted(offset, texels, side="right") - 1
-        local = texels - offset[a]
-        x, y = local % width[a], local // width[a]
-        np.minimum.at(x0, c, x)
-        np.minimum.at(y0, c, y)
-        np.maximum.at(x1, c, x)
-        np.maximum.at(y1, c, y)
+    x0, y0, x1, y1 = extent.x0, extent.y0, extent.x1, extent.y1
     for k in np.flatnonzero(x1 < 0):  # a chart too small to hold a texel centre: the texel it lies in
         t = np.flatnonzero(tri_chart == k)[0]
         p = tri_uv[t].mean(axis=0)
@@ -530,13 +613,13 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
 
 
 def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, height: np.ndarray,
-               offset: np.ndarray, chunk: int = CHUNK_TEXELS // 4) -> np.ndarray:
-    """(T,) int32: a triangle whose UV triangle holds each texel centre, -1 none.
+               offset: np.ndarray, tris: np.ndarray, t0: int, t1: int, chunk: int = CHUNK_TEXELS // 4) -> np.ndarray:
+    """(t1 - t0,) int32: a triangle (of ``tris``, whose atlases hold texels t0 … t1) whose UV triangle
+    holds each texel centre, -1 none.
 
     Texel centres on an edge shared by two triangles go to either; both lie in one chart.
     """
-    owner = np.full(int(offset[-1]), -1, np.int32)
-    tris = np.flatnonzero(tri_atlas >= 0)
+    owner = np.full(t1 - t0, -1, np.int32)
     if len(tris) == 0:
         return owner
     uv = tri_uv[tris].astype(np.float64)
@@ -562,7 +645,7 @@ def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, hei
         inside = ((w0 >= 0) & (w1 >= 0) & (w2 >= 0)) | ((w0 <= 0) & (w1 <= 0) & (w2 <= 0))
         at = tri_atlas[tris[k]]
         inside &= (x >= 0) & (y >= 0) & (x < width[at]) & (y < height[at])
-        idx = offset[at[inside]] + y[inside] * width[at[inside]] + x[inside]
+        idx = offset[at[inside]] + y[inside] * width[at[inside]] + x[inside] - t0
         owner[idx] = tris[k[inside]]
         start = sl.stop
     return owner

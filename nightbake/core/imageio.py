@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,16 +54,47 @@ def stale_partials(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob(f".*{PARTIAL}*") if p.is_file())
 
 
-def write_npz(path: Path, **arrays: np.ndarray) -> None:
+@dataclass(frozen=True)
+class Chunked:
+    """A 1-d array :func:`write_npz` writes piece by piece, never whole: its dtype, shape and pieces."""
+
+    dtype: np.dtype
+    shape: tuple[int]
+    pieces: Callable[[], Iterator[np.ndarray]]
+
+
+def write_npz(path: Path, **arrays: np.ndarray | Chunked) -> None:
     """Write arrays as an uncompressed .npz (what ``np.savez`` writes, without its entries' time
-    stamps); ``path`` is the temporary name of an :func:`atomic_path`."""
+    stamps); ``path`` is the temporary name of an :func:`atomic_path`. A :class:`Chunked` array is
+    written piece by piece, the same bytes as the whole array."""
     import zipfile
 
     with zipfile.ZipFile(path, "w") as z:
         for name, a in arrays.items():
             with z.open(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w",
                         force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+                if isinstance(a, Chunked):
+                    np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(a.dtype)),
+                                                             "fortran_order": False, "shape": tuple(a.shape)})
+                    for piece in a.pieces():
+                        f.write(np.ascontiguousarray(piece, a.dtype).tobytes())
+                else:
+                    np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+
+
+def npy_member(path: Path) -> tuple[int, np.dtype, tuple[int, ...]]:
+    """Where the array of a .npy file lies: (byte offset of its data, dtype, shape)."""
+    with open(path, "rb") as f:
+        return _npy_header(f)
+
+
+def _npy_header(f) -> tuple[int, np.dtype, tuple[int, ...]]:
+    version = np.lib.format.read_magic(f)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read(f)
+    if fortran or dtype.hasobject:
+        raise ValueError("not a plain C-ordered array")
+    return f.tell(), dtype, shape
 
 
 def npz_members(path: Path) -> dict[str, tuple[int, np.dtype, tuple[int, ...]]]:
@@ -80,11 +112,10 @@ def npz_members(path: Path) -> dict[str, tuple[int, np.dtype, tuple[int, ...]]]:
             local = f.read(30)  # the local file header: its name and extra field lengths end it
             name_len, extra_len = struct.unpack("<HH", local[26:30])
             f.seek(info.header_offset + 30 + name_len + extra_len)
-            version = np.lib.format.read_magic(f)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, fortran, dtype = read(f)
-            if not fortran and not dtype.hasobject:
-                out[info.filename[:-4]] = (f.tell(), dtype, shape)
+            try:
+                out[info.filename[:-4]] = _npy_header(f)
+            except ValueError:  # (an array no range of which is a range of its elements)
+                continue
     return out
 
 

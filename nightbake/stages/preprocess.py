@@ -114,7 +114,8 @@ class Prepared:
             wkb_offset=np.cumsum([0] + [len(x) for x in wkb]),
             atlas_texel=np.array(a.texel_m), atlas_block=a.block, atlas_side=a.side, atlas_width=a.width,
             atlas_height=a.height, atlas_offset=a.offset, tri_atlas=a.tri_atlas, tri_uv=a.tri_uv,
-            tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.owner, chart=a.chart,
+            tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.texels.chunked("owner"),
+            chart=a.texels.chunked("chart"),
             chart_rect=a.chart_rect, chart_box=a.chart_box, version=np.array(PREPARED_VERSION),
         )
         if self.bvh is not None:
@@ -169,14 +170,15 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
     return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 2].max()), float(a[:, 3].max())
 
 
-def prepare_geometry(scene: Scene) -> Prepared:
+def prepare_geometry(scene: Scene, scratch: Path | None = None) -> Prepared:
     """Load the buildings (if any), check what their atlases would cost, build the BVH and the
-    facade atlases (the lamps play no part)."""
+    facade atlases (the lamps play no part); their texel rasters are written into ``scratch``, if given,
+    until :meth:`Prepared.save` copies them."""
     buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
                  else Buildings.empty())
     check_atlases(scene, buildings)
     tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
-    atlases = build_atlases(buildings, scene.photons.facade_texel_m)
+    atlases = build_atlases(buildings, scene.photons.facade_texel_m, scratch)
     return Prepared(buildings, tree, atlases)
 
 
