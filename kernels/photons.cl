@@ -188,7 +188,7 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
             n = (float3)(0.0f, 0.0f, 1.0f);
             mat = -1;
             hit_a[i * D + rec] = (float4)(p.x, p.y, 0.0f, w);
-            int ix = (int)floor((p.x - sc.ax0) / sc.atx), iy = (int)floor((p.y - sc.ay0) / sc.aty);
+            int ix = (int)floor((p.x - sc.ax0) / sc.atx) - sc.ac0, iy = (int)floor((p.y - sc.ay0) / sc.aty) - sc.ar0;
             rho = (sc.aw > 0 && ix >= 0 && iy >= 0 && ix < sc.aw && iy < sc.ah) ? albedo[iy * sc.aw + ix]
                                                                             : sc.floor_albedo;
         } else {
@@ -212,7 +212,7 @@ inline void trace_photon(int i, int l, uint k, float3 o, float3 d, float w, floa
             }
             hit_a[i * D + rec] = (float4)(h.u, h.v, 0.0f, w);
             if (mat == MAT_ROOF && sc.roof_albedo < 0.0f) {
-                int ix = (int)floor((p.x - sc.ax0) / sc.atx), iy = (int)floor((p.y - sc.ay0) / sc.aty);
+                int ix = (int)floor((p.x - sc.ax0) / sc.atx) - sc.ac0, iy = (int)floor((p.y - sc.ay0) / sc.aty) - sc.ar0;
                 rho = (sc.aw > 0 && ix >= 0 && iy >= 0 && ix < sc.aw && iy < sc.ah) ? albedo[iy * sc.aw + ix]
                                                                                 : sc.floor_albedo;
             } else {

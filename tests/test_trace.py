@@ -223,3 +223,30 @@ def test_floor_maps_leave_the_ground_under_buildings_dark(tmp_path):
     assert under.any() and not res.floor[under].any()  # the splat never leaks into the building
     # the light that fell near the walls stayed on the free floor: map total = floor ledger
     assert res.stats["floor"] == pytest.approx(res.stats["stored"] - res.stats["facades"], rel=1e-6)
+
+
+def test_bounces_read_the_floor_reflectance_near_their_lamps_only(tmp_path, monkeypatch):
+    """A group's photons read a window of the floor reflectance around its lamps' reach: the same bits as
+    reading all of it."""
+    from nightbake.core.imageio import write_png
+
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    rng = np.random.default_rng(8)
+    write_png(folder / "ortho.png", rng.integers(0, 255, (120, 200, 3), dtype=np.uint8))
+    lamps = [dict(id=f"L{i}", x=-60.0 + 40.0 * i, y=0.0, z=8.0, flux_lm=9000.0, profile="cosine:1") for i in range(4)]
+    ws = workspace(tmp_path, lamps, boxes=[(-5, 8, 5, 18, 10)], names=["b/0"],
+                   extra='[aerial]\nr_max_m = 15.0\n[floor]\northophoto = "ortho.png"\n'
+                         'bounds = [-100.0, -30.0, 100.0, 30.0]\n',
+                   photons={"per_lamp": 20000, "diffuse_bounces": 2})
+    tracer = ws.light.tracer
+    scene, *_, window = tracer._scene_args(True, ws.lamps.subset([0]))
+    whole = tracer.floor_image.grid
+    assert 0 < scene["aw"] * scene["ah"] < whole.width * whole.height / 4
+    got = {r.lamp_id: r for r in tracer.trace(ws.lamps)}
+    plain = tracer._scene_args
+    monkeypatch.setattr(tracer, "_scene_args", lambda store_direct=True, lamps=None: plain(store_direct))
+    for r in tracer.trace(ws.lamps):
+        assert np.array_equal(r.floor, got[r.lamp_id].floor) and r.stats == got[r.lamp_id].stats
+        assert np.array_equal(r.facade_value, got[r.lamp_id].facade_value)
+    assert got["L1"].stats["floor"] > 0

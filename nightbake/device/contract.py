@@ -49,7 +49,7 @@ PROFILE_HEAD = np.dtype([(name, np.int32) for name in (
 PHOTON_SCENE = np.dtype([
     ("seed", np.uint32), ("r_max", np.float32), ("n_nodes", np.int32),
     ("ax0", np.float32), ("ay0", np.float32), ("atx", np.float32), ("aty", np.float32),
-    ("aw", np.int32), ("ah", np.int32),
+    ("ac0", np.int32), ("ar0", np.int32), ("aw", np.int32), ("ah", np.int32),  # the albedo's window
     ("floor_albedo", np.float32), ("facade_albedo", np.float32), ("roof_albedo", np.float32),
     ("glass_ior", np.float32),
     ("specular_depth", np.int32), ("diffuse_bounces", np.int32), ("store_direct", np.int32)])

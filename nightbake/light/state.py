@@ -72,15 +72,10 @@ class LightState:
     # ------------------------------------------------------------------ tracing
     @cached_property
     def tracer(self) -> PhotonTracer:
-        from nightbake.core.imageio import LUMA
-
         ws = self.ws
         b, m = ws.prepared.buildings, ws.materials()
-        albedo = None
-        if m.floor_image is not None:  # a photon's bounce sees the reflectance's luminance
-            albedo = (np.ascontiguousarray(m.floor_image.whole() @ LUMA.astype(np.float32)), m.floor_image.grid)
-        return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, albedo, m.floor_albedo, m.facade_albedo,
-                            m.roof_albedo, m.glass_ior, ws.surfaces, ws.floor_masks)
+        return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, m.floor_image, m.floor_albedo,
+                            m.facade_albedo, m.roof_albedo, m.glass_ior, ws.surfaces, ws.floor_masks)
 
     def ensure_traced(self, lamp_ids: list[str]) -> dict:
         """Make sure the lamps are computed and in the cache: trace the misses (each keeps its share of I,

@@ -36,6 +36,7 @@ from nightbake.core.geometry import GLASS, Buildings
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
 from nightbake.core.raster import Grid
+from nightbake.store.tiles import TiledMap
 from nightbake.core.shadows import Receivers, TriangleGrid, bin_tiles, shadow_polygons
 from nightbake.device.contract import (BLOCK, FLOOR_SLOTS, LANES, LEDGER, LEDGER_ENERGIES, MAX_EDGES, PHOTON_SCENE,
                                        SHADOW_TILE, struct)
@@ -250,7 +251,7 @@ class PhotonTracer:
     """Device buffers of one prepared scene, reused for every lamp."""
 
     def __init__(self, buildings: Buildings, atlases: AtlasSet, device, settings: TraceSettings,
-                 albedo: tuple[np.ndarray, Grid] | None = None, floor_albedo: float = 0.2,
+                 albedo: TiledMap | None = None, floor_albedo: float = 0.2,
                  facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5,
                  surfaces: Surfaces | None = None, masks: FloorMasks | None = None):
         self.b, self.atlases, self.dev, self.s = buildings, atlases, device, settings
@@ -266,11 +267,12 @@ class PhotonTracer:
         self.tri_texel_area = rt.to_device(atlases.tri_texel_area.astype(np.float32))
         self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
         self.edge_pattern = rt.to_device(gather_pattern(max(settings.gather_edge, 1)))
-        img, g = albedo if albedo is not None else (np.zeros(1), Grid(0.0, 0.0, 1.0, 0, 0))  # none: floor_albedo
-        self.albedo = rt.to_device(img.astype(np.float32))
-        # the fields of PhotonScene (nightbake/device/contract.py) but store_direct, which each launch sets
+        self.floor_image = albedo  # the floor reflectance (RGB, read per tile); None: floor_albedo everywhere
+        g = albedo.grid if albedo is not None else Grid(0.0, 0.0, 1.0, 0, 0)
+        # the fields of PhotonScene (nightbake/device/contract.py) but the albedo window and store_direct,
+        # which each launch sets
         self.scene = dict(seed=settings.seed, r_max=settings.r_max_m, n_nodes=device.n_nodes, ax0=g.x0, ay0=g.y0,
-                          atx=g.texel, aty=g.texel_y, aw=g.width, ah=g.height, floor_albedo=floor_albedo,
+                          atx=g.texel, aty=g.texel_y, floor_albedo=floor_albedo,
                           facade_albedo=facade_albedo, roof_albedo=roof_albedo, glass_ior=glass_ior,
                           specular_depth=settings.specular_depth, diffuse_bounces=settings.diffuse_bounces)
         self.z_top = float(buildings.z_max) if len(buildings) else 0.0
@@ -512,7 +514,7 @@ class PhotonTracer:
         k_bin, k_facade = rt.kernel("photons", "bin_floor"), rt.kernel("photons", "splat_facade")
         k_reduce = rt.kernel("photons", "reduce_ledger")
         chart_local_buf = rt.to_device(layout.chart_local)
-        scene_args = self._scene_args(store_direct)
+        scene_args = self._scene_args(store_direct, lamps)
         # chunks (lamp, first photon, count) of at most CHUNK photons, launched BATCH_PHOTONS at a time;
         # results never depend on the split (integer sums), only on each photon's id
         chunks = [(i, c0, min(CHUNK, n_ph - c0)) for i in range(nl) for c0 in range(0, n_ph, CHUNK)]
@@ -573,10 +575,28 @@ class PhotonTracer:
         """A chunk table of one chunk: lamp 0 from its photon 0."""
         return [np.int32(1), self.rt.to_device(np.zeros(1, np.int32)), self.rt.to_device(np.zeros((1, 2), np.int32))]
 
-    def _scene_args(self, store_direct: bool = True) -> list:
-        """SCENE_ARGS of kernels/photons.cl; ``store_direct`` off leaves first diffuse hits to the gather."""
-        scene = struct(PHOTON_SCENE, **self.scene, store_direct=store_direct)
-        return [scene, self.dev.nodes, self.dev.tris, self.tri_normal, self.albedo]
+    def _scene_args(self, store_direct: bool = True, lamps: Lamps | None = None) -> list:
+        """SCENE_ARGS of kernels/photons.cl, with the floor reflectance within reach of ``lamps`` (every
+        photon stays within its lamp's reach; None: all of it); ``store_direct`` off leaves first diffuse
+        hits to the gather."""
+        window = np.zeros(1, np.float32)
+        c0 = r0 = w = h = 0
+        if self.floor_image is not None:
+            from nightbake.core.imageio import LUMA
+
+            g = self.floor_image.grid
+            c0, r0, c1, r1 = 0, 0, g.width, g.height
+            if lamps is not None:  # the texels within reach of a lamp, and one more each way
+                xy, r = lamps.position[:, :2], self.s.r_max_m
+                origin, texel, size = np.array([g.x0, g.y0]), np.array([g.texel, g.texel_y]), [g.width, g.height]
+                c0, r0 = np.clip(np.floor((xy.min(axis=0) - r - origin) / texel) - 1, 0, size).astype(int)
+                c1, r1 = np.clip(np.floor((xy.max(axis=0) + r - origin) / texel) + 2, 0, size).astype(int)
+            if c1 > c0 and r1 > r0:  # a photon's bounce sees the reflectance's luminance
+                window = self.floor_image.read(slice(r0, r1), slice(c0, c1)) @ LUMA.astype(np.float32)
+                w, h = c1 - c0, r1 - r0
+        scene = struct(PHOTON_SCENE, **self.scene, ac0=c0, ar0=r0, aw=w, ah=h, store_direct=store_direct)
+        return [scene, self.dev.nodes, self.dev.tris, self.tri_normal,
+                self.rt.to_device(np.ascontiguousarray(window, np.float32))]
 
     # ------------------------------------------------------------------ single steps (tests, checks)
     def emitted_rays(self, lamps: Lamps, lamp: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
