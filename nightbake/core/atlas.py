@@ -21,15 +21,12 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
+from nightbake.core.imageio import PARTIAL, Chunked, npy_member, npz_members
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
-
-if TYPE_CHECKING:
-    from nightbake.core.imageio import Chunked
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
@@ -44,8 +41,6 @@ class TexelArrays:
 
     def __init__(self, held: dict[str, np.ndarray] | None = None, path: Path | None = None,
                  files: dict[str, Path] | None = None):
-        from nightbake.core.imageio import npy_member, npz_members
-
         self.held, self.path, self.files = dict(held or {}), path, dict(files or {})
         self._where: dict[str, tuple[int, int, np.dtype, tuple]] = {}  # name → (fd, offset, dtype, shape)
         self._fds: list[int] = []
@@ -95,8 +90,6 @@ class TexelArrays:
 
     def chunked(self, name: str) -> Chunked:
         """The array as pieces of CHUNK_TEXELS, for :func:`write_npz` to write without holding it."""
-        from nightbake.core.imageio import Chunked
-
         n = self.size(name)
         dtype = self.held[name].dtype if name in self.held else self._where[name][2]
         return Chunked(dtype, (n,), lambda: (self.range(name, t, min(t + CHUNK_TEXELS, n))
@@ -108,8 +101,6 @@ class _TexelWriter:
     ``scratch`` (temporary names a killed run's successor removes)."""
 
     def __init__(self, scratch: Path | None, n: int):
-        from nightbake.core.imageio import PARTIAL
-
         self.parts: dict[str, list] = {k: [] for k in TEXEL_ARRAYS}
         self.paths = {} if scratch is None else {k: scratch / f".{k}{PARTIAL}{os.getpid()}.npy" for k in TEXEL_ARRAYS}
         self.files = {k: open(p, "wb") for k, p in self.paths.items()}
@@ -226,11 +217,7 @@ class AtlasSet:
 
     @cached_property
     def _atlas_triangles(self) -> tuple[np.ndarray, np.ndarray]:
-        """CSR of the triangles of each atlas: (A + 1,) starts into (n,) triangle indices."""
-        tri = np.flatnonzero(self.tri_atlas >= 0)
-        tri = tri[np.argsort(self.tri_atlas[tri], kind="stable")]
-        start = np.concatenate([[0], np.cumsum(np.bincount(self.tri_atlas[tri], minlength=self.n_atlases))])
-        return start.astype(np.int64), tri
+        return triangles_by_atlas(self.tri_atlas, self.n_atlases)
 
     @cached_property
     def _atlas_charts(self) -> np.ndarray:
@@ -335,6 +322,15 @@ class AtlasMaps:
                 np.int64)
             out[sel] = np.where(wsum > WEIGHT_EPS, acc / np.maximum(wsum, DIV_EPS), values[nearest])
         return out
+
+
+def triangles_by_atlas(tri_atlas: np.ndarray, n_atlases: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of the triangles of each atlas: (A + 1,) starts into (n,) triangle indices, ascending within
+    an atlas (``tri_atlas`` (n,): each triangle's atlas, -1 none)."""
+    tri = np.flatnonzero(tri_atlas >= 0)
+    tri = tri[np.argsort(tri_atlas[tri], kind="stable")]
+    start = np.concatenate([[0], np.cumsum(np.bincount(tri_atlas[tri], minlength=n_atlases))])
+    return start.astype(np.int64), tri
 
 
 def atlas_runs(offset: np.ndarray, max_texels: int) -> np.ndarray:
@@ -548,8 +544,7 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
     texel_area = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
                           texel_m**2).astype(np.float32)
     writer, extent = _TexelWriter(scratch, int(offset[-1])), _ChartExtent(chart_base)
-    t_start = np.concatenate([[0], np.cumsum(np.bincount(tri_atlas[tri_atlas >= 0], minlength=len(widths_a)))])
-    tri_order = np.argsort(np.where(tri_atlas >= 0, tri_atlas, len(widths_a)), kind="stable")
+    t_start, tri_order = triangles_by_atlas(tri_atlas, len(widths_a))
     runs = atlas_runs(offset, CHUNK_TEXELS)
     for a0, a1 in zip(runs[:-1], runs[1:]):  # a run of atlases at a time: a city has 10⁸ texels
         tris = np.sort(tri_order[t_start[a0]:t_start[a1]])
