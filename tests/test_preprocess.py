@@ -53,3 +53,33 @@ def test_real_orthophoto_to_real_night_photo():
     # sodium light: the matched floor turns orange (R > G > B on average)
     m = out.reshape(-1, 3).mean(axis=0)
     assert m[0] > m[1] > m[2]
+
+
+def test_facade_atlases_are_checked_against_what_packing_holds_and_what_the_disk_holds(tmp_path, monkeypatch):
+    """Packing holds the largest blocks' atlases (one a core), the disk holds every raster and map; neither
+    depends on the other's size."""
+    import shutil
+
+    from nightbake.config import load_scene
+    from nightbake.core import budget
+    from nightbake.core.geometry import load_buildings
+    from nightbake.stages.preprocess import check_atlases
+
+    from conftest import write_scene
+
+    boxes = [(20.0 * i, 0.0, 20.0 * i + 8, 8, 10.0) for i in range(6)]
+    scene = load_scene(write_scene(tmp_path / "s", [dict(id="A", x=0.0, y=-5.0, z=8.0, flux_lm=1000.0)],
+                                   boxes=boxes, extra="[photons]\nfacade_texel_m = 0.05\n"))
+    b = load_buildings(scene.buildings.mesh, scene.origin)
+    check_atlases(scene, b, tmp_path)  # ~0.3 M texels a block: fits
+    monkeypatch.setattr(budget, "cores", lambda: 1)
+    monkeypatch.setattr(budget, "memory_bytes", lambda: 64 * 400_000)  # one block's atlas, not six
+    check_atlases(scene, b, tmp_path)
+    monkeypatch.setattr(budget, "cores", lambda: 2)
+    with pytest.raises(NightbakeError, match="largest blocks' atlases") as e:
+        check_atlases(scene, b, tmp_path)
+    assert e.value.line is not None and "facade_texel_m = 0.05" in str(e.value)
+    monkeypatch.setattr(budget, "cores", lambda: 1)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9, 24 * 1_000_000))
+    with pytest.raises(NightbakeError, match="facade atlas texels"):
+        check_atlases(scene, b, tmp_path)

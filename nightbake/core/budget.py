@@ -21,7 +21,9 @@ MAX_COORD_M = 1e8      # world x, y: no projection goes beyond ±2e7 m; more is 
 # peak bytes per element, measured on runs (the maps a stage keeps at once, its copies for writing)
 BYTES_PER_FLOOR_TEXEL = 24   # a window of L or I: its remaining twin, the EXR copy, the lookups of compose
 DISK_PER_FLOOR_TEXEL = 8     # the tiles of a floor map and of its twin (L_remaining; I's coverage), float32, at most
-BYTES_PER_ATLAS_TEXEL = 64   # owner, chart, normaliser, L and I facades, cache pages, kernel copies
+BYTES_PER_ATLAS_TEXEL = 64   # trace, near its lamps: owner, chart, normaliser, photon sums, kernel copies
+BYTES_PER_STORED_ATLAS_TEXEL = 24  # on disk: owner and chart, the facade twins, the cache's and I's pages
+BYTES_PER_EXPORTED_TEXEL = 256  # the glTF export: where each texel lies (float64), its light, the lightmaps
 BYTES_PER_PIXEL = 400        # compose: rays, hits, shading (float64, glass rays), image and PNG
 BYTES_PER_WINDOW_TEXEL = 48  # measure: the lux grid (float64), the mask, the aerial bake and its copies
 BYTES_PER_SLOT_TEXEL = 40    # trace: gather output, masks, photon sums (int64) and the slot copies

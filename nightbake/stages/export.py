@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nightbake.core import budget
 from nightbake.core.geometry import GLASS, ROOF, WALL
 from nightbake.exports.gltf import Baked
 
@@ -17,6 +18,11 @@ def baked(ws, light, grid) -> Baked:
     """What the glTF export reads (``ws``: the Workspace; ``light``: its ColourLighting; ``grid``: the floor
     grid): geometry, E_total per facade texel and floor texel, floor reflectance, lamps."""
     b, at, s = ws.prepared.buildings, ws.prepared.atlases, ws.scene
+    # one glTF holds every facade texel at once (the stages before it hold a page at a time)
+    budget.require(at.n_texels, "facade texels in one glTF", f"[photons] facade_texel_m = "
+                   f"{s.photons.facade_texel_m:g}", budget.BYTES_PER_EXPORTED_TEXEL,
+                   "raise [photons] facade_texel_m, or export the floor only (--format geotiff)", s.path,
+                   s.line_of("photons", "facade_texel_m"))
     facade = np.zeros((at.n_texels, 3), np.float32)
     owned = np.flatnonzero(at.owner >= 0)
     if len(owned):

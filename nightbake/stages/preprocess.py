@@ -176,7 +176,7 @@ def prepare_geometry(scene: Scene, scratch: Path | None = None) -> Prepared:
     until :meth:`Prepared.save` copies them."""
     buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
                  else Buildings.empty())
-    check_atlases(scene, buildings)
+    check_atlases(scene, buildings, scratch)
     tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
     atlases = build_atlases(buildings, scene.photons.facade_texel_m, scratch)
     return Prepared(buildings, tree, atlases)
@@ -222,18 +222,26 @@ def check_map(texels: float, side: float, what: str, cause: str, hint: str, out:
     budget.require_disk(texels, f"texels in {what}", cause, budget.DISK_PER_FLOOR_TEXEL, out, hint, where, line)
 
 
-def check_atlases(scene: Scene, b: Buildings) -> None:
-    """Refuse facade atlases that cannot be held (xatlas, the owner raster and the facade maps)."""
+def check_atlases(scene: Scene, b: Buildings, out: Path | None = None) -> None:
+    """Refuse facade atlases the kernels cannot index, blocks whose atlases xatlas cannot pack in memory
+    (a worker per core packs one at a time), or (given the output folder ``out``) atlases whose rasters
+    and maps its disk cannot hold: the stages after packing hold a page of them at a time."""
     if not len(b):
         return
     t = scene.photons.facade_texel_m
     lit = b.material != UNDERSIDE
     area = 0.5 * np.linalg.norm(np.cross(b.triangles[lit, 1] - b.triangles[lit, 0],
-                                         b.triangles[lit, 2] - b.triangles[lit, 0]), axis=1).sum(dtype=np.float64)
-    n = budget.ATLAS_PACKING * area / t**2 + (1 + 2 * PADDING) ** 2 * lit.sum()
-    budget.require(n, "facade atlas texels", f"[photons] facade_texel_m = {t:g} over {area:.4g} m² of facades",
-                   budget.BYTES_PER_ATLAS_TEXEL, "raise [photons] facade_texel_m", scene.path,
-                   scene.line_of("photons", "facade_texel_m"))
+                                         b.triangles[lit, 2] - b.triangles[lit, 0]), axis=1).astype(np.float64)
+    texels = np.bincount(b.block[lit], budget.ATLAS_PACKING * area / t**2 + (1 + 2 * PADDING) ** 2,
+                         len(b.block_names))  # per block
+    cause = f"[photons] facade_texel_m = {t:g} over {area.sum():.4g} m² of facades"
+    hint, where = "raise [photons] facade_texel_m", (scene.path, scene.line_of("photons", "facade_texel_m"))
+    budget.require(texels.sum(), "facade atlas texels", cause, 0, hint, *where)
+    budget.require(np.sort(texels)[-budget.cores():].sum(), "texels in the largest blocks' atlases", cause,
+                   budget.BYTES_PER_ATLAS_TEXEL, hint, *where)
+    if out is not None:
+        budget.require_disk(texels.sum(), "facade atlas texels", cause, budget.BYTES_PER_STORED_ATLAS_TEXEL, out,
+                            hint, *where)
 
 
 # ----------------------------------------------------------------------------- lamp grid
