@@ -16,7 +16,6 @@ prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 from __future__ import annotations
 
 import os
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -26,6 +25,7 @@ import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
 from nightbake.core.imageio import PARTIAL, Chunked, npy_member, npz_members
+from nightbake.core.recent import Recent
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
@@ -273,22 +273,18 @@ class AtlasMaps:
     None for an unlit one. The last ``keep`` atlases read are kept (a view of a city sees many)."""
 
     def __init__(self, atlases: AtlasSet, read: Callable[[int], np.ndarray | None], keep: int = 4096):
-        self.atlases, self._read, self.keep = atlases, read, keep
-        self._kept: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.atlases, self._read = atlases, read
+        self._kept = Recent(self._make, keep)
 
     def atlas(self, a: int) -> tuple[np.ndarray, np.ndarray]:
         """Atlas a's (texels,) values and charts."""
-        if a in self._kept:
-            self._kept.move_to_end(a)
-            return self._kept[a]
+        return self._kept(a)
+
+    def _make(self, a: int) -> tuple[np.ndarray, np.ndarray]:
         img = self._read(a)
         n = int(self.atlases.offset[a + 1] - self.atlases.offset[a])
-        got = (np.zeros(n, np.float32) if img is None else np.asarray(img).ravel(),
-               self.atlases.atlas_texels("chart", a).ravel())
-        self._kept[a] = got
-        while len(self._kept) > self.keep:
-            self._kept.popitem(last=False)
-        return got
+        return (np.zeros(n, np.float32) if img is None else np.asarray(img).ravel(),
+                self.atlases.atlas_texels("chart", a).ravel())
 
     def lookup(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear lookup at surface points, within each point's chart: ``tri`` (k,) triangle indices,

@@ -13,7 +13,6 @@ so a lamp whose flux (or dimming) changed is rescaled, not traced again.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from functools import cached_property
 
@@ -21,6 +20,7 @@ import numpy as np
 
 from nightbake.core.atlas import AtlasMaps, atlas_sums
 from nightbake.core.raster import Grid
+from nightbake.core.recent import Recent
 from nightbake.light.cache import PhotonCache
 from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share
 from nightbake.stages.trace import PhotonTracer, TraceSettings
@@ -43,7 +43,7 @@ class LightState:
         ws.manifest.cache = self.cache.record
         self.record = ws.manifest.improved
         self.dir = ws.out / "improved" / "lamps"
-        self._shares: OrderedDict[str, Share] = OrderedDict()  # the last SHARES_KEPT shares read
+        self._shares = Recent(lambda k: Share.load(self.ws.out / self.record.entries[k].file), SHARES_KEPT)
 
     # ------------------------------------------------------------------ keys
     @cached_property
@@ -170,14 +170,14 @@ class LightState:
             entry = self.record.entries.pop(self.keys[i], None)
             if entry is not None:
                 (self.ws.out / entry.file).unlink(missing_ok=True)
-                self._shares.pop(self.keys[i], None)
+                self._shares.pop(self.keys[i])
 
     def _keep_share(self, key: str, lamp_id: str, share: Share, flux: float, stats: dict,
                     written: bool = False) -> None:
         """Record a lamp's share of I (and write its file, unless a cluster's worker ``written`` it)."""
         if not written:
             self._save_share(key, share)
-        self._remember(key, share)
+        self._shares.put(key, share)
         self.record.entries[key] = ImprovedEntry(lamp_id, f"improved/lamps/{key}.npz", flux, stats, share.window,
                                                  share.atlases(self.ws.prepared.atlases))
 
@@ -186,17 +186,7 @@ class LightState:
         share.save(self.dir / f"{key}.npz")
 
     def share(self, key: str) -> Share:
-        if key in self._shares:
-            self._shares.move_to_end(key)
-            return self._shares[key]
-        share = Share.load(self.ws.out / self.record.entries[key].file)
-        self._remember(key, share)
-        return share
-
-    def _remember(self, key: str, share: Share) -> None:
-        self._shares[key] = share
-        while len(self._shares) > SHARES_KEPT:  # a city's shares do not all fit in memory
-            self._shares.popitem(last=False)
+        return self._shares(key)
 
     # ------------------------------------------------------------------ the maps
     def floor_map(self, lamp_id: str) -> tuple[np.ndarray, Grid]:
@@ -306,7 +296,7 @@ class LightState:
                                                        ws.prepared.atlases), e.flux_lm, {})
         for key in [k for k in self.record.entries if k not in current and k not in self.cache]:
             (ws.out / self.record.entries.pop(key).file).unlink(missing_ok=True)
-            self._shares.pop(key, None)
+            self._shares.pop(key)
         computed = self.computed()
         wrote = self._save_improved(computed)
         lamps = ws.lamps

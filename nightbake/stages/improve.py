@@ -30,9 +30,11 @@ import numpy as np
 from nightbake.core.atlas import AtlasSet, atlas_sums
 from nightbake.core.imageio import atomic_path
 from nightbake.core.raster import Grid
+from nightbake.core.recent import Recent
 from nightbake.store.tiles import TiledMap
 
 FACADE_LEVEL = 1  # the improved facade atlas is this many mip levels below the cache's
+FACADES_KEPT = 4096  # improved facade atlases a view keeps
 
 
 def _box(image: np.ndarray, factor: int) -> np.ndarray:
@@ -151,18 +153,13 @@ class ImprovedMaps:
 
     def __init__(self, atlases: AtlasSet, floor: TiledMap, facade: Callable[[int], np.ndarray],
                  coverage: TiledMap | None):
-        """``facade``: the (h, w) improved atlas a, asked for the atlases a view sees (and kept)."""
+        """``facade``: the (h, w) improved atlas a, asked for the atlases a view sees (the last ones kept)."""
         self.atlases, self.floor, self.coverage = atlases, floor, coverage
-        self._facade, self._facades = facade, {}
+        self.facade = Recent(facade, FACADES_KEPT)
 
     @property
     def grid(self) -> Grid:
         return self.floor.grid
-
-    def facade(self, a: int) -> np.ndarray:
-        if a not in self._facades:
-            self._facades[a] = self._facade(a)
-        return self._facades[a]
 
     @staticmethod
     def floor_tile(tile: Grid, shares: list[tuple[Share, float]]) -> np.ndarray:

@@ -16,13 +16,13 @@ a whole city-wide map.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from nightbake.core.raster import Grid
+from nightbake.core.recent import Recent
 
 TileId = tuple[int, int]  # (tile row, tile column)
 
@@ -122,8 +122,8 @@ class TiledMap:
 
     def __init__(self, tiling: Tiling, load: Callable[[TileId], np.ndarray | None], channels: int = 1,
                  keep: int = 8):
-        self.tiling, self._load, self.channels, self.keep = tiling, load, channels, keep
-        self._tiles: OrderedDict[TileId, np.ndarray] = OrderedDict()
+        self.tiling, self._load, self.channels = tiling, load, channels
+        self.tile = Recent(self._read, keep)
         self.tiles_read = 0
 
     @property
@@ -134,19 +134,12 @@ class TiledMap:
     def shape(self) -> tuple[int, ...]:
         return self.grid.shape + ((self.channels,) if self.channels > 1 else ())
 
-    def tile(self, t: TileId) -> np.ndarray:
-        if t in self._tiles:
-            self._tiles.move_to_end(t)
-            return self._tiles[t]
+    def _read(self, t: TileId) -> np.ndarray:
         rows, cols = self.tiling.window(t)
         shape = (rows.stop - rows.start, cols.stop - cols.start) + ((self.channels,) if self.channels > 1 else ())
         pixels = self._load(t)
         self.tiles_read += 1
-        pixels = np.zeros(shape, np.float32) if pixels is None else np.asarray(pixels, np.float32).reshape(shape)
-        self._tiles[t] = pixels
-        while len(self._tiles) > self.keep:
-            self._tiles.popitem(last=False)
-        return pixels
+        return np.zeros(shape, np.float32) if pixels is None else np.asarray(pixels, np.float32).reshape(shape)
 
     def texels(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Values at integer texel (row i, column j) indices inside the grid (any equal shapes; (..., C) for
