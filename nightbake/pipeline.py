@@ -62,7 +62,6 @@ def run_preprocess(ws: Workspace) -> None:
                                   atlases=prepared.atlases.n_atlases, atlas_texels=prepared.atlases.n_texels,
                                   bvh_nodes=0 if prepared.bvh is None else prepared.bvh.n_nodes)
         ws.invalidate("prepared")
-        ws.prune_facades()
 
     def albedo() -> None:
         image, grid = preprocess.floor_reflectance(s)
@@ -88,9 +87,8 @@ def run_preprocess(ws: Workspace) -> None:
 def run_bake(ws: Workspace) -> None:
     """L (and its facade twin), re-baked only around the lamps that changed."""
     t0 = time.perf_counter()
-    made = {"L": ws.update_aerial("L", ws.lamps)}
-    if ws.unoccluded_facades:  # every lamp's unoccluded light on every facade texel in its reach
-        made["L_facade"] = ws.update_aerial("L_facade", ws.lamps, facade=True)
+    # and every lamp's unoccluded light on every facade texel in its reach
+    made = {"L": ws.update_aerial("L", ws.lamps), "L_facade": ws.update_aerial("L_facade", ws.lamps, facade=True)}
     _record(ws, "bake", any(made.values()), t0, made=made)
 
 
@@ -132,7 +130,7 @@ def run_compose(ws: Workspace, camera_file: Path, trace: bool = True, aerial_onl
     name = view_name(ws, cam, Path(camera_file), aerial_only)
     light_names = ws.aerial_names(remaining=not aerial_only)
     if not aerial_only:
-        light_names += ["I_floor", "I_coverage"] + ws.facade_names("I_facade")
+        light_names += ["I_floor", "I_coverage", "I_facade"]
     state = None
     if close:
         st = ws.light

@@ -31,8 +31,9 @@ from nightbake.photometry import TABLE
 from nightbake.progress import Reporter
 from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
-from nightbake.store.manifest import (ZEROS, AerialRecord, Manifest, OutputRecord, file_intact, sha256_file,
-                                      sha256_json, tile_file)
+from nightbake.store.manifest import (PART_FILES, AerialRecord, Manifest, OutputRecord, file_intact, sha256_file,
+                                      sha256_json, stored_parts, tile_file)
+from nightbake.store.pages import FacadePages, page_atlases, page_key, write_page
 from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
@@ -42,7 +43,6 @@ DEPENDS = {
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
 }
-FACADE_MAPS = ("L_facade", "L_facade_remaining", "I_facade")  # outputs NAME_A, one per facade atlas A
 STAGE_OF = {"prepared": "preprocess", "floor_albedo": "preprocess", "lamp_grid": "preprocess", "L": "bake",
             "L_facade": "bake"}  # and the light state's maps: improve
 
@@ -181,19 +181,15 @@ class Workspace:
         """The file (or a tiled map's folder) of an output that must exist (else: which command makes it)."""
         p = self.manifest.output_path(name)
         rec = self.manifest.outputs.get(name)
-        if p is None or not (p.is_file() or "tiles" in rec.info or rec.info.get("zeros")):
-            base = name.partition(":")[0]
-            stage = STAGE_OF.get(base.rsplit("_", 1)[0] if base.startswith("L_facade_") else base, "improve")
+        if p is None or not (p.is_file() or stored_parts(rec.info) is not None):
+            stage = STAGE_OF.get(name.partition(":")[0], "improve")
             raise NightbakeError(f"{name} is missing: run `nightbake {stage}` first", self.out)
         return p
 
     def load(self, name: str) -> np.ndarray:
         """An EXR output whole (a tiled map assembled: small scenes, tests and studies only)."""
         path = self.need(name)
-        info = self.manifest.outputs[name].info
-        if info.get("zeros"):
-            return np.zeros(info["shape"] + ([len(info["channels"])] if len(info["channels"]) > 1 else []), np.float32)
-        return self.tiled(name).whole() if "tiles" in info else read_exr(path)
+        return self.tiled(name).whole() if "tiles" in self.manifest.outputs[name].info else read_exr(path)
 
     def tiled(self, name: str, keep: int = 8) -> TiledMap:
         """A tiled map output, read a tile at a time."""
@@ -230,26 +226,18 @@ class Workspace:
         """Whether untraced lamps light the facades with the facade twin of L (else the paper's dimming)."""
         return self.scene.aerial.facade_model == "unoccluded" and self.prepared.atlases.n_texels > 0
 
-    def facade_names(self, prefix: str) -> list[str]:
-        return [f"{prefix}_{a}" for a in range(self.prepared.atlases.n_atlases)]
+    def facades(self, name: str, keep: int = 8) -> FacadePages:
+        """A paged facade map output, read a page at a time."""
+        return FacadePages(self.need(name), self.manifest.outputs[name].info["pages"], keep)
 
-    def prune_facades(self) -> None:
-        """Delete the facade maps of atlases the prepared geometry no longer has (a building removed):
-        they must not outlive it."""
-        n = self.prepared.atlases.n_atlases
-        for name in list(self.manifest.outputs):
-            prefix, _, k = name.rpartition("_")
-            if prefix.partition(":")[0] in FACADE_MAPS and k.isdigit() and int(k) >= n:
-                self.manifest.output_path(name).unlink(missing_ok=True)
-                self.manifest.forget_output(name)
-
-    def load_facades(self, prefix: str) -> np.ndarray:
-        """A facade map saved one EXR per atlas (``PREFIX_A``) as one flat (T,) float32 array (views and
-        studies: the facade stages work page by page)."""
-        a = self.prepared.atlases
+    def load_facades(self, name: str) -> np.ndarray:
+        """A paged facade map as one flat (T,) float32 array (tests and studies: the stages work page by page)."""
+        a, pages = self.prepared.atlases, self.facades(name)
         out = np.zeros(a.n_texels, np.float32)
-        for k, name in enumerate(self.facade_names(prefix)):
-            out[a.offset[k]:a.offset[k + 1]] = self.load(name).ravel()
+        for k in range(a.n_atlases):
+            img = pages.atlas(k)
+            if img is not None:
+                out[a.offset[k]:a.offset[k + 1]] = img.ravel()
         return out
 
     @property
@@ -263,16 +251,21 @@ class Workspace:
         spectrum's lamps (``NAME:SLUG``), which views tint. Returns whether anything was written."""
         from nightbake.photometry.spectra import slug
 
+        m = self.manifest
+        if facade and not self.unoccluded_facades:  # no facade texels, or the paper's dimming: no twin
+            gone = [n for n in m.outputs if n.partition(":")[0] == name]
+            for n in gone:
+                self.delete_output(n)
+                m.aerial.pop(n, None)
+            return bool(gone)
         wrote = self._update_aerial(name, lamps, facade)
         groups = {slug(sp): sp for sp in self.spectra} if len(self.spectra) > 1 else {}
         for g, sp in groups.items():
             rows = [k for k, lamp_sp in enumerate(lamps.spectra) if lamp_sp == sp]
             wrote |= self._update_aerial(f"{name}:{g}", lamps.subset(rows), facade)
-        m = self.manifest
         for old in [n for n in m.aerial if n.startswith(name + ":") and n.partition(":")[2] not in groups]:
             del m.aerial[old]  # a spectrum no lamp has any more
-            for out in [o for o in m.outputs if o == old or o.startswith(old + "_")]:
-                self.delete_output(out)
+            self.delete_output(old)
         return wrote
 
     def aerial_names(self, remaining: bool) -> list[str]:
@@ -280,10 +273,7 @@ class Workspace:
         their per-spectrum maps."""
         floor, facade = ("L_remaining", "L_facade_remaining") if remaining else ("L", "L_facade")
 
-        def base(n: str) -> str:
-            b = n.partition(":")[0]
-            return b.rpartition("_")[0] if b[-1].isdigit() else b
-        return sorted(n for n in self.manifest.outputs if base(n) in (floor, facade))
+        return sorted(n for n in self.manifest.outputs if n.partition(":")[0] in (floor, facade))
 
     def _update_aerial(self, name: str, lamps: Lamps, facade: bool) -> bool:
         """One aerial map, re-baked only where the lamps that reach it came, went or changed since it was
@@ -322,46 +312,33 @@ class Workspace:
         return self.prepared.atlases.pages(self.scene.tiles.texels ** 2)
 
     def _update_facade_twin(self, name: str, folder: str, lamps: Lamps, donor: str | None) -> bool:
-        """The facade twin of L (or of the remaining lamps), one EXR per atlas, baked page by page: a page
-        whose lamps in reach are those it was baked with keeps its files, one whose lamps ``donor``'s page
-        had is linked from it, the others are baked (the atlases of a page hold its key)."""
+        """The facade twin of L (or of the remaining lamps), baked page by page: a page whose lamps in
+        reach are those it was baked with keeps its file, one whose lamps ``donor``'s page had is linked
+        from it, the others are baked."""
         s, m, a = self.scene, self.manifest, self.prepared.atlases
         r_max = s.aerial.r_max_m
         base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
         sig = K.aerial_signatures(lamps)
         starts = self.facade_pages()
-        wrote = False
+        near, keys = {}, {}
+        for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):
+            # a hair wider than r_max: the kernel decides per texel in float32
+            near[a0, a1] = bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
+            keys[page_key(a0, a1)] = K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(),
+                                                                sig[lamps.ids[k]]] for k in near[a0, a1]]])
 
-        def holds(n: str, k: int, key: str) -> bool:  # output n's atlas k is of this page key
-            rec = m.outputs.get(f"{n}_{k}")
-            return rec is not None and rec.info.get("page") == key and m.outputs_intact([f"{n}_{k}"])
-        with self.report.bar(f"facade map {name}, {len(lamps)} lamps, {a.n_atlases} atlases in {len(starts) - 1} "
-                             "pages", len(starts) - 1) as up:
-            for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):
-                # a hair wider than r_max: the kernel decides per texel in float32
-                near = bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
-                key = K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
-                                               for k in near]])
-                atlases = range(a0, a1)
-                if all(holds(name, k, key) for k in atlases):
-                    up(1)
-                    continue
-                if donor is not None and all(holds(donor, k, key) for k in atlases):
-                    for k in atlases:
-                        self.adopt_exr(f"{name}_{k}", f"{folder}/facade_{k}.exr", f"{donor}_{k}", atlas=k, page=key)
-                    wrote = True
-                else:
-                    page = a.page(a0, a1)
-                    tx = FacadeTexels(self.prepared.buildings.subset(page.triangles), page.atlases)
-                    flat = bake.facade_map(lamps.subset(near), tx, r_max)
-                    for k in atlases:
-                        self.save_exr(f"{name}_{k}", f"{folder}/facade_{k}.exr", page.atlases.image(flat, k - a0),
-                                      "lux", donor=f"{donor}_{k}" if donor else None, sparse=True, atlas=k, page=key)
-                    wrote = True
-                up(1)
+        def produce(a0: int, a1: int) -> list[np.ndarray]:
+            page = a.page(a0, a1)
+            flat = bake.facade_map(lamps.subset(near[a0, a1]), FacadeTexels(
+                self.prepared.buildings.subset(page.triangles), page.atlases), r_max)
+            return [page.atlases.image(flat, k) for k in range(a1 - a0)]
+        old = m.outputs.get(name)
+        with self.report.bar(f"facade map {name}, {len(lamps)} lamps, {a.n_atlases} atlases in {len(keys)} pages",
+                             len(keys)) as up:
+            self.save_pages(name, folder, keys, produce, "lux", donors=(donor,) if donor else (), progress=up)
         m.aerial[name] = AerialRecord(base, {})
         m.save()
-        return wrote
+        return old is None or old.sha256 != m.outputs[name].sha256
 
     def aerial_lighting(self, remaining: bool = True, spectrum: str | None = None) -> AerialLighting:
         """L and the facade light of the lamps never computed (``remaining``), or of every lamp; of the
@@ -373,8 +350,8 @@ class Workspace:
         L = self.tiled(("L_remaining" if remaining else "L") + group)
         facades = None
         if self.unoccluded_facades:
-            prefix = ("L_facade_remaining" if remaining else "L_facade") + group
-            facades = AtlasMaps(self.prepared.atlases, lambda a: self.load(f"{prefix}_{a}"))
+            facades = AtlasMaps(self.prepared.atlases,
+                                self.facades(("L_facade_remaining" if remaining else "L_facade") + group).atlas)
         return AerialLighting(L, self.typical_lamp_height(), b.triangles, b.normals, facades)
 
     def typical_lamp_height(self) -> float:
@@ -382,105 +359,109 @@ class Workspace:
 
     # ------------------------------------------------------------------ writing
     def save_exr(self, name: str, rel: str, pixels: np.ndarray, units: str, grid: Grid | None = None,
-                 channels: tuple[str, ...] | None = None, donor: str | None = None, sparse: bool = False,
-                 **info) -> None:
+                 channels: tuple[str, ...] | None = None, **info) -> None:
         """Write an EXR output and record it — unless the file already holds these very pixels and
-        attributes (a city's thousands of facade atlases mostly do after an edit far away). The file of
-        output ``donor`` is linked when it holds them; with ``sparse``, an all-zero map gets no file."""
+        attributes."""
         m, path = self.manifest, self.out / rel
         attrs = {"units": units, **(grid.exr_attributes(self.scene.origin) if grid is not None else {})}
         a = np.ascontiguousarray(pixels, np.float32)
-        held = K.digest({"pixels": hashlib.sha256(a.tobytes()).hexdigest(), "shape": list(a.shape),
-                         "attributes": attrs, "channels": list(channels or ())})
-        content = K.digest({"held": held, "rel": rel, "info": info})
+        content = K.digest({"pixels": hashlib.sha256(a.tobytes()).hexdigest(), "shape": list(a.shape),
+                            "attributes": attrs, "channels": list(channels or ()), "rel": rel, "info": info})
         rec = m.outputs.get(name)
         if rec is not None and rec.info.get("content") == content and m.outputs_intact([name]):
             return
+        write_exr(path, a, channels, attrs)
         extra = {"transform": grid.transform(self.scene.origin)} if grid is not None else {}
-        meta = dict(shape=list(a.shape[:2]), channels=list(channels or (["Y"] if a.ndim == 2 else ["R", "G", "B"])),
-                    dtype="float32", units=units, content=content, held=held, **extra, **info)
-        if sparse and not a.any():
-            path.unlink(missing_ok=True)
-            m.outputs[name] = OutputRecord(rel, ZEROS, json.loads(json.dumps({**meta, "zeros": True})))
-            return
-        d = m.outputs.get(donor) if donor is not None else None
-        if d is not None and d.info.get("held") == held and not d.info.get("zeros") and m.outputs_intact([donor]):
-            link_or_copy(m.output_path(donor), path)
-        else:
-            write_exr(path, a, channels, attrs)
-        m.record_output(name, path, **meta)
-
-    def adopt_exr(self, name: str, rel: str, donor: str, **info) -> None:
-        """Record output ``name`` at ``rel`` as the very pixels of output ``donor`` (its file linked, not
-        read), with ``info``: what :meth:`save_exr` records for those pixels."""
-        m, path = self.manifest, self.out / rel
-        d = m.outputs[donor]
-        content = K.digest({"held": d.info["held"], "rel": rel, "info": info})
-        rec = m.outputs.get(name)
-        if rec is not None and rec.info.get("content") == content and m.outputs_intact([name]):
-            return
-        meta = {k: d.info[k] for k in ("shape", "channels", "dtype", "units", "transform") if k in d.info}
-        meta.update(content=content, held=d.info["held"], **info)
-        if d.info.get("zeros"):
-            path.unlink(missing_ok=True)
-            m.outputs[name] = OutputRecord(rel, ZEROS, json.loads(json.dumps({**meta, "zeros": True})))
-            return
-        link_or_copy(m.output_path(donor), path)
-        m.record_output(name, path, **meta)
+        m.record_output(name, path, shape=list(a.shape[:2]), channels=list(channels or (
+            ["Y"] if a.ndim == 2 else ["R", "G", "B"])), dtype="float32", units=units, content=content, **extra, **info)
 
     def save_tiles(self, name: str, rel: str, tiling: Tiling, keys: dict[TileId, str],
                    produce: Callable[[TileId], np.ndarray], units: str, channels: tuple[str, ...] | None = None,
                    donors: tuple[str, ...] = (), progress: Callable[[int], None] | None = None, **info) -> None:
-        """Bring the tiled map output ``name`` (folder ``rel``) to the tiles whose keys are ``keys``:
-        a tile whose key and file are unchanged is kept, one whose key a ``donors`` map holds is linked from
-        it, the others are ``produce``d (an all-zero tile gets no file)."""
-        m, folder = self.manifest, self.out / rel
-        layout = {"tile": tiling.describe(), "transform": tiling.grid.transform(self.scene.origin)}
+        """Bring the tiled map output ``name`` (folder ``rel``) to the tiles whose keys are ``keys``
+        (:meth:`_save_parts`)."""
+        tiles = {tile_key(t): t for t in keys}
 
-        def tiles_of(n: str) -> dict:  # the tiles of output n, if it is laid out as this map
+        def write(tk: str, path: Path) -> bool:
+            pixels = np.ascontiguousarray(produce(tiles[tk]), np.float32)
+            lit = bool(pixels.any())
+            if lit:
+                write_exr(path, pixels, channels, {"units": units, **tiling.tile_grid(tiles[tk]).exr_attributes(
+                    self.scene.origin)})
+            return lit
+        g = tiling.grid
+        self._save_parts(name, rel, "tiles", {"tile": tiling.describe(), "transform": g.transform(self.scene.origin)},
+                         {tile_key(t): k for t, k in keys.items()}, write, donors, progress,
+                         {"shape": [g.height, g.width], "channels": list(channels or ["Y"]), "dtype": "float32",
+                          "units": units, **info})
+
+    def save_pages(self, name: str, rel: str, keys: dict[str, str], produce: Callable[[int, int], list[np.ndarray]],
+                   units: str, donors: tuple[str, ...] = (), progress: Callable[[int], None] | None = None) -> None:
+        """Bring the paged facade map output ``name`` (folder ``rel``) to the pages whose keys are ``keys``
+        (by :func:`page_key`; ``produce(a0, a1)`` gives the (h, w) images of atlases a0:a1) (:meth:`_save_parts`)."""
+        at, b = self.prepared.atlases, self.prepared.buildings
+
+        def write(pk: str, path: Path) -> bool:
+            a0, a1 = page_atlases(pk)
+            images = [np.ascontiguousarray(img, np.float32) for img in produce(a0, a1)]
+            lit = any(img.any() for img in images)
+            if lit:
+                write_page(path, a0, images, [{"block": str(b.block_names[at.block[k]]),
+                                               "side": ["exterior", "interior"][int(at.side[k])]} for k in range(a0, a1)],
+                           units)
+            return lit
+        for old in [n for n in self.manifest.outputs if n.rpartition("_")[0] == name and n.rpartition("_")[2].isdigit()]:
+            self.delete_output(old)  # the map of one file per atlas an earlier version kept
+        self._save_parts(name, rel, "pages", {}, keys, write, donors, progress,
+                         {"atlases": at.n_atlases, "dtype": "float32", "units": units})
+
+    def _save_parts(self, name: str, rel: str, field: str, layout: dict, keys: dict[str, str],
+                    write: Callable[[str, Path], bool], donors: tuple[str, ...], progress: Callable[[int], None] | None,
+                    info: dict) -> None:
+        """Bring output ``name``, a map stored in parts (``field``: "tiles" or "pages") in folder ``rel``, to
+        the parts whose keys are ``keys``: a part whose key and file are unchanged is kept, one whose key a
+        ``donors`` map laid out alike holds is linked from it, the others are written by ``write(part,
+        path)``, which returns False (and writes nothing) for a part of zeros."""
+        m, folder = self.manifest, self.out / rel
+        file_of = PART_FILES[field]
+
+        def parts_of(n: str) -> dict:  # the parts of output n, if it is laid out as this map
             rec = m.outputs.get(n)
-            if rec is None or "tiles" not in rec.info or any(rec.info.get(k) != v for k, v in layout.items()):
+            if rec is None or field not in rec.info or any(rec.info.get(k) != v for k, v in layout.items()):
                 return {}
-            return rec.info["tiles"]
+            return rec.info[field]
         prev = m.outputs.get(name)
         mine = prev is not None and prev.path == rel
         if prev is not None and not mine:  # a map stored elsewhere, or whole by an earlier version
             self.delete_output(name)
-        stale = prev.info.get("tiles", {}) if mine else {}  # whatever its layout: removed unless still used
-        old = tiles_of(name) if mine else {}
-        sources = [(self.out / m.outputs[d].path, tiles_of(d)) for d in donors if d in m.outputs]
+        stale = prev.info.get(field, {}) if mine else {}  # whatever its layout: removed unless still used
+        old = parts_of(name) if mine else {}
+        sources = [(self.out / m.outputs[d].path, parts_of(d)) for d in donors if d in m.outputs]
         new = {}
-        for done, (t, key) in enumerate(keys.items(), 1):
-            tk = tile_key(t)
-            path = folder / tile_file(tk)
-            hit = next(((src, e) for src, e in ((f, d.get(tk)) for f, d in [(folder, old), *sources])
-                        if e is not None and e[0] == key and (e[1] is None or file_intact(src / tile_file(tk), e[1]))),
+        for done, (part, key) in enumerate(keys.items(), 1):
+            path = folder / file_of(part)
+            hit = next(((src, e) for src, e in ((f, d.get(part)) for f, d in [(folder, old), *sources])
+                        if e is not None and e[0] == key and (e[1] is None or file_intact(src / file_of(part), e[1]))),
                        None)
             if hit is not None:
                 src, entry = hit
                 if src != folder or entry[1] is None:
                     path.unlink(missing_ok=True)
                     if entry[1] is not None:
-                        link_or_copy(src / tile_file(tk), path)
-                new[tk] = list(entry)
+                        link_or_copy(src / file_of(part), path)
+                new[part] = list(entry)
+            elif write(part, path):
+                new[part] = [key, sha256_file(path)]
             else:
-                pixels = np.ascontiguousarray(produce(t), np.float32)
-                if pixels.any():
-                    write_exr(path, pixels, channels, {"units": units,
-                                                       **tiling.tile_grid(t).exr_attributes(self.scene.origin)})
-                    new[tk] = [key, sha256_file(path)]
-                else:
-                    path.unlink(missing_ok=True)
-                    new[tk] = [key, None]
+                path.unlink(missing_ok=True)
+                new[part] = [key, None]
             if progress:
                 progress(done)
-        for tk in set(stale) - set(new):
-            (folder / tile_file(tk)).unlink(missing_ok=True)
-        g = tiling.grid
-        content = sha256_json({tk: sha for tk, (_, sha) in new.items()})  # what the tiles hold, not why
+        for part in set(stale) - set(new):
+            (folder / file_of(part)).unlink(missing_ok=True)
+        content = sha256_json({p: sha for p, (_, sha) in new.items()})  # what the parts hold, not why
         m.outputs[name] = OutputRecord(rel, content, json.loads(json.dumps(
-            {"kind": "tiles", **layout, "shape": [g.height, g.width],
-             "channels": list(channels or ["Y"]), "dtype": "float32", "units": units, **info, "tiles": new})))
+            {"kind": field, **layout, **info, field: new})))
 
     def delete_output(self, name: str) -> None:
         """Remove an output's file (a tiled map's tiles and folder) and its record."""
@@ -488,10 +469,11 @@ class Workspace:
         rec = m.outputs.get(name)
         if rec is None:
             return
-        path = m.output_path(name)
-        if "tiles" in rec.info:
-            for tk in rec.info["tiles"]:
-                (path / tile_file(tk)).unlink(missing_ok=True)
+        path, stored = m.output_path(name), stored_parts(rec.info)
+        if stored is not None:
+            parts, file_of = stored
+            for part in parts:
+                (path / file_of(part)).unlink(missing_ok=True)
             with contextlib.suppress(OSError):
                 path.rmdir()
         else:

@@ -183,26 +183,27 @@ def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
     assert whole.any()
     np.testing.assert_array_equal(ws.load_facades("L_facade"), whole)
 
-    files = {n: r.info["page"] for n, r in ws.manifest.outputs.items() if n.startswith("L_facade_")}
+    pages = dict(ws.manifest.outputs["L_facade"].info["pages"])  # page → [key, sha256]
+    assert set(pages) == {f"{a0}_{a1}" for a0, a1 in zip(starts[:-1], starts[1:])}
     lamps[0]["x"] += 3.0
     ws = pipeline.Workspace(load_scene(write_scene(tmp_path / "s", lamps, boxes=boxes, extra=extra)), tmp_path / "out")
     pipeline.run_bake(ws)
     np.testing.assert_array_equal(ws.load_facades("L_facade"), facade_map(ws.lamps, whole_texels(ws), 18.0))
-    after = {n: r.info["page"] for n, r in ws.manifest.outputs.items() if n.startswith("L_facade_")}
+    after = ws.manifest.outputs["L_facade"].info["pages"]
     moved = ws.lamps.position[0, :2]
     a = ws.prepared.atlases
-    for k in range(a.n_atlases):  # a page far from the lamp keeps its key (and its file)
-        page = int(np.searchsorted(starts, k, side="right")) - 1
-        box = a.page_box(int(starts[page]), int(starts[page + 1]))
-        far = box is None or (np.maximum(np.maximum(box[:2] - moved, moved - box[2:]), 0) ** 2).sum() > (18.0 + 3.5) ** 2
-        if far:
-            assert after[f"L_facade_{k}"] == files[f"L_facade_{k}"]
-    assert after != files
+    far = 0
+    for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):  # a page far from the lamp keeps its key and file
+        box = a.page_box(a0, a1)
+        if box is None or (np.maximum(np.maximum(box[:2] - moved, moved - box[2:]), 0) ** 2).sum() > (18.0 + 3.5) ** 2:
+            assert after[f"{a0}_{a1}"] == pages[f"{a0}_{a1}"]
+            far += 1
+    assert 0 < far < len(pages) and after != pages
 
     ws.light.ensure_traced(["P5"])
     rest = ws.lamps.subset([k for k in range(8) if k != 5])
     np.testing.assert_array_equal(ws.load_facades("L_facade_remaining"), facade_map(rest, whole_texels(ws), 18.0))
-    linked = [k for k in range(a.n_atlases) if (ws.out / f"aerial_facades/facade_{k}.exr").is_file()
-              and (ws.out / f"aerial_facades/facade_{k}.exr").stat().st_ino
-              == (ws.out / f"aerial_facades_remaining/facade_{k}.exr").stat().st_ino]
-    assert 0 < len(linked) < a.n_atlases
+    files = sorted((ws.out / "aerial_facades").glob("page_*.exr"))
+    linked = [f for f in files if (ws.out / "aerial_facades_remaining" / f.name).is_file()
+              and f.stat().st_ino == (ws.out / "aerial_facades_remaining" / f.name).stat().st_ino]
+    assert 0 < len(linked) < len(files)

@@ -10,7 +10,7 @@ from nightbake import pipeline
 from nightbake.stages.bake import aerial_map
 from nightbake.config import load_scene
 from nightbake.core.imageio import read_exr, write_png
-from nightbake.store.manifest import SCHEMA, ZEROS, sha256_file, tile_file
+from nightbake.store.manifest import SCHEMA, sha256_file, stored_parts
 from nightbake.core.raster import Grid
 
 from conftest import write_camera, write_scene
@@ -49,11 +49,11 @@ def test_run_writes_outputs_and_manifest(scene, tmp_path):
         assert rec["sha256"] == sha256_file(scene.parent / rel) and rec["size"] == (scene.parent / rel).stat().st_size
     assert m["parameters"]["aerial"]["r_max_m"] == 30.0
     for name, rec in m["outputs"].items():
-        if rec.get("kind") == "tiles":  # a tiled map: each tile with a file holds its hash
-            assert rec["tiles"] and all(sha is None or sha256_file(out / rec["path"] / tile_file(t)) == sha
-                                        for t, (_, sha) in rec["tiles"].items()), name
-        elif rec.get("zeros"):  # an unlit facade atlas: no file
-            assert rec["sha256"] == ZEROS and not (out / rec["path"]).exists(), name
+        stored = stored_parts(rec)
+        if stored is not None:  # a map in tiles or pages: each part with a file holds its hash, the others none
+            parts, file_of = stored
+            assert parts and all(sha256_file(out / rec["path"] / file_of(t)) == sha if sha is not None else
+                                 not (out / rec["path"] / file_of(t)).exists() for t, (_, sha) in parts.items()), name
         else:
             assert sha256_file(out / rec["path"]) == rec["sha256"], name
     L = m["outputs"]["L"]

@@ -250,5 +250,5 @@ def test_removing_every_building_leaves_no_stale_facade_maps(tmp_path):
     scene.write_text(scene.read_text().replace('[buildings]\nmesh = "buildings.glb"\n', ""))
     nightbake("run", scene, "--out", out)
     assert not any("facade" in n for n in products(out))
-    assert not list(out.rglob("facade_*.exr"))
+    assert not list(out.rglob("facade_*.exr")) and not list(out.rglob("page_*.exr"))
     assert_same_outputs(out, fresh_run(scene, tmp_path, "bare"))

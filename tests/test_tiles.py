@@ -87,11 +87,17 @@ def test_maps_and_views_do_not_depend_on_the_tile_size(tmp_path):
     np.testing.assert_array_equal(L.whole(), aerial_map(small.lamps, small.aerial_grid(), 20.0))
     for name in ("L", "L_remaining", "I_floor"):
         np.testing.assert_array_equal(small.load(name), one.load(name), err_msg=name)
-    facades = [n for n in small.manifest.outputs if n.rpartition("_")[0] in ("L_facade", "L_facade_remaining",
-                                                                            "I_facade")]
-    assert len(facades) == 3 * small.prepared.atlases.n_atlases and len(small.facade_pages()) > 2
-    for name in facades:  # the facade maps, baked and summed in pages of 16² texels
-        np.testing.assert_array_equal(small.load(name), one.load(name), err_msg=name)
+    n = small.prepared.atlases.n_atlases
+    assert len(small.facade_pages()) > 2 and len(one.facade_pages()) == 2
+    for name in ("L_facade", "L_facade_remaining", "I_facade"):  # baked and summed in pages of 16² texels
+        assert len(small.manifest.outputs[name].info["pages"]) == len(small.facade_pages()) - 1
+        for a in range(n):
+            lux = [ws.facades(name).atlas(a) for ws in (small, one)]  # None: on a page with no file, all zeros
+            if any(x is None for x in lux):
+                assert not any(x is not None and x.any() for x in lux), (name, a)
+            else:
+                np.testing.assert_array_equal(*lux, err_msg=f"{name} atlas {a}")
+    assert any(small.facades("I_facade").atlas(a) is not None for a in range(n))
     pages = sorted(p.name for p in (small.out / "cache").glob("facade_*.exr"))
     assert pages == sorted(p.name for p in (one.out / "cache").glob("facade_*.exr")) and pages
     for name in pages:

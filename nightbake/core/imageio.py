@@ -171,6 +171,19 @@ def write_exr(path: Path, pixels: np.ndarray, channels: tuple[str, ...] | None =
         out.close()
 
 
+def read_exr_attributes(path: Path) -> dict[str, str | float | int]:
+    """The ``nightbake:`` attributes of an EXR's header (without the prefix), its pixels unread."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise NightbakeError(f"cannot read EXR: {oiio.geterror()}", path)
+    try:
+        return {a.name.partition(":")[2]: a.value for a in inp.spec().extra_attribs if a.name.startswith("nightbake:")}
+    finally:
+        inp.close()
+
+
 def write_png(path: Path, rgb8: np.ndarray) -> None:
     """Write an (H, W, 3) or (H, W, 4) uint8 image, row 0 at the top."""
     import OpenImageIO as oiio

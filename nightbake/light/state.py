@@ -22,10 +22,11 @@ from nightbake.core.atlas import AtlasMaps, atlas_sums
 from nightbake.core.raster import Grid
 from nightbake.core.recent import Recent
 from nightbake.light.cache import PhotonCache
-from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share
+from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share, coarse_shape
 from nightbake.stages.trace import PhotonTracer, TraceSettings
 from nightbake.store import keys as K
 from nightbake.store.manifest import ImprovedEntry, LampState
+from nightbake.store.pages import page_key
 from nightbake.store.tiles import TiledMap, TileId, Tiling
 
 SHARES_KEPT = 4096  # computed lamps' shares kept in memory (each some tens of KB)
@@ -219,10 +220,13 @@ class LightState:
         stored = bool(ids) and set(ids) == set(computed) and self.record.key == self.improved_key(computed)
         lighting = self.atlas_shares(ids)
 
+        pages = ws.facades("I_facade") if stored and atlases.n_atlases else None
+
         def facade(a: int) -> np.ndarray:
-            if stored:
-                return ws.load(f"I_facade_{a}")
-            return ImprovedMaps.facade_sums(atlases, lighting(a, a + 1), a, a + 1)[a]
+            if pages is not None:
+                img = pages.atlas(a)
+                return np.zeros(coarse_shape(atlases, a), np.float32) if img is None else img
+            return self.facade_sums(lighting(a, a + 1), a, a + 1)[a]
         if not ids:
             return ImprovedMaps(atlases, TiledMap(self.tiling, lambda t: None), facade, None)
         if stored:
@@ -232,9 +236,9 @@ class LightState:
             floor = TiledMap(self.tiling, lambda t: self.floor_tile(per_tile, t) if t in per_tile else None)
         return ImprovedMaps(atlases, floor, facade, ws.tiled("I_coverage"))
 
-    def atlas_shares(self, lamp_ids: list[str]) -> Callable[[int, int], list[tuple[Share, float]]]:
-        """For the given computed lamps, a function of an atlas range ``a0, a1`` that gives the (share, flux
-        scale) of those whose share lights one of its facade atlases, in the order of their ids."""
+    def atlas_shares(self, lamp_ids: list[str]) -> Callable[[int, int], list[tuple[str, float]]]:
+        """For the given computed lamps, a function of an atlas range ``a0, a1`` that gives the (share key,
+        flux scale) of those whose share lights one of its facade atlases, in the order of their ids."""
         rows, spans = [], []
         for i in sorted(lamp_ids):
             k = self.keys[i]
@@ -245,10 +249,13 @@ class LightState:
             spans.append(e.atlases)
         spans = np.array(spans, np.int64).reshape(-1, 2)
 
-        def lighting(a0: int, a1: int) -> list[tuple[Share, float]]:
-            return [(self.share(rows[j][0]), rows[j][1])
-                    for j in np.flatnonzero((spans[:, 0] < a1) & (spans[:, 1] > a0))]
+        def lighting(a0: int, a1: int) -> list[tuple[str, float]]:
+            return [rows[j] for j in np.flatnonzero((spans[:, 0] < a1) & (spans[:, 1] > a0))]
         return lighting
+
+    def facade_sums(self, shares: list[tuple[str, float]], a0: int, a1: int) -> dict[int, np.ndarray]:
+        """I's facade atlases ``a0:a1`` summed from the (share key, flux scale) given (:meth:`atlas_shares`)."""
+        return ImprovedMaps.facade_sums(self.ws.prepared.atlases, [(self.share(k), sc) for k, sc in shares], a0, a1)
 
     def floor_tile(self, per_tile: dict, t: TileId) -> np.ndarray:
         """Tile ``t`` of I's floor summed from the shares :meth:`tile_shares` gives it."""
@@ -302,8 +309,7 @@ class LightState:
         lamps = ws.lamps
         aerial = lamps.subset([k for k, i in enumerate(lamps.ids) if i not in computed])
         wrote |= ws.update_aerial("L_remaining", aerial)
-        if ws.unoccluded_facades:
-            wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
+        wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
         scales = self.cached_scales(self.cached_lamps())
         pages = K.digest([[k, s] for k, s in scales])
         self.cache.flush(self.cache.facade_parts(scales) if self.cache.record.facade_key != pages else None)
@@ -320,9 +326,9 @@ class LightState:
         """Write I: its floor tiles whose shares changed, the free-floor coverage of the tiles a share
         reaches, and the facade atlases."""
         ws, tiling = self.ws, self.tiling
-        atlases = ws.prepared.atlases
         key = self.improved_key(computed)
-        names = ["I_floor", "I_coverage"] + [f"I_facade_{a}" for a in range(atlases.n_atlases)]
+        facades = ws.prepared.atlases.n_atlases > 0
+        names = ["I_floor", "I_coverage"] + ["I_facade"] * facades
         if self.record.key == key and ws.manifest.outputs_intact(names):
             return False
         per_tile = self.tile_shares(list(computed))
@@ -335,11 +341,15 @@ class LightState:
                        for t in tiling},
                       lambda t: ws.floor_masks.coverage(tiling.tile_grid(t)) if t in per_tile
                       else np.zeros(tiling.tile_grid(t).shape, np.float32), "free share of the texel")
-        b, starts, lighting = ws.prepared.buildings, ws.facade_pages(), self.atlas_shares(list(computed))
-        for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):  # page by page: a city's do not fit
-            for a, img in ImprovedMaps.facade_sums(atlases, lighting(a0, a1), a0, a1).items():
-                ws.save_exr(f"I_facade_{a}", f"improved/facade_{a}.exr", img, "lux", atlas=a, sparse=True,
-                            block=b.block_names[atlases.block[a]], side=["exterior", "interior"][int(atlases.side[a])])
+        if not facades:
+            ws.delete_output("I_facade")
+        else:
+            starts, lighting = ws.facade_pages(), self.atlas_shares(list(computed))
+            base = K.digest({"geometry": ws.geometry_key, "facade_level": FACADE_LEVEL})
+            ws.save_pages("I_facade", "improved_facades",  # page by page: a city's do not fit
+                          {page_key(a0, a1): K.digest([base, a0, a1, lighting(a0, a1)])
+                           for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist())},
+                          lambda a0, a1: list(self.facade_sums(lighting(a0, a1), a0, a1).values()), "lux")
         self.record.key = key
         ws.manifest.save()
         return True

@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,6 @@ from nightbake.core.imageio import atomic_path
 from nightbake.errors import NightbakeError
 
 SCHEMA = "nightbake-manifest/2"
-ZEROS = "zeros"  # the hash of an all-zero map that has no file
 
 
 def sha256_file(path: Path) -> str:
@@ -43,6 +43,23 @@ def tile_file(tile: str) -> str:
     """The file name of tile "ROW_COL" of a tiled map."""
     r, _, c = tile.partition("_")
     return f"r{r}_c{c}.exr"
+
+
+def page_file(page: str) -> str:
+    """The file name of page "A0_A1" (facade atlases A0 to A1 - 1) of a paged facade map."""
+    return f"page_{page}.exr"
+
+
+PART_FILES = {"tiles": tile_file, "pages": page_file}  # a map stored in parts: its field → each part's file
+
+
+def stored_parts(info: dict) -> tuple[dict, Callable[[str], str]] | None:
+    """A map stored in parts (tiles of a floor map, pages of a facade map): its {part: [key, sha256 or None
+    for all zeros]} and the file name of a part; None for a map in one file."""
+    for name, file_of in PART_FILES.items():
+        if name in info:
+            return info[name], file_of
+    return None
 
 
 def file_intact(path: Path, sha: str) -> bool:
@@ -275,13 +292,13 @@ class Manifest:
             rec = self.outputs.get(name)
             if rec is None:
                 return False
-            if "tiles" in rec.info:  # a tiled map: every tile that has a file
-                folder = self.dir / rec.path
-                if any(sha is not None and not file_intact(folder / tile_file(t), sha)
-                       for t, (_, sha) in rec.info["tiles"].items()):
+            stored = stored_parts(rec.info)
+            if stored is not None:  # a map in parts: every part that has a file
+                folder, (parts, file_of) = self.dir / rec.path, stored
+                if any(sha is not None and not file_intact(folder / file_of(t), sha) for t, (_, sha) in parts.items()):
                     return False
                 continue
-            if not rec.info.get("zeros") and not file_intact(self.dir / rec.path, rec.sha256):
+            if not file_intact(self.dir / rec.path, rec.sha256):
                 return False
         return True
 

@@ -1,0 +1,75 @@
+"""Facade maps stored as pages: one multi-part EXR per run of atlases, one manifest entry per page."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nightbake import pipeline
+from nightbake.config import load_scene
+from nightbake.core.imageio import read_exr, read_exr_attributes, write_exr
+from nightbake.store.manifest import OutputRecord, page_file, sha256_file
+from nightbake.store.pages import FacadePages, pack, page_key, write_page
+
+from conftest import write_scene
+
+
+def test_a_page_holds_its_atlases_side_by_side(tmp_path):
+    """Atlases of different sizes come back bit for bit from one image, each where the page's layout says,
+    with its block and side; the same pixels give the same bytes; an atlas on a page with no file, or on no
+    page, reads None."""
+    rng = np.random.default_rng(5)
+    images = [rng.random((h, w)).astype(np.float32) for h, w in ((3, 7), (11, 2), (1, 1), (6, 6), (2, 30))]
+    about = [{"block": f"way/{k}", "side": "exterior"} for k in range(5)]
+    path = tmp_path / page_file(page_key(10, 15))
+    write_page(path, 10, images, about, "lux")
+    sha = sha256_file(path)
+    write_page(path, 10, images, about, "lux")
+    assert sha256_file(path) == sha  # no time stamps: identical maps are identical files
+    pages = FacadePages(tmp_path, {page_key(10, 15): ["key", sha], page_key(15, 20): ["key", None]}, keep=1)
+    for k, img in enumerate(images):
+        np.testing.assert_array_equal(pages.atlas(10 + k), img)
+    assert pages.atlas(9) is None and pages.atlas(16) is None and pages.atlas(20) is None
+    # what any EXR reader finds: the layout, and each atlas at its place in the one image
+    page, layout = read_exr(path), json.loads(read_exr_attributes(path)["layout"])
+    assert [row[0] for row in layout] == list(range(10, 15))
+    for (a, x, y, w, h, block, side), img in zip(layout, images):
+        assert (block, side) == (f"way/{a - 10}", "exterior")
+        np.testing.assert_array_equal(page[y:y + h, x:x + w], img)
+    assert read_exr_attributes(path)["units"] == "lux"
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 40), st.integers(1, 40)), min_size=1, max_size=60))
+def test_packed_atlases_do_not_overlap_and_fit(shapes):
+    xy, (height, width) = pack(shapes)
+    used = np.zeros((height, width), np.int32)
+    for (h, w), (x, y) in zip(shapes, xy):
+        used[y:y + h, x:x + w] += 1
+        assert x + w <= width and y + h <= height
+    assert used.max() == 1 and used.sum() == sum(h * w for h, w in shapes)
+
+
+def test_a_facade_map_is_one_record_of_its_pages(tmp_path):
+    """The twin of L is one manifest record with an entry per page, whatever the number of atlases; the
+    files of one per atlas an earlier version kept are removed when the map is written."""
+    boxes = [(20.0 * i, 0.0, 20.0 * i + 8, 8, 6.0 + i) for i in range(6)]
+    lamps = [dict(id=f"P{k}", x=14.0 + 20.0 * k, y=4.0, z=7.0, flux_lm=8000.0) for k in range(3)]
+    scene = write_scene(tmp_path / "s", lamps, boxes=boxes, extra="[tiles]\ntexels = 64\n[photons]\nfacade_texel_m = 1.0\n")
+    ws = pipeline.Workspace(load_scene(scene), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    stale = ws.out / "aerial_facades" / "facade_3.exr"
+    write_exr(stale, np.ones((2, 2), np.float32))
+    ws.manifest.outputs["L_facade_3"] = OutputRecord("aerial_facades/facade_3.exr", sha256_file(stale), {})
+    pipeline.run_bake(ws)
+    names = [n for n in ws.manifest.outputs if n.startswith("L_facade")]
+    starts = ws.facade_pages()
+    assert names == ["L_facade"] and not stale.exists()
+    assert ws.prepared.atlases.n_atlases > len(starts) - 1 > 1
+    pages = ws.manifest.outputs["L_facade"].info["pages"]
+    assert list(pages) == [page_key(a0, a1) for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist())]
+    assert {p.name for p in (ws.out / "aerial_facades").iterdir()} == {
+        page_file(p) for p, (_, sha) in pages.items() if sha is not None}
