@@ -286,3 +286,23 @@ def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
     under_bridge = (np.abs((ix + 0.5) * t - 20) < 1.5) & (np.abs((iy + 0.5) * t - 4) < 5)
     courtyard = np.hypot((ix + 0.5) * t + 14, (iy + 0.5) * t) < 2.5
     assert not mask[under_bridge].any() and not mask[courtyard].any()
+
+
+def test_the_triangle_grid_finds_every_triangle_a_scan_of_their_boxes_finds():
+    """Triangles spanning several cells, negative coordinates, points far outside, radii below and above
+    the cell: the grid gives exactly the boxes within reach (in double) that reach below z."""
+    from nightbake.core.shadows import TriangleGrid
+
+    rng = np.random.default_rng(11)
+    corner = rng.uniform(-150.0, 90.0, (400, 1, 3))
+    tri = (corner + rng.uniform(0.0, 1.0, (400, 3, 3)) * rng.choice([1.0, 20.0, 90.0], (400, 1, 1))).astype(np.float32)
+    tri[..., 2] = np.abs(tri[..., 2])
+    grid = TriangleGrid(tri, cell=16.0)
+    lo, hi = tri[:, :, :2].min(axis=1).astype(np.float64), tri[:, :, :2].max(axis=1).astype(np.float64)
+    z = tri[:, :, 2].min(axis=1).astype(np.float64)
+    for x, y in [*rng.uniform(-200.0, 200.0, (80, 2)), (1e4, -1e4), (float(lo[7, 0]) - 3.0, float(lo[7, 1]))]:
+        for r, z_below in ((3.0, np.inf), (16.0, 40.0), (3.0 + 1e-7, 5.0), (70.0, np.inf)):
+            want = np.flatnonzero((lo[:, 0] <= x + r) & (hi[:, 0] >= x - r) & (lo[:, 1] <= y + r)
+                                  & (hi[:, 1] >= y - r) & (z < z_below))
+            np.testing.assert_array_equal(grid.near(x, y, r, z_below), want)
+    assert len(TriangleGrid(np.zeros((0, 3, 3), np.float32)).near(0.0, 0.0, 10.0)) == 0

@@ -26,46 +26,55 @@ CELL_M = 32.0    # cell of the triangle grid that finds the triangles near a lam
 
 
 class TriangleGrid:
-    """Uniform grid over the triangles' xy bounding boxes: the triangles near a point, fast."""
+    """Uniform grid over the triangles' xy bounding boxes: the triangles near a point, fast.
+
+    Boxes are kept in the triangles' float32 (exact: a min or max of float32 values), and the cells as a
+    CSR over their sorted keys: a city's million triangles take 20 bytes each, not a dict per cell."""
 
     def __init__(self, triangles: np.ndarray, cell: float = CELL_M):
-        tri = np.asarray(triangles, np.float64)
+        tri = np.asarray(triangles)
         self.cell = cell
-        self.lo_xy = tri[:, :, :2].min(axis=1) if len(tri) else np.zeros((0, 2))
-        self.hi_xy = tri[:, :, :2].max(axis=1) if len(tri) else np.zeros((0, 2))
-        self.z_lo = tri[:, :, 2].min(axis=1) if len(tri) else np.zeros(0)
+        self.lo_xy = tri[:, :, :2].min(axis=1) if len(tri) else np.zeros((0, 2), np.float32)
+        self.hi_xy = tri[:, :, :2].max(axis=1) if len(tri) else np.zeros((0, 2), np.float32)
+        self.z_lo = tri[:, :, 2].min(axis=1) if len(tri) else np.zeros(0, np.float32)
+        self.c0, self.ny = np.zeros(2, np.int64), 1
+        self.keys, self.start, self.members = np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int32)
         if not len(tri):
-            self.cells: dict = {}
             return
         c0 = np.floor(self.lo_xy / cell).astype(np.int64)
         c1 = np.floor(self.hi_xy / cell).astype(np.int64)
-        span = (c1 - c0 + 1)
+        self.c0, self.ny = c0.min(axis=0), int(c1[:, 1].max() - c0[:, 1].min()) + 1
+        span = c1 - c0 + 1
         n = span[:, 0] * span[:, 1]
-        k = np.repeat(np.arange(len(tri)), n)
+        k = np.repeat(np.arange(len(tri), dtype=np.int32), n)
         local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-        cx = c0[k, 0] + local % span[k, 0]
-        cy = c0[k, 1] + local // span[k, 0]
-        order = np.lexsort((k, cy, cx))
-        keys = np.stack([cx[order], cy[order]], 1)
-        k = k[order]
-        first = np.concatenate([[True], (np.diff(keys, axis=0) != 0).any(axis=1)])
-        starts = np.flatnonzero(first)
-        ends = np.append(starts[1:], len(k))
-        self.cells = {(int(keys[s, 0]), int(keys[s, 1])): k[s:e] for s, e in zip(starts, ends)}
+        key = self._key(c0[k, 0] + local % span[k, 0], c0[k, 1] + local // span[k, 0])
+        del local
+        order = np.argsort(key, kind="stable")
+        key, self.members = key[order], k[order]
+        first = np.concatenate([[True], key[1:] != key[:-1]])
+        self.keys = key[first]
+        self.start = np.append(np.flatnonzero(first), len(key))
+
+    def _key(self, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+        return (np.asarray(cx, np.int64) - self.c0[0]) * self.ny + (np.asarray(cy, np.int64) - self.c0[1])
 
     def near(self, x: float, y: float, radius: float, z_below: float = np.inf) -> np.ndarray:
         """Indices of the triangles whose xy box comes within ``radius`` of (x, y) (square test)
         and that reach below ``z_below``, sorted."""
         c = self.cell
-        parts = [self.cells.get((i, j)) for i in range(int(np.floor((x - radius) / c)), int(np.floor((x + radius) / c)) + 1)
-                 for j in range(int(np.floor((y - radius) / c)), int(np.floor((y + radius) / c)) + 1)]
-        parts = [p for p in parts if p is not None]
-        if not parts:
+        cx = np.arange(int(np.floor((x - radius) / c)), int(np.floor((x + radius) / c)) + 1)
+        cy = np.arange(int(np.floor((y - radius) / c)), int(np.floor((y + radius) / c)) + 1)
+        cy = cy[(cy >= self.c0[1]) & (cy < self.c0[1] + self.ny)]  # beyond, a key would name a cell of another column
+        key = self._key(*np.meshgrid(cx, cy, indexing="ij")).ravel()
+        at = np.clip(np.searchsorted(self.keys, key), 0, max(len(self.keys) - 1, 0))
+        hit = at[self.keys[at] == key] if len(self.keys) else at[:0]
+        if not len(hit):
             return np.zeros(0, np.int64)
-        k = np.unique(np.concatenate(parts))
-        lo, hi = self.lo_xy[k], self.hi_xy[k]
+        k = np.unique(np.concatenate([self.members[self.start[h]:self.start[h + 1]] for h in hit])).astype(np.int64)
+        lo, hi = self.lo_xy[k].astype(np.float64), self.hi_xy[k].astype(np.float64)  # tested in double, as given
         ok = ((lo[:, 0] <= x + radius) & (hi[:, 0] >= x - radius) & (lo[:, 1] <= y + radius)
-              & (hi[:, 1] >= y - radius) & (self.z_lo[k] < z_below))
+              & (hi[:, 1] >= y - radius) & (self.z_lo[k].astype(np.float64) < z_below))
         return k[ok]
 
 

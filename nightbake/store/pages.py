@@ -70,7 +70,7 @@ def read_page(path: Path) -> dict[int, np.ndarray]:
     """Atlas → its (h, w) float32 image, of a page file :func:`write_page` wrote."""
     page = read_exr(path)
     layout = json.loads(read_exr_attributes(path)["layout"])
-    return {a: page[y:y + h, x:x + w] for a, x, y, w, h, *_ in layout}
+    return {a: page[y:y + h, x:x + w].copy() for a, x, y, w, h, *_ in layout}  # copies: a kept atlas keeps no page
 
 
 class FacadePages:
