@@ -8,6 +8,7 @@ the block's footprint). Roofs go with the exterior facades; undersides
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -34,7 +35,7 @@ class Buildings:
     block: np.ndarray      # (n,) int32 index into block_names
     side: np.ndarray       # (n,) uint8: EXTERIOR or INTERIOR
     block_names: tuple[str, ...]
-    footprints: tuple      # per block, a shapely (Multi)Polygon in local xy
+    footprints: Sequence   # per block, a shapely (Multi)Polygon in local xy
     dropped: int = 0       # degenerate (zero-area) and repeated triangles removed at load
 
     def __len__(self) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,6 +94,27 @@ def floor_reflectance(scene: Scene) -> tuple[np.ndarray, Grid] | None:
 
 # ----------------------------------------------------------------------------- prepared scene
 
+class Footprints(Sequence):
+    """The blocks' footprints as WKB, each made a shapely geometry when read: no stage after preprocess
+    reads them, and a city's are 300,000 Python objects."""
+
+    def __init__(self, wkb: bytes, offset: np.ndarray):
+        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.offset) - 1
+
+    def __getitem__(self, i):
+        import shapely
+
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i %= len(self)
+        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]])
+
+
 @dataclass(frozen=True)
 class Prepared:
     """Everything later stages need about the scene's geometry."""
@@ -125,12 +147,8 @@ class Prepared:
 
     @classmethod
     def load(cls, path: Path) -> Prepared:
-        import shapely
-
         with np.load(path, allow_pickle=False) as z:
-            raw = z["wkb"].tobytes()
-            off = z["wkb_offset"]
-            prints = tuple(shapely.from_wkb(raw[off[i]:off[i + 1]]) for i in range(len(off) - 1))
+            prints = Footprints(z["wkb"].tobytes(), z["wkb_offset"])
             b = Buildings(z["tri"], z["normals"], z["material"], z["block"], z["side"],
                           tuple(str(s) for s in z["block_names"]), prints, int(z["dropped"]))
             tree = None
