@@ -160,6 +160,16 @@ class AtlasSet:
     def n_atlases(self) -> int:
         return len(self.block)
 
+    def mip_offsets(self, level: int) -> np.ndarray:
+        """(A + 1,) start of each atlas at mip ``level`` (sides divided by 2^level, rounded up) in their flat
+        concatenation; made once a level (every traced lamp and every atlas a view reads asks)."""
+        memo = self.__dict__.setdefault("_mip_offsets", {})  # a frozen dataclass: a cache beside its fields
+        if level not in memo:
+            f = 2**level
+            sizes = -(-self.height.astype(np.int64) // f) * -(-self.width.astype(np.int64) // f)
+            memo[level] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        return memo[level]
+
     def pages(self, max_texels: int) -> np.ndarray:
         """(P + 1,) first atlas of each page: runs of consecutive atlases of at most ``max_texels`` texels
         (an atlas larger than that is a page alone)."""

@@ -55,11 +55,8 @@ def coarse_shape(atlases: AtlasSet, a: int) -> tuple[int, int]:
 
 
 def coarse_offsets(atlases: AtlasSet) -> np.ndarray:
-    """(A + 1,) start of each improved facade atlas in their flat concatenation (vectorised: every traced
-    lamp asks, and a city has some 10⁵ atlases)."""
-    f = 2**FACADE_LEVEL
-    sizes = -(-atlases.height.astype(np.int64) // f) * -(-atlases.width.astype(np.int64) // f)
-    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    """(A + 1,) start of each improved facade atlas in their flat concatenation."""
+    return atlases.mip_offsets(FACADE_LEVEL)
 
 
 def down_facade(values: np.ndarray, atlases: AtlasSet, a: int) -> np.ndarray:
