@@ -219,7 +219,6 @@ class LightState:
         ids, computed = sorted(lamp_ids), self.computed()
         stored = bool(ids) and set(ids) == set(computed) and self.record.key == self.improved_key(computed)
         lighting = self.atlas_shares(ids)
-
         pages = ws.facades("I_facade") if stored and atlases.n_atlases else None
 
         def facade(a: int) -> np.ndarray:
@@ -310,11 +309,12 @@ class LightState:
         aerial = lamps.subset([k for k, i in enumerate(lamps.ids) if i not in computed])
         wrote |= ws.update_aerial("L_remaining", aerial)
         wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
-        scales = self.cached_scales(self.cached_lamps())
+        cached = self.cached_lamps()
+        scales = self.cached_scales(cached)
         pages = K.digest([[k, s] for k, s in scales])
         self.cache.flush(self.cache.facade_parts(scales) if self.cache.record.facade_key != pages else None)
         self.cache.record.facade_key = pages
-        in_cache = set(self.cached_lamps())
+        in_cache = set(cached)
         m.lamps = {i: LampState("cached" if i in in_cache else "improved" if i in computed else "aerial", computed.get(i))
                    for i in lamps.ids}
         m.photons = {i: {**self.record.entries[k].stats, "flux_lm": float(lamps.flux[lamps.index_of(i)]),

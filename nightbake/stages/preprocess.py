@@ -104,11 +104,9 @@ class Footprints(Sequence):
     def __len__(self) -> int:
         return len(self.offset) - 1
 
-    def __getitem__(self, i):
+    def __getitem__(self, i: int):
         import shapely
 
-        if isinstance(i, slice):
-            return [self[k] for k in range(*i.indices(len(self)))]
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i %= len(self)

@@ -33,6 +33,7 @@ from nightbake.device.facades import ChartGrid, FacadeTexels, Surfaces
 from nightbake.device.floor import FloorMasks
 from nightbake.config import PhotonsTable
 from nightbake.core.geometry import GLASS, Buildings
+from nightbake.core.imageio import LUMA
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
 from nightbake.core.raster import Grid
@@ -582,8 +583,6 @@ class PhotonTracer:
         window = np.zeros(1, np.float32)
         c0 = r0 = w = h = 0
         if self.floor_image is not None:
-            from nightbake.core.imageio import LUMA
-
             g = self.floor_image.grid
             c0, r0, c1, r1 = 0, 0, g.width, g.height
             if lamps is not None:  # the texels within reach of a lamp, and one more each way
