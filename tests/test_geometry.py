@@ -85,11 +85,11 @@ def hang_once(verts, faces, texel_m, keep=None):
 
     from nightbake.core.atlas import pack_chart
 
-    marker = Path(os.environ["NIGHTBAKE_TEST_HANG"])
-    if not marker.exists():
-        marker.touch()
-        time.sleep(3600)
-    return pack_chart(verts, faces, texel_m, keep)
+    try:  # created atomically: of two workers starting together, one alone hangs
+        os.close(os.open(Path(os.environ["NIGHTBAKE_TEST_HANG"]), os.O_CREAT | os.O_EXCL))
+    except FileExistsError:
+        return pack_chart(verts, faces, texel_m, keep)
+    time.sleep(3600)
 
 
 def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
