@@ -12,12 +12,15 @@
 #define KIND KIND_TABLE
 #endif
 
-/* One work-item a texel, one work-group a tile of AERIAL_TILE² texels aligned to the whole map's tile
- * grid: the group loops over its tile's lamps (tile_lamp[tile_start[t] .. tile_start[t + 1]), those
- * whose reach meets the tile, in lamp order), the same loop for every work-item, so the device runs a
- * tile's texels side by side in its vector lanes; no atomics, and each texel sums the same lamps in
- * the same order however the map is windowed. */
-__kernel __attribute__((reqd_work_group_size(AERIAL_TILE, AERIAL_TILE, 1)))
+#if AERIAL_STRIP != 8
+#error "a work-item of the aerial kernel sums its strip as one float8: contract.py must have AERIAL_STRIP = 8"
+#endif
+
+/* One work-item a strip of AERIAL_STRIP texels along x (a float8: AVX2's vector), one work-group a tile of
+ * AERIAL_TILE² texels aligned to the whole map's tile grid: the group loops over its tile's lamps
+ * (tile_lamp[tile_start[t] .. tile_start[t + 1]), those whose reach meets the tile, in lamp order); no
+ * atomics, and each texel sums the same lamps in the same order however the map is windowed. */
+__kernel __attribute__((reqd_work_group_size(AERIAL_TILE / AERIAL_STRIP, AERIAL_TILE, 1)))
 void aerial(int width, int height, float x0, float y0, int col0, int row0, float texel, float r_max,
             int tiles_x, int accumulate,
             __global const int *tile_start, __global const int *tile_lamp,
@@ -28,34 +31,38 @@ void aerial(int width, int height, float x0, float y0, int col0, int row0, float
             __global const float *prof_data,
             __global float *out)                /* (height, width) lux, row 0 at y0 */
 {
-    int gx = get_global_id(0), gy = get_global_id(1);
+    int gx = AERIAL_STRIP * get_global_id(0), gy = get_global_id(1);
     int t = get_group_id(1) * tiles_x + get_group_id(0);
     /* texel centres from the whole map's origin: a window reproduces the same texels exactly */
-    float px = x0 + ((col0 + gx) + 0.5f) * texel, py = y0 + ((row0 + gy) + 0.5f) * texel;
+    float8 px = x0 + (convert_float8(col0 + gx + (int8)(0, 1, 2, 3, 4, 5, 6, 7)) + 0.5f) * texel;
+    float py = y0 + ((row0 + gy) + 0.5f) * texel;
     float r2max = r_max * r_max;
-    float acc = 0.0f;
+    float8 acc = (float8)(0.0f);
     for (int k = tile_start[t]; k < tile_start[t + 1]; ++k) {
         int l = tile_lamp[k];
         float4 q = lamp_pos[l];
         __global const float *m = lamp_rot + 9 * l;
-        float dx = px - q.x, dy = py - q.y;
-        float r2 = dx * dx + dy * dy;
-        float d2 = r2 + q.z * q.z;
-        float3 dl = (float3)(m[0] * dx + m[1] * dy - m[2] * q.z, m[3] * dx + m[4] * dy - m[5] * q.z,
-                             m[6] * dx + m[7] * dy - m[8] * q.z);
+        float8 dx = px - q.x;
+        float dy = py - q.y;
+        float8 r2 = dx * dx + dy * dy;
+        float8 d2 = r2 + q.z * q.z;
+        float8 dlx = m[0] * dx + (m[1] * dy - m[2] * q.z), dly = m[3] * dx + (m[4] * dy - m[5] * q.z),
+               dlz = m[6] * dx + (m[7] * dy - m[8] * q.z);
 #if KIND == KIND_ISOTROPIC
-        float i = 0.25f / NB_PI;
+        float8 i = (float8)(0.25f / NB_PI);
 #elif KIND == KIND_COSINE
-        float i = intensity_cosine(dl, prof_param[lamp_prof[l]].x);
+        float8 i = intensity_cosine8(dlx, dly, dlz, prof_param[lamp_prof[l]].x);
 #else
         int p = lamp_prof[l];
-        float i = intensity_table(prof_head[p], prof_param[p], prof_data, dl);
+        float8 i = intensity_table8(prof_head[p], prof_param[p], prof_data, dlx, dly, dlz);
 #endif
-        acc += r2 <= r2max ? q.w * q.z * i / (d2 * sqrt(d2)) : 0.0f;
+        acc += select((float8)(0.0f), q.w * q.z * i / (d2 * sqrt(d2)), islessequal(r2, (float8)(r2max)));
     }
-    if (gx < width && gy < height) {
-        int o = gy * width + gx;
-        out[o] = accumulate ? out[o] + acc : acc;
+    if (gy < height) {
+        for (int k = 0; k < AERIAL_STRIP; ++k) {
+            int o = gy * width + gx + k;
+            if (gx + k < width) out[o] = accumulate ? out[o] + acc[k] : acc[k];
+        }
     }
 }
 

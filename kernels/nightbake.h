@@ -25,6 +25,10 @@
 #error "the kernels' packets and texel blocks are float16 vectors: contract.py must have LANES = BLOCK * BLOCK = 16"
 #endif
 
+/* clang notes that a float16 argument passes differently without AVX-512: that concerns calls between
+ * separately compiled objects, which one OpenCL program never makes (PoCL refuses -Wno-psabi) */
+#pragma clang diagnostic ignored "-Wpsabi"
+
 #define NB_PI 3.14159265358979323846f
 #define NB_INF INFINITY
 
@@ -305,6 +309,19 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
 #undef NB_AS_IT
 #undef NB_TO_T
 #undef NB_TO_IT
+#define NB_T float8
+#define NB_IT int8
+#define NB_AS_T as_float8
+#define NB_AS_IT as_int8
+#define NB_TO_T convert_float8
+#define NB_TO_IT convert_int8
+#include "nb_math.h"
+#undef NB_T
+#undef NB_IT
+#undef NB_AS_T
+#undef NB_AS_IT
+#undef NB_TO_T
+#undef NB_TO_IT
 
 /* sin and cos of x (|x| < 1e5): Cody–Waite reduction to [-π/4, π/4], Cephes polynomials; ~1e-7 */
 inline float2 nb_sincos(float x) {
@@ -366,6 +383,51 @@ inline float intensity_table(ProfileHead h, float4 q, __global const float *data
     return table_at(h, q, data, a.x, a.y, &i, &j);
 }
 
+/* ---- eight lanes: AVX2's width, so that no float8 crosses a function boundary through memory
+ * (a float16 does without AVX-512), and the table reads are eight loads each */
+
+inline float8 gather8(__global const float *a, int8 i) {
+    return (float8)(a[i.s0], a[i.s1], a[i.s2], a[i.s3], a[i.s4], a[i.s5], a[i.s6], a[i.s7]);
+}
+
+inline int8 lut_interval8(__global const float *a, int n, __global const float *lut, int n_lut, float inv_bin,
+                          float8 x) {
+    int8 i = convert_int8(gather8(lut, clamp(convert_int8(x * inv_bin), 0, n_lut - 1)));
+    return i - ((i < n - 2) & isgreaterequal(x, gather8(a, i + 1))); /* a true lane is -1 */
+}
+
+/* table_at for eight directions given by their angles */
+inline float8 table_at8(ProfileHead h, float4 q, __global const float *data, float8 theta, float8 phi) {
+    __global const float *th = data + h.theta;
+    __global const float *ph = data + h.phi;
+    __global const float *cd = data + h.cd;
+    int8 i = lut_interval8(th, h.nt, data + h.lut_t, h.n_lut_t, q.y, theta);
+    int8 j = lut_interval8(ph, h.np, data + h.lut_p, h.n_lut_p, q.z, phi);
+    float8 t0 = gather8(th, i), p0 = gather8(ph, j);
+    float8 ft = clamp((theta - t0) / (gather8(th, i + 1) - t0), 0.0f, 1.0f);
+    float8 fp = clamp((phi - p0) / (gather8(ph, j + 1) - p0), 0.0f, 1.0f);
+    int8 c = i * h.np + j;
+    float8 a = mix(gather8(cd, c), gather8(cd, c + 1), fp);
+    float8 b = mix(gather8(cd, c + h.np), gather8(cd, c + h.np + 1), fp);
+    int8 inside = isgreaterequal(theta, (float8)(th[0] - THETA_SLACK))
+                  & islessequal(theta, (float8)(th[h.nt - 1] + THETA_SLACK));
+    return select((float8)(0.0f), mix(a, b, ft), inside);
+}
+
+/* cd/lm of a table profile toward eight luminaire-frame directions (any length > 0) */
+inline float8 intensity_table8(ProfileHead h, float4 q, __global const float *data, float8 dlx, float8 dly,
+                               float8 dlz) {
+    float8 theta = nb_atan2(sqrt(dlx * dlx + dly * dly), -dlz);
+    float8 phi = nb_atan2(dly, dlx);
+    return table_at8(h, q, data, theta, select(phi, phi + 2.0f * NB_PI, isless(phi, (float8)(0.0f))));
+}
+
+inline float8 intensity_cosine8(float8 dlx, float8 dly, float8 dlz, float n) {
+    float8 c = -dlz * rsqrt(dlx * dlx + dly * dly + dlz * dlz);
+    float8 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float8)(TINY)), (float8)(n));
+    return select((float8)(0.0f), lobe, isgreater(c, (float8)(0.0f)));
+}
+
 /* Intensity per lumen (cd/lm) of profile p toward direction dl (luminaire frame, any length > 0). */
 inline float profile_intensity(int p, float3 dl, __global const ProfileHead *head, __global const float4 *param,
                                __global const float *data) {
@@ -375,9 +437,9 @@ inline float profile_intensity(int p, float3 dl, __global const ProfileHead *hea
     return intensity_table(h, param[p], data, dl);
 }
 
-/* The same for sixteen directions at once (dl: the directions' components, any length > 0); lanes
- * outside ``want`` may read 0. */
-inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz, int16 want,
+/* The same for sixteen directions at once (dl: the directions' components, any length > 0), as two
+ * halves of eight. */
+inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
                                    __global const ProfileHead *head, __global const float4 *param,
                                    __global const float *data) {
     ProfileHead h = head[p];
@@ -388,16 +450,9 @@ inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
         float16 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float16)(TINY)), (float16)(n));
         return select((float16)(0.0f), lobe, isgreater(c, (float16)(0.0f)));
     }
-    float16 theta = nb_atan2(sqrt(dlx * dlx + dly * dly), -dlz);
-    float16 phi = nb_atan2(dly, dlx);
-    phi = select(phi, phi + 2.0f * NB_PI, isless(phi, (float16)(0.0f)));
-    float16 out = (float16)(0.0f);
     float4 q = param[p];
-    for (int k = 0; k < LANES; ++k) { /* the table's cells: one lookup per lane */
-        int i, j;
-        if (want[k]) out[k] = table_at(h, q, data, theta[k], phi[k], &i, &j);
-    }
-    return out;
+    return (float16)(intensity_table8(h, q, data, dlx.lo, dly.lo, dlz.lo),
+                     intensity_table8(h, q, data, dlx.hi, dly.hi, dlz.hi));
 }
 
 /* Unoccluded direct illuminance (lux) from lamp l at sixteen points p of surfaces with normals n:
@@ -419,7 +474,7 @@ inline float16 direct16(int l, float16 px, float16 py, float16 pz, float16 nx, f
     int16 lit = active & islessequal(r2, (float16)(r2max)) & isgreater(c, (float16)(0.0f))
                 & isgreater(d2, (float16)(0.0f));
     if (!any(lit)) return (float16)(0.0f);
-    float16 e = q.w * profile_intensity16(lamp_prof[l], dlx, dly, dlz, lit, head, param, data) * c / (d2 * sqrt(d2));
+    float16 e = q.w * profile_intensity16(lamp_prof[l], dlx, dly, dlz, head, param, data) * c / (d2 * sqrt(d2));
     return select((float16)(0.0f), e, lit);
 }
 

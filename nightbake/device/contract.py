@@ -29,7 +29,8 @@ DEFENSIVE = 0.01
 # ----------------------------------------------------------------------------- texels and packets
 BLOCK = 4               # texels along a block side: a block's BLOCK² texels are the lanes of float16 arithmetic
 LANES = BLOCK * BLOCK   # rays in a packet, texels in a block
-AERIAL_TILE = 16        # the aerial map bins lamps in squares of this many texels; a work-item sums a strip of as many
+AERIAL_TILE = 16        # the aerial map bins lamps in squares of this many texels, a work-group each
+AERIAL_STRIP = 8        # texels a work-item of the aerial kernel sums, as one float8 (AVX2's width)
 SHADOW_TILE = 16        # texels along a tile of shadow polygons (a multiple of BLOCK)
 MAX_EDGES = 5           # a triangle clipped by two parallel planes keeps at most five sides
 EDGE_NEAR = 30.0        # a texel closer to its lamp than this many texels takes the finer pattern (gather.cl)
@@ -92,7 +93,8 @@ def defines() -> dict[str, int | float]:
         "BVH_STACK": 3 * BVH_DEPTH, "LEAF_BITS": LEAF_BITS,
         "KIND_ISOTROPIC": KIND_ISOTROPIC, "KIND_COSINE": KIND_COSINE, "KIND_TABLE": KIND_TABLE,
         "DEFENSIVE": DEFENSIVE,
-        "BLOCK": BLOCK, "LANES": LANES, "AERIAL_TILE": AERIAL_TILE, "SHADOW_TILE": SHADOW_TILE,
+        "BLOCK": BLOCK, "LANES": LANES, "AERIAL_TILE": AERIAL_TILE, "AERIAL_STRIP": AERIAL_STRIP,
+        "SHADOW_TILE": SHADOW_TILE,
         "MAX_EDGES": MAX_EDGES, "EDGE_NEAR": EDGE_NEAR,
         "LEDGER": len(LEDGER), **ledger,
         **{name: getattr(tol, name) for name in (

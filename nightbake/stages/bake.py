@@ -6,8 +6,8 @@ illuminance of every lamp within ``r_max`` (horizontal distance):
     E(P) = Φ i(θ, φ) cos θ / d²      (lux; i in cd/lm, d = |P - lamp|)
 
 summed over lamps. It is computed in ``kernels/aerial.cl`` (one work-item per
-texel, one work-group per tile, which loops over the lamps whose reach meets the
-tile: :func:`tile_lamps`); ``nightbake.oracles.bakes`` holds
+strip of 8 texels, one work-group per tile, which loops over the lamps whose reach meets
+the tile: :func:`tile_lamps`); ``nightbake.oracles.bakes`` holds
 the numpy reference the tests compare it with. Its facade twin, :func:`facade_map`,
 holds the same unoccluded illuminance on every facade texel (the default facade
 light of untraced lamps); the paper's approximation, :func:`facade_factor`, dims
@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from nightbake.core import budget
-from nightbake.device.contract import AERIAL_TILE as TILE
+from nightbake.device.contract import AERIAL_STRIP as STRIP, AERIAL_TILE as TILE
 from nightbake.device.runtime import runtime
 from nightbake.device.facades import FacadeTexels
 from nightbake.core.lamps import Lamps
@@ -85,7 +85,7 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None
             if not len(members):
                 continue
             kernel = rt.kernel("aerial", "aerial", {"KIND": int(kind)})
-            kernel(rt.queue, (tiles_x * TILE, tiles_y * TILE), (TILE, TILE),
+            kernel(rt.queue, (tiles_x * TILE // STRIP, tiles_y * TILE), (TILE // STRIP, TILE),
                    np.int32(width), np.int32(band), np.float32(grid.x0), np.float32(grid.y0), np.int32(col0),
                    np.int32(row0), np.float32(grid.texel), np.float32(r_max), np.int32(tiles_x),
                    np.int32(launched > 0), rt.to_device(start), rt.to_device(members), *lamp_bufs, *prof_bufs,
