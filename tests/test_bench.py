@@ -1,5 +1,7 @@
 """The benchmarks' generated scenes: deterministic, and the sizes they promise."""
 
+import math
+
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings
 from nightbake.core.lamps import load_lamps
@@ -16,3 +18,26 @@ def test_big_city_has_n_lamps_and_about_n_over_1_2_buildings(tmp_path):
     big_city(tmp_path / "again", 1000)
     for name in ("lamps.csv", "city.ply", "scene.toml"):
         assert (tmp_path / "again" / name).read_bytes() == (tmp_path / "c1000" / name).read_bytes()
+
+
+def test_the_direct_light_benchmark_counts_the_points_it_times():
+    from nightbake.studies.bench import bench_direct
+
+    lines = []
+    rows = bench_direct(say=lines.append, quick=True)
+    assert [r["estimator"] for r in rows] == ["gather (cold)", "gather (warm)", "photons"]
+    assert all(r["seconds"] > 0 and r["points"] > 0 for r in rows)
+    # the gather's points: 40 lamps' floor discs at 0.25 m, 4 samples each, and facade texels within reach
+    floor = 40 * math.pi * 30.0**2 / 0.25**2 * 4
+    assert rows[0]["points"] > floor and rows[0]["points"] == rows[1]["points"]
+    assert any(line.startswith("points: floor") for line in lines)
+
+
+def test_the_aerial_benchmark_times_every_size_against_numpy():
+    from nightbake.studies.bench import bench_bake
+
+    lines = []
+    rows = bench_bake(say=lines.append, quick=True)
+    assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024)]
+    assert rows[0]["seconds"] > 0 and rows[0]["numpy_seconds_scaled"] > 0
+    assert any("numpy (baseline)" in line for line in lines)

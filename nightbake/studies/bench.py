@@ -283,6 +283,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
     lamp) and against an Embree 4 gather of the floor alone (one occlusion ray per texel, 2 threads)."""
     from nightbake import pipeline
     from nightbake.config import load_scene
+    from nightbake.device.facades import FacadeTexels
     from nightbake.progress import Reporter
 
     rows = []
@@ -305,11 +306,10 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
             _print(say, ["Embree 4 gather, floor only, 1 ray/texel", f"{t_emb:.2f}", f"{n_emb / t_emb / 1e6:.1f}",
                          "1.00 (baseline)"], widths)
         # the points the gather evaluates: floor texels in reach and facade texels lit, N each
-        ws = pipeline.Workspace(base, Path(tmp) / "gather", Reporter(quiet=True))
-        pipeline.run_preprocess(ws)
-        tr = ws.light.tracer
+        tr = probe.light.tracer
         n_floor = len(lamps) * math.pi * s.r_max_m**2 / s.floor_texel_m**2 * s.gather_samples
-        n_facade = sum(len(tr.texels.lit_blocks(lamps, i, s.r_max_m)) for i in range(len(lamps))) * 16 * s.gather_samples
+        texels = FacadeTexels(tr.b, tr.atlases)  # the tracer makes them per group of lamps; here all at once
+        n_facade = sum(len(texels.lit_blocks(lamps, i, s.r_max_m)) for i in range(len(lamps))) * 16 * s.gather_samples
         for label in ("cold: its floor masks made on the way", "warm"):
             t0 = time.perf_counter()
             for _ in tr.trace(lamps):
@@ -322,7 +322,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
                              ratio_embree=t_emb / dt if t_emb else None))
         ph = pipeline.Workspace(load_scene(scene_file, {"photons": {"direct": "photons",
                                                                     "per_lamp": 20000 if quick else 75000}}),
-                                Path(tmp) / "photons", Reporter(quiet=True))
+                                Path(tmp) / "probe", Reporter(quiet=True))  # the same geometry: preprocess skips
         pipeline.run_preprocess(ph)
         list(ph.light.tracer.trace(lamps.subset([0])))
         t0 = time.perf_counter()
