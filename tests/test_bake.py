@@ -160,6 +160,46 @@ def test_the_charts_a_lamp_reaches_are_every_chart_within_its_reach(tmp_path, mo
     assert len(texels.charts_in_reach(np.zeros(2), 30.0)) == len(bb) and texels.chart_grid._grid[3] > 3
 
 
+def test_the_blocks_lamps_light_are_those_a_scan_of_every_block_finds(tmp_path, monkeypatch):
+    """lit_pairs, for many lamps at once, finds exactly the (block, lamp) pairs a scan of every chart and
+    block finds: within reach, in a chart whose front the lamp sees, not above a full cut-off optic."""
+    import nightbake.device.facades as facades
+
+    monkeypatch.setattr(facades, "CHART_CELL_M", 3.0)
+    ws = facade_workspace(tmp_path, LAMPS)
+    texels = whole_texels(ws)
+    rng = np.random.default_rng(8)
+    n = 90
+    pos = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(1.0, 25.0, n)]
+    lamps = Lamps(tuple(f"R{i}" for i in range(n)), pos, np.full(n, 1000.0), rng.integers(0, 2, n).astype(np.int32),
+                  (isotropic(), cosine(2.0)), np.zeros(n), rng.choice([0.0, 0.0, 30.0], n))
+    blk, start, lo, hi = texels.blocks
+    a, b = ws.prepared.atlases, ws.prepared.buildings
+    bb = a.chart_box
+    r = 9.0
+    rows, lamp = texels.lit_pairs(lamps, r, chunk=7)
+    want = []
+    for i, q in enumerate(pos):
+        cut = (lamps.profiles[lamps.profile_index[i]].theta_reach + math.radians(abs(lamps.tilt_deg[i]))
+               <= math.pi / 2)
+        for c in range(a.n_charts):
+            dx = max(bb[c, 0] - q[0], q[0] - bb[c, 2], 0.0)
+            dy = max(bb[c, 1] - q[1], q[1] - bb[c, 3], 0.0)
+            tri = np.flatnonzero(a.tri_chart == c)
+            d = q - b.triangles[tri].astype(np.float64)  # (k, 3 vertices, xyz)
+            faces = (np.einsum("kvi,ki->kv", d, b.normals[tri].astype(np.float64)) > 0).any()
+            if dx * dx + dy * dy > r * r or not faces:
+                continue
+            for k in range(start[c], start[c + 1]):
+                ex = max(lo[k, 0] - q[0], q[0] - hi[k, 0], 0.0)
+                ey = max(lo[k, 1] - q[1], q[1] - hi[k, 1], 0.0)
+                if ex * ex + ey * ey <= r * r and not (cut and lo[k, 2] > q[2]):
+                    want.append((k, i))
+    assert len(want) > 100 and len({i for _, i in want}) > 20  # lamps that light some walls, and some none
+    got = list(zip(rows.tolist(), lamp.tolist()))
+    assert got == sorted(want, key=lambda kv: (kv[1], kv[0]))
+
+
 def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
     """Pages of a few atlases (64² texels) give the bits of one bake over every facade texel; moving a
     lamp bakes again only the pages within its reach, and L_facade_remaining links the pages no traced

@@ -90,20 +90,33 @@ class ChartGrid:
         self.atlases = atlases
 
     def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
-        """Indices (ascending) of the charts whose triangles come within r_max of a point (horizontally):
-        the charts of the grid cells the reach overlaps, then their boxes tested exactly."""
+        """Indices (ascending) of the charts whose triangles come within r_max of a point (horizontally)."""
+        return self.pairs_in_reach(np.asarray(xy, np.float64).reshape(1, 2), r_max)[1]
+
+    def pairs_in_reach(self, xy: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """(point, chart) for every chart whose triangles come within r_max of one of the points
+        ``xy`` (m, 2), horizontally: two (k,) int64 arrays, by point, charts ascending. The charts of the
+        grid cells the reach overlaps, then their boxes tested exactly."""
         bb = self.atlases.chart_box
         cell, x0, y0, cols, rows, start, charts = self._grid
-        if not len(charts):
-            return np.zeros(0, np.int64)
-        c0, c1 = (int(np.clip(np.floor((xy[0] + s * r_max - x0) / cell), 0, cols - 1)) for s in (-1, 1))
-        r0, r1 = (int(np.clip(np.floor((xy[1] + s * r_max - y0) / cell), 0, rows - 1)) for s in (-1, 1))
-        cand = np.unique(np.concatenate([charts[start[r * cols + c0]:start[r * cols + c1 + 1]]
-                                         for r in range(r0, r1 + 1)]))
-        b = bb[cand]
-        dx = np.maximum(np.maximum(b[:, 0] - xy[0], xy[0] - b[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(b[:, 1] - xy[1], xy[1] - b[:, 3]), 0.0)
-        return cand[dx * dx + dy * dy <= r_max**2]
+        none = np.zeros(0, np.int64)
+        if not len(charts) or not len(xy):
+            return none, none
+        c0, c1 = (np.clip(np.floor((xy[:, 0] + s * r_max - x0) / cell), 0, cols - 1).astype(np.int64) for s in (-1, 1))
+        r0, r1 = (np.clip(np.floor((xy[:, 1] + s * r_max - y0) / cell), 0, rows - 1).astype(np.int64) for s in (-1, 1))
+        # one run of the grid's CSR per (point, row of cells): cells c0 … c1 of that row
+        pt = np.repeat(np.arange(len(xy)), r1 - r0 + 1)
+        row = r0[pt] + ranks(r1 - r0 + 1)
+        lo, hi = start[row * cols + c0[pt]], start[row * cols + c1[pt] + 1]
+        pt = np.repeat(pt, hi - lo)
+        cand = charts[np.repeat(lo, hi - lo) + ranks(hi - lo)]
+        key = np.unique(pt * self.atlases.n_charts + cand)  # a chart in several cells counts once
+        pt, cand = key // self.atlases.n_charts, key % self.atlases.n_charts
+        b, p = bb[cand], xy[pt]
+        dx = np.maximum(np.maximum(b[:, 0] - p[:, 0], p[:, 0] - b[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(b[:, 1] - p[:, 1], p[:, 1] - b[:, 3]), 0.0)
+        keep = dx * dx + dy * dy <= r_max**2
+        return pt[keep], cand[keep]
 
     @cached_property
     def _grid(self) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
@@ -150,18 +163,6 @@ class FacadeTexels:
     def charts_in_reach(self, xy: np.ndarray, r_max: float) -> np.ndarray:
         return self.chart_grid.charts_in_reach(xy, r_max)
 
-    def facing_charts(self, xyz: np.ndarray, charts: np.ndarray) -> np.ndarray:
-        """Those of ``charts`` with a triangle whose front the point sees (the others get no direct light)."""
-        if not len(charts):
-            return charts
-        start, tri = self._chart_triangles
-        n = (start[charts + 1] - start[charts]).astype(np.int64)
-        rows = tri[np.repeat(start[charts], n) + ranks(n)]
-        t = self.b.triangles[rows].astype(np.float64)
-        facing = (np.einsum("kvi,ki->kv", xyz - t, self.b.normals[rows].astype(np.float64)) > 0).any(axis=1)
-        owner = np.repeat(np.arange(len(charts)), n)
-        return charts[np.bincount(owner, weights=facing, minlength=len(charts)) > 0]
-
     @cached_property
     def _chart_triangles(self) -> tuple[np.ndarray, np.ndarray]:
         """CSR of the triangles of each chart: (C + 1,) starts into (n,) triangle indices."""
@@ -193,23 +194,40 @@ class FacadeTexels:
         start = np.concatenate([[0], np.cumsum(np.bincount(blk[:, 0], minlength=a.n_charts))]).astype(np.int64)
         return blk, start, lo, hi
 
-    def lit_blocks(self, lamps: Lamps, i: int, r_max: float, charts: np.ndarray | None = None) -> np.ndarray:
-        """Rows of :attr:`blocks` that lamp i may light: within its reach, in a chart whose front it sees
-        (of ``charts``, default all in reach), and not above it when its optic is a full cut-off."""
+    def lit_pairs(self, lamps: Lamps, r_max: float, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of :attr:`blocks`, lamp) for every block a lamp may light: within its reach, in a chart
+        whose front it sees, and not above it when its optic is a full cut-off. Two (k,) int64 arrays, by
+        lamp, rows ascending; ``chunk`` lamps at a time bound the temporaries."""
+        parts = [self._lit_pairs(lamps, np.arange(i, min(i + chunk, len(lamps))), r_max)
+                 for i in range(0, len(lamps), chunk)]
+        if not parts:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return tuple(np.concatenate(x) for x in zip(*parts))
+
+    def _lit_pairs(self, lamps: Lamps, idx: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
         blk, start, lo, hi = self.blocks
-        q = lamps.position[i]
-        if charts is None:
-            charts = self.charts_in_reach(q[:2], r_max)
-        charts = self.facing_charts(q, charts)
+        q = lamps.position[idx].astype(np.float64)
+        pt, charts = self.chart_grid.pairs_in_reach(q[:, :2], r_max)
+        # a chart gets direct light from a lamp only if the lamp sees the front of one of its triangles
+        cs, tri = self._chart_triangles
+        n = cs[charts + 1] - cs[charts]
+        rows = tri[np.repeat(cs[charts], n) + ranks(n)]
+        t = self.b.triangles[rows].astype(np.float64)
+        d = q[np.repeat(pt, n)][:, None, :] - t
+        facing = (np.einsum("kvi,ki->kv", d, self.b.normals[rows].astype(np.float64)) > 0).any(axis=1)
+        sees = np.bincount(np.repeat(np.arange(len(charts)), n), weights=facing, minlength=len(charts)) > 0
+        pt, charts = pt[sees], charts[sees]
         n = start[charts + 1] - start[charts]
-        rows = np.repeat(start[charts], n) + ranks(n)
-        dx = np.maximum(np.maximum(lo[rows, 0] - q[0], q[0] - hi[rows, 0]), 0.0)
-        dy = np.maximum(np.maximum(lo[rows, 1] - q[1], q[1] - hi[rows, 1]), 0.0)
+        rows, pt = np.repeat(start[charts], n) + ranks(n), np.repeat(pt, n)
+        p = q[pt]
+        dx = np.maximum(np.maximum(lo[rows, 0] - p[:, 0], p[:, 0] - hi[rows, 0]), 0.0)
+        dy = np.maximum(np.maximum(lo[rows, 1] - p[:, 1], p[:, 1] - hi[rows, 1]), 0.0)
         keep = dx * dx + dy * dy <= r_max**2
-        reach = lamps.profiles[lamps.profile_index[i]].theta_reach + math.radians(abs(lamps.tilt_deg[i]))
-        if reach <= math.pi / 2:  # a full cut-off optic lights nothing above the lamp
-            keep &= lo[rows, 2] <= q[2]
-        return rows[keep]
+        reach = np.array([p.theta_reach for p in lamps.profiles])[lamps.profile_index[idx]] \
+            + np.radians(np.abs(lamps.tilt_deg[idx]))
+        cut = reach <= math.pi / 2  # a full cut-off optic lights nothing above the lamp
+        keep &= ~cut[pt] | (lo[rows, 2] <= p[:, 2])
+        return rows[keep], idx[pt[keep]]
 
     def block_texels(self, blk: np.ndarray) -> np.ndarray:
         """(m, 16) int64 flat texel indices of blocks (chart, x0, y0) (m, 3), lane k = texel

@@ -132,11 +132,7 @@ def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float) -> np.ndarray:
     out = np.zeros(texels.atlases.n_texels, np.float32)
     if not len(blk) or not len(lamps):
         return out
-    pairs = []
-    for i in range(len(lamps)):
-        r = texels.lit_blocks(lamps, i, r_max)
-        pairs.append(np.stack([r, np.full(len(r), i)], axis=1))
-    pairs = np.concatenate(pairs)
+    pairs = np.stack(texels.lit_pairs(lamps, r_max), axis=1)
     if not len(pairs):
         return out
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]

@@ -292,8 +292,8 @@ class PhotonTracer:
         """The facade atlases within reach of the lamps, on the device: all that their gather and their
         photons' splat read (a photon landing beyond its lamp's reach is not kept)."""
         rt, a = self.rt, self.atlases
-        charts = [self.chart_grid.charts_in_reach(q[:2], self.s.r_max_m) for q in lamps.position]
-        sel = a.select(np.unique(a.chart_rect[np.concatenate(charts + [np.zeros(0, np.int64)]), 0]))
+        charts = self.chart_grid.pairs_in_reach(lamps.position[:, :2], self.s.r_max_m)[1]
+        sel = a.select(np.unique(a.chart_rect[charts, 0]))
         local = sel.atlases
         tx = FacadeTexels(self.b.subset(sel.triangles), local)
         budget.require(local.n_texels, "facade texels within reach", f"{len(lamps)} lamps at a time with [aerial] "
@@ -461,9 +461,8 @@ class PhotonTracer:
         """Each lamp's direct light gathered on the facade texels (of ``tx``) it may light (deferred): a list
         of (flat texels (k,) int64, lux (k,) float32) per lamp, in the order of its blocks."""
         rt, s = self.rt, self.s
-        rows = [tx.lit_blocks(lamps, i, s.r_max_m) for i in range(len(lamps))]
-        lamp = np.repeat(np.arange(len(lamps)), [len(r) for r in rows])
-        blk = tx.blocks[0][np.concatenate(rows + [np.zeros(0, np.int64)])]
+        rows, lamp = tx.lit_pairs(lamps, s.r_max_m)
+        blk = tx.blocks[0][rows]
         n = len(blk)
         out, edge = rt.empty((max(LANES * n, 1),), np.float32), rt.empty((max(LANES * n, 1),), np.uint8)
         if n:

@@ -309,7 +309,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
         tr = probe.light.tracer
         n_floor = len(lamps) * math.pi * s.r_max_m**2 / s.floor_texel_m**2 * s.gather_samples
         texels = FacadeTexels(tr.b, tr.atlases)  # the tracer makes them per group of lamps; here all at once
-        n_facade = sum(len(texels.lit_blocks(lamps, i, s.r_max_m)) for i in range(len(lamps))) * 16 * s.gather_samples
+        n_facade = len(texels.lit_pairs(lamps, s.r_max_m)[0]) * 16 * s.gather_samples
         for label in ("cold: its floor masks made on the way", "warm"):
             t0 = time.perf_counter()
             for _ in tr.trace(lamps):
