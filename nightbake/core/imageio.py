@@ -144,7 +144,7 @@ def save_figure(fig, path: Path) -> None:
 
 def write_exr(path: Path, pixels: np.ndarray, channels: tuple[str, ...] | None = None,
               attributes: dict[str, str | float | int] | None = None, allow_nan: bool = False) -> None:
-    """Write (H, W) or (H, W, C) float32 pixels as a zip-compressed float EXR; NaN only where
+    """Write (H, W) or (H, W, C) float32 pixels as an RLE-compressed float EXR; NaN only where
     ``allow_nan`` (a measurement's texels under buildings)."""
     import OpenImageIO as oiio
 
@@ -161,7 +161,9 @@ def write_exr(path: Path, pixels: np.ndarray, channels: tuple[str, ...] | None =
     names = channels or {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or tuple(
         f"c{i}" for i in range(c))
     spec.channelnames = tuple(names)
-    spec.attribute("compression", "zip")
+    # RLE: lit maps of float noise hardly compress (zip saves 9 % of L), zeros do; it writes L 1.6× and
+    # reads it 2.2× as fast as zip
+    spec.attribute("compression", "rle")
     for k, v in (attributes or {}).items():
         spec.attribute(f"nightbake:{k}", v)
     with atomic_path(path) as tmp:
