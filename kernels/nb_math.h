@@ -1,6 +1,14 @@
-/* Fast math of nightbake.h, written once for scalars and for 16-lane vectors: nightbake.h includes
- * this file twice, with NB_T (float or float16), NB_IT (int or int16) and the conversions set.
- * Branch-free (select), so the vector versions need no lane loops. */
+/* Fast math of nightbake.h, written once for scalars and for 8- and 16-lane vectors: nightbake.h
+ * includes this file once per type, with NB_T (float, float8 or float16) and NB_IT (the int type of
+ * as many lanes) defined; this file undefines them. Branch-free (select), so the vector versions
+ * need no lane loops. */
+
+#define NB_CAT_(a, b) a##b
+#define NB_CAT(a, b) NB_CAT_(a, b)
+#define NB_AS_T NB_CAT(as_, NB_T)
+#define NB_AS_IT NB_CAT(as_, NB_IT)
+#define NB_TO_T NB_CAT(convert_, NB_T)
+#define NB_TO_IT NB_CAT(convert_, NB_IT)
 
 inline NB_T __attribute__((overloadable)) nb_atan2(NB_T y, NB_T x) {
     /* Cephes atanf after reduction to [0, 1] and to |t| <= tan(pi/8) */
@@ -40,3 +48,10 @@ inline NB_T __attribute__((overloadable)) nb_exp2(NB_T x) {
 inline NB_T __attribute__((overloadable)) nb_pow_pos(NB_T c, NB_T n) { /* c^n for c > 0 */
     return nb_exp2(n * nb_log2(c));
 }
+
+#undef NB_AS_T
+#undef NB_AS_IT
+#undef NB_TO_T
+#undef NB_TO_IT
+#undef NB_T
+#undef NB_IT

@@ -280,48 +280,18 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
 
 /* ----------------------------------------------------------------------------- fast math
  * PoCL's atan2/pow/log2/exp2 cost 25-65 ns a call on the CPU; these branch-free versions
- * (nb_math.h, for float and float16) vectorise and are accurate to ~3e-7 rad (atan2) and
+ * (nb_math.h, for float, float8 and float16) vectorise and are accurate to ~3e-7 rad (atan2) and
  * ~2e-6 relative (exp2, log2). */
 
 #define NB_T float
 #define NB_IT int
-#define NB_AS_T as_float
-#define NB_AS_IT as_int
-#define NB_TO_T convert_float
-#define NB_TO_IT convert_int
 #include "nb_math.h"
-#undef NB_T
-#undef NB_IT
-#undef NB_AS_T
-#undef NB_AS_IT
-#undef NB_TO_T
-#undef NB_TO_IT
-#define NB_T float16
-#define NB_IT int16
-#define NB_AS_T as_float16
-#define NB_AS_IT as_int16
-#define NB_TO_T convert_float16
-#define NB_TO_IT convert_int16
-#include "nb_math.h"
-#undef NB_T
-#undef NB_IT
-#undef NB_AS_T
-#undef NB_AS_IT
-#undef NB_TO_T
-#undef NB_TO_IT
 #define NB_T float8
 #define NB_IT int8
-#define NB_AS_T as_float8
-#define NB_AS_IT as_int8
-#define NB_TO_T convert_float8
-#define NB_TO_IT convert_int8
 #include "nb_math.h"
-#undef NB_T
-#undef NB_IT
-#undef NB_AS_T
-#undef NB_AS_IT
-#undef NB_TO_T
-#undef NB_TO_IT
+#define NB_T float16
+#define NB_IT int16
+#include "nb_math.h"
 
 /* sin and cos of x (|x| < 1e5): Cody–Waite reduction to [-π/4, π/4], Cephes polynomials; ~1e-7 */
 inline float2 nb_sincos(float x) {
