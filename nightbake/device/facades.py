@@ -4,8 +4,8 @@ The kernels that light facade texels (the gather of direct light, the unoccluded
 untraced lamps) work on blocks of 4 × 4 texels of one chart, sixteen lanes at a time. This module
 uploads what they need for some atlases — a page, or those near a group of lamps — (each triangle's
 vertices, material and normal, its UV → barycentric map, the atlases' texel owners and charts) and
-finds, for a lamp, the blocks it can light: in its reach, in a chart it sees the front of, not
-above a full cut-off optic.
+finds, for many lamps at once, the blocks each can light: in its reach, in a chart it sees the front
+of, not above a full cut-off optic.
 """
 
 from __future__ import annotations
@@ -223,7 +223,7 @@ class FacadeTexels:
         dx = np.maximum(np.maximum(lo[rows, 0] - p[:, 0], p[:, 0] - hi[rows, 0]), 0.0)
         dy = np.maximum(np.maximum(lo[rows, 1] - p[:, 1], p[:, 1] - hi[rows, 1]), 0.0)
         keep = dx * dx + dy * dy <= r_max**2
-        reach = np.array([p.theta_reach for p in lamps.profiles])[lamps.profile_index[idx]] \
+        reach = np.array([prof.theta_reach for prof in lamps.profiles])[lamps.profile_index[idx]] \
             + np.radians(np.abs(lamps.tilt_deg[idx]))
         cut = reach <= math.pi / 2  # a full cut-off optic lights nothing above the lamp
         keep &= ~cut[pt] | (lo[rows, 2] <= p[:, 2])
