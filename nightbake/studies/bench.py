@@ -288,7 +288,7 @@ def bench_direct(say: Callable[[str], None] = print, quick: bool = False) -> lis
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        scene_file = box_city(Path(tmp) / "box", profile="street")
+        scene_file = box_city(Path(tmp) / "box", n_side=8 if quick else 20, profile="street")
         base = load_scene(scene_file)
         probe = pipeline.Workspace(base, Path(tmp) / "probe", Reporter(quiet=True))
         pipeline.run_preprocess(probe)
