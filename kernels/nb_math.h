@@ -1,7 +1,6 @@
-/* Fast math of nightbake.h, written once for scalars and for 8- and 16-lane vectors: nightbake.h
- * includes this file once per type, with NB_T (float, float8 or float16) and NB_IT (the int type of
- * as many lanes) defined; this file undefines them. Branch-free (select), so the vector versions
- * need no lane loops. */
+/* Fast math of nightbake.h, written once for scalars and for 8-lane vectors: nightbake.h includes
+ * this file once per type, with NB_T (float or float8) and NB_IT (int or int8) defined; this file
+ * undefines them. Branch-free (select), so the vector versions need no lane loops. */
 
 #define NB_CAT_(a, b) a##b
 #define NB_CAT(a, b) NB_CAT_(a, b)

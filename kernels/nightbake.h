@@ -280,7 +280,7 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
 
 /* ----------------------------------------------------------------------------- fast math
  * PoCL's atan2/pow/log2/exp2 cost 25-65 ns a call on the CPU; these branch-free versions
- * (nb_math.h, for float, float8 and float16) vectorise and are accurate to ~3e-7 rad (atan2) and
+ * (nb_math.h, for float and float8) vectorise and are accurate to ~3e-7 rad (atan2) and
  * ~2e-6 relative (exp2, log2). */
 
 #define NB_T float
@@ -288,9 +288,6 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
 #include "nb_math.h"
 #define NB_T float8
 #define NB_IT int8
-#include "nb_math.h"
-#define NB_T float16
-#define NB_IT int16
 #include "nb_math.h"
 
 /* sin and cos of x (|x| < 1e5): Cody–Waite reduction to [-π/4, π/4], Cephes polynomials; ~1e-7 */
@@ -414,13 +411,10 @@ inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
                                    __global const float *data) {
     ProfileHead h = head[p];
     if (h.kind == KIND_ISOTROPIC) return (float16)(0.25f / NB_PI);
-    if (h.kind == KIND_COSINE) {
-        float n = param[p].x;
-        float16 c = -dlz * rsqrt(dlx * dlx + dly * dly + dlz * dlz);
-        float16 lobe = (n + 1.0f) / (2.0f * NB_PI) * nb_pow_pos(fmax(c, (float16)(TINY)), (float16)(n));
-        return select((float16)(0.0f), lobe, isgreater(c, (float16)(0.0f)));
-    }
     float4 q = param[p];
+    if (h.kind == KIND_COSINE)
+        return (float16)(intensity_cosine8(dlx.lo, dly.lo, dlz.lo, q.x),
+                         intensity_cosine8(dlx.hi, dly.hi, dlz.hi, q.x));
     return (float16)(intensity_table8(h, q, data, dlx.lo, dly.lo, dlz.lo),
                      intensity_table8(h, q, data, dlx.hi, dly.hi, dlz.hi));
 }

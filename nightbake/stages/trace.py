@@ -190,7 +190,9 @@ class FacadeLayout:
         rects = tx.atlases.chart_rect
         nl = len(lamps)
         local = np.full((nl, max(len(rects), 1)), -1, np.int64)
-        reach = tuple(tx.charts_in_reach(lamps.position[i, :2], r_max) for i in range(nl))
+        pt, charts = tx.chart_grid.pairs_in_reach(lamps.position[:, :2], r_max)
+        cut = np.searchsorted(pt, np.arange(nl + 1))
+        reach = tuple(charts[cut[i]:cut[i + 1]] for i in range(nl))
         start = np.zeros(nl + 1, np.int64)
         for i, charts in enumerate(reach):
             sizes = rects[charts, 3].astype(np.int64) * rects[charts, 4]
