@@ -93,9 +93,12 @@ inline Hit closest_hit(__global const float4 *nodes, __global const float4 *tris
             int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
                 float4 v0 = tris[3 * k], e1 = tris[3 * k + 1], e2 = tris[3 * k + 2];
+                int id = as_int(v0.w);
+                /* a tie goes to the lower index: the hit depends on the triangles alone, not on the BVH */
+                float lim = (h.prim >= 0 && id < h.prim) ? nextafter(h.t, NB_INF) : h.t;
                 float t, u, v;
-                if (ray_tri(o, d, v0.xyz, e1.xyz, e2.xyz, tmin, h.t, &t, &u, &v)) {
-                    h.t = t; h.prim = as_int(v0.w); h.u = u; h.v = v;
+                if (ray_tri(o, d, v0.xyz, e1.xyz, e2.xyz, tmin, lim, &t, &u, &v)) {
+                    h.t = t; h.prim = id; h.u = u; h.v = v;
                 }
             }
             continue;
@@ -242,11 +245,14 @@ inline Hits16 closest16(__global const float4 *nodes, __global const float4 *tri
             int code = -1 - ref, first = code >> LEAF_BITS, count = code & ((1 << LEAF_BITS) - 1);
             for (int k = first; k < first + count; ++k) {
                 float16 t, u, v;
-                int16 hit = active & triangle16(r, tris + 3 * k, h.t, &t, &u, &v);
+                int16 id = (int16)(as_int(tris[3 * k].w));
+                /* a tie goes to the lower index, as in closest_hit */
+                float16 lim = select(h.t, nextafter(h.t, (float16)(NB_INF)), (h.prim >= 0) & (id < h.prim));
+                int16 hit = active & triangle16(r, tris + 3 * k, lim, &t, &u, &v);
                 h.t = select(h.t, t, hit);
                 h.u = select(h.u, u, hit);
                 h.v = select(h.v, v, hit);
-                h.prim = select(h.prim, (int16)(as_int(tris[3 * k].w)), hit);
+                h.prim = select(h.prim, id, hit);
             }
             continue;
         }

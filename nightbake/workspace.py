@@ -24,7 +24,7 @@ from nightbake.core.geometry import GLASS
 from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
 from nightbake.core.lamps import Lamps, load_lamps
 from nightbake.core.raster import Grid
-from nightbake.device.facades import FacadeTexels, Surfaces
+from nightbake.device.facades import FacadeTexels
 from nightbake.errors import NightbakeError
 from nightbake.light.lighting import AerialLighting
 from nightbake.photometry import TABLE
@@ -39,7 +39,7 @@ from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 # what each lazily loaded attribute is made from: invalidating one forgets those made from it
 DEPENDS = {
     "lamps": ("domain_key", "light", "tints"),
-    "prepared": ("device", "surfaces", "floor_masks", "has_glass", "light"),
+    "prepared": ("device", "floor_masks", "has_glass", "light"),
     "floor_albedo": ("light", "_materials"),
     "lamp_grid": ("light",),
 }
@@ -146,17 +146,11 @@ class Workspace:
         return DeviceScene(self.prepared.bvh, self.prepared.buildings.triangles)
 
     @cached_property
-    def surfaces(self) -> Surfaces:
-        return Surfaces(self.prepared.buildings)
-
-    @cached_property
     def floor_masks(self):
-        from nightbake.core.shadows import TriangleGrid
         from nightbake.device.floor import FloorMasks
 
         p = self.scene.photons
-        return FloorMasks(self.surfaces, TriangleGrid(self.prepared.buildings.triangles), p.floor_texel_m,
-                          p.splat_radius_m)
+        return FloorMasks(self.prepared.near, p.floor_texel_m, p.splat_radius_m)
 
     @cached_property
     def has_glass(self) -> bool:

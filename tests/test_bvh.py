@@ -122,3 +122,22 @@ def test_packets_equal_single_rays_and_brute_force():
     expect = t_bf < length
     close = np.abs(t_bf - length) < 1e-4 * length  # a triangle touching the lamp: either answer
     assert np.all((blocked == expect) | close) and 0.1 < expect.mean() < 0.9
+
+
+def test_a_tie_goes_to_the_lower_triangle_whatever_the_tree():
+    """Each triangle given twice (positions j and j + 400 hold one surface: the same hit distance). The
+    closest hit is position j, single rays and packets, for trees of any leaf size over either order of the
+    copies — so a group of lamps may trace a BVH over the triangles within its reach alone and find what a
+    BVH over the whole scene finds."""
+    base = random_soup(400, seed=9).astype(np.float32)
+    o, d = random_rays(20000, seed=3)
+    t0, prim0, _, _ = DeviceScene(bvh.build(base), base).closest_hits(o, d, np.float32(300.0))
+    assert (prim0 >= 0).sum() > 1000
+    for order in (np.arange(400), np.arange(400)[::-1]):
+        tri = np.concatenate([base[order], base[order]])
+        want = np.where(prim0 >= 0, np.argsort(order)[np.maximum(prim0, 0)], prim0)  # base k sits at argsort(order)[k]
+        for leaf in (1, 4, 15):
+            dev = DeviceScene(bvh.build(tri, leaf_size=leaf), tri)
+            for coherent in (False, True):
+                t, prim, _, _ = dev.closest_hits(o, d, np.float32(300.0), coherent=coherent)
+                assert np.array_equal(prim, want), (leaf, coherent)

@@ -129,7 +129,8 @@ def test_box_shadow_is_exact(tmp_path):
     # and the shadow rays through the BVH draw the very same map as the shadow polygons
     s = ws.light.tracer.s
     slot = np.rint(s.slot_origin(ws.lamps.position[:, :2]) / s.floor_texel_m).astype(np.int64)
-    rays = ws.light.tracer._gather_floor(ws.lamps, slot, raster=False).result()[0]
+    tr = ws.light.tracer
+    rays = tr._gather_floor(ws.lamps, slot, tr.neighbourhood(ws.lamps), raster=False).result()[0]
     assert np.array_equal(rays, res.floor)
 
 

@@ -241,6 +241,20 @@ def test_an_interrupted_cache_page_is_traced_again(tmp_path):
     assert_same_outputs(out, fresh_run(scene, tmp_path, "torn"))
 
 
+def test_a_share_deleted_by_hand_is_made_again(tmp_path):
+    """Its lamp is kept from the cache (which holds A, B, C) without tracing: the outputs are a fresh run's."""
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    shares = sorted((out / "improved" / "lamps").glob("*.npz"))
+    assert len(shares) == 3
+    shares[0].unlink()
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "trace").detail["traced"] == 0 and shares[0].is_file()
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "share"))
+
+
 def test_removing_every_building_leaves_no_stale_facade_maps(tmp_path):
     folder = tmp_path / "scene"
     scene = make_scene(folder, lamps())

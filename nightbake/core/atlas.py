@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
-from nightbake.core.imageio import PARTIAL, Chunked, npy_member, npz_members
+from nightbake.core.imageio import PARTIAL, Chunked, FileArray, npy_member, npz_members
 from nightbake.core.recent import Recent
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
@@ -34,25 +34,18 @@ CHUNK_TEXELS = 1 << 22  # texels a step of the atlas building holds temporaries 
 
 
 class TexelArrays:
-    """The per-texel arrays of an atlas set (``owner``, ``chart``, (T,) int32): held in memory, or read by
-    range from files — the uncompressed .npz they were saved in, or one .npy each (``files``: name →
-    path) while preprocess makes them. A city's are gigabytes; a stage reads the pages it works on. The
-    files are kept open, so a newer file renamed into their place does not change them."""
+    """The per-texel arrays of an atlas set (``owner``, ``chart``, (T,) int32): held in memory, or left in
+    files (:class:`FileArray`) — the uncompressed .npz they were saved in, or one .npy each (``files``:
+    name → path) while preprocess makes them. A city's are gigabytes; a stage reads the pages it works on."""
 
     def __init__(self, held: dict[str, np.ndarray] | None = None, path: Path | None = None,
                  files: dict[str, Path] | None = None):
         self.held, self.path, self.files = dict(held or {}), path, dict(files or {})
-        self._where: dict[str, tuple[int, int, np.dtype, tuple]] = {}  # name → (fd, offset, dtype, shape)
-        self._fds: list[int] = []
+        self.stored: dict[str, FileArray] = {}
         if path is not None:
-            fd = self._open(path)
-            self._where = {k: (fd, *v) for k, v in npz_members(path).items() if k in TEXEL_ARRAYS}
+            self.stored = {k: FileArray(path, *v) for k, v in npz_members(path).items() if k in TEXEL_ARRAYS}
         for k, f in self.files.items():
-            self._where[k] = (self._open(f), *npy_member(f))
-
-    def _open(self, path: Path) -> int:
-        self._fds.append(os.open(path, os.O_RDONLY))
-        return self._fds[-1]
+            self.stored[k] = FileArray(f, *npy_member(f))
 
     def __getstate__(self) -> dict:  # pickled by path (a cluster's worker opens the file itself)
         return {"held": self.held if self.path is None and not self.files else {}, "path": self.path,
@@ -61,39 +54,32 @@ class TexelArrays:
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["held"], state["path"], state["files"])
 
-    def __del__(self) -> None:
-        for fd in getattr(self, "_fds", []):
-            os.close(fd)
-        self._fds = []
-
     def discard(self) -> None:
         """Remove its .npy files (it can still read them while it lives)."""
         for f in self.files.values():
             Path(f).unlink(missing_ok=True)
 
+    def _array(self, name: str) -> np.ndarray | FileArray:
+        return self.held[name] if name in self.held else self.stored[name]
+
     def size(self, name: str) -> int:
-        return len(self.held[name]) if name in self.held else int(self._where[name][3][0])
+        return len(self._array(name))
 
     def whole(self, name: str) -> np.ndarray:
         """The whole (T,) array, read once and kept."""
         if name not in self.held:
-            self.held[name] = self.range(name, 0, self.size(name))
+            self.held[name] = np.asarray(self.stored[name])
         return self.held[name]
 
     def range(self, name: str, start: int, stop: int) -> np.ndarray:
         """Texels ``start:stop`` of the array (a copy when read from a file)."""
-        if name in self.held:
-            return self.held[name][start:stop]
-        fd, offset, dtype, _ = self._where[name]
-        n = max(stop - start, 0) * dtype.itemsize
-        return np.frombuffer(os.pread(fd, n, offset + start * dtype.itemsize), dtype).copy()
+        return self._array(name)[start:stop]
 
     def chunked(self, name: str) -> Chunked:
         """The array as pieces of CHUNK_TEXELS, for :func:`write_npz` to write without holding it."""
         n = self.size(name)
-        dtype = self.held[name].dtype if name in self.held else self._where[name][2]
-        return Chunked(dtype, (n,), lambda: (self.range(name, t, min(t + CHUNK_TEXELS, n))
-                                             for t in range(0, n, CHUNK_TEXELS)))
+        return Chunked(self._array(name).dtype, (n,), lambda: (self.range(name, t, min(t + CHUNK_TEXELS, n))
+                                                              for t in range(0, n, CHUNK_TEXELS)))
 
 
 class _TexelWriter:
@@ -139,6 +125,7 @@ class AtlasSet:
     chart_box: np.ndarray   # (C, 4) float32 per chart: xmin, ymin, xmax, ymax of its triangles, m
     texels: TexelArrays     # owner: (T,) int32 triangle covering each texel centre, -1 none;
                             # chart: (T,) int32 chart of each texel, -1 none
+    by_atlas: tuple[np.ndarray, np.ndarray] | None = None  # triangles_by_atlas, as saved (else made when asked)
 
     @property
     def owner(self) -> np.ndarray:
@@ -177,7 +164,7 @@ class AtlasSet:
 
     def chart_range(self, a0: int, a1: int) -> tuple[int, int]:
         """The charts of atlases ``a0:a1``: consecutive, as charts are numbered in atlas order."""
-        return int(self._atlas_charts[a0]), int(self._atlas_charts[a1])
+        return int(self.atlas_charts[a0]), int(self.atlas_charts[a1])
 
     def page_box(self, a0: int, a1: int) -> np.ndarray | None:
         """(4,) xmin, ymin, xmax, ymax (m) of the triangles of atlases ``a0:a1``; None without any."""
@@ -194,8 +181,8 @@ class AtlasSet:
         """Some atlases (ascending indices) as an atlas set of their own: local atlas, chart, triangle and
         texel indices, in the order of the whole set's; their texels read from the file, run by run."""
         atl = np.asarray(atlases, np.int64)
-        t_start, tri_order = self._atlas_triangles
-        c_start = self._atlas_charts
+        t_start, tri_order = self.atlas_triangles
+        c_start = self.atlas_charts
         tri = np.sort(tri_order[np.concatenate([np.arange(t_start[a], t_start[a + 1]) for a in atl]
                                                + [np.zeros(0, np.int64)])])
         n_charts = c_start[atl + 1] - c_start[atl]
@@ -226,11 +213,12 @@ class AtlasSet:
         return AtlasSelection(atl, tri, charts, self.offset[atl].astype(np.int64), local)
 
     @cached_property
-    def _atlas_triangles(self) -> tuple[np.ndarray, np.ndarray]:
-        return triangles_by_atlas(self.tri_atlas, self.n_atlases)
+    def atlas_triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR of the triangles of each atlas (:func:`triangles_by_atlas`)."""
+        return self.by_atlas if self.by_atlas is not None else triangles_by_atlas(self.tri_atlas, self.n_atlases)
 
     @cached_property
-    def _atlas_charts(self) -> np.ndarray:
+    def atlas_charts(self) -> np.ndarray:
         """(A + 1,) first chart of each atlas (charts are numbered in atlas order)."""
         return np.searchsorted(self.chart_rect[:, 0], np.arange(self.n_atlases + 1), side="left").astype(np.int64)
 
@@ -369,6 +357,14 @@ def atlas_sums(offset: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]], a
         if hi > lo:
             a = int(atlas[lo])
             yield a, np.bincount(idx[lo:hi] - offset[a], val[lo:hi], int(offset[a + 1] - offset[a]))
+
+
+def block_order(b: Buildings, groups: list[np.ndarray] | None = None) -> np.ndarray:
+    """The blocks (B,) in the Morton order of their triangles' mean corner: the order of the atlases, and of
+    the prepared triangles (:func:`nightbake.core.region.in_block_order`). ``groups``: each block's triangles."""
+    groups = index_groups(b.block, len(b.block_names)) if groups is None else groups
+    centre = np.array([b.triangles[g, :, :2].reshape(-1, 2).mean(axis=0) if len(g) else (0.0, 0.0) for g in groups])
+    return morton_order(centre.reshape(-1, 2))
 
 
 def morton_order(xy: np.ndarray) -> np.ndarray:
@@ -512,8 +508,7 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
     chart_base = 0
     meshes, jobs = [], []
     groups = index_groups(b.block, len(b.block_names))
-    centre = np.array([b.triangles[g, :, :2].reshape(-1, 2).mean(axis=0) if len(g) else (0.0, 0.0) for g in groups])
-    for blk in morton_order(centre.reshape(-1, 2)):  # pages of consecutive atlases are compact patches
+    for blk in block_order(b, groups):  # pages of consecutive atlases are compact patches
         members = groups[blk]
         for side in (EXTERIOR, INTERIOR):
             sel = members[(b.side[members] == side) & (b.material[members] != UNDERSIDE)]

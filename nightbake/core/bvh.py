@@ -117,6 +117,8 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     either side); a node becomes a leaf when it holds ``leaf_size`` triangles or fewer. The children
     of a node are adjacent in the node arrays.
     """
+    if not 1 <= leaf_size < 1 << LEAF_BITS:
+        raise ValueError(f"leaf_size {leaf_size}: a leaf holds 1 to {(1 << LEAF_BITS) - 1} triangles")
     tri = np.asarray(triangles, np.float64)
     n = len(tri)
     # the triangles of the current level's inner nodes, node after node: bounds (float32, rounded

@@ -119,6 +119,95 @@ def npz_members(path: Path) -> dict[str, tuple[int, np.dtype, tuple[int, ...]]]:
     return out
 
 
+class FileArray(np.lib.mixins.NDArrayOperatorsMixin):
+    """An array of an uncompressed .npz (:func:`write_npz`) left in the file: indexing its first axis with
+    a slice, an integer or an index array reads the rows asked for (nearby rows in one read), and anything
+    else reads it whole, so it behaves as the array. A stage reads the triangles it works on, not a city's;
+    the file is kept open, so a newer file renamed into its place does not change it."""
+
+    GAP = 2048  # rows between two asked for that one read still spans
+
+    def __init__(self, path: Path, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
+        self.path, self.offset, self.dtype, self.shape = Path(path), int(offset), np.dtype(dtype), tuple(shape)
+        self._fd = os.open(self.path, os.O_RDONLY)
+
+    def __del__(self) -> None:
+        if getattr(self, "_fd", None) is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __getstate__(self) -> dict:
+        return {k: getattr(self, k) for k in ("path", "offset", "dtype", "shape")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(**state)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    def rows(self, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` (a new array)."""
+        row = self.dtype.itemsize * int(np.prod(self.shape[1:]))
+        n = max(stop - start, 0)
+        return np.frombuffer(os.pread(self._fd, n * row, self.offset + start * row), self.dtype
+                             ).reshape(n, *self.shape[1:]).copy()
+
+    def __getitem__(self, key):
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) and key else (key, ())
+        if isinstance(first, slice):
+            start, stop, step = first.indices(len(self))
+            out = self.rows(start, stop)[::step] if step > 0 else np.asarray(self)[first]
+        elif isinstance(first, (int, np.integer)):
+            i = int(first) + (len(self) if first < 0 else 0)
+            if not 0 <= i < len(self):
+                raise IndexError(f"index {int(first)} is out of bounds for axis 0 with size {len(self)}")
+            return self.rows(i, i + 1)[0][rest] if rest else self.rows(i, i + 1)[0]
+        elif first is Ellipsis or first is None or not hasattr(first, "__len__"):
+            return np.asarray(self)[key]
+        else:
+            out = self._gather(np.asarray(first))
+        return out[(slice(None), *rest)] if rest else out
+
+    def _gather(self, idx: np.ndarray) -> np.ndarray:
+        if idx.dtype == bool:
+            idx = np.flatnonzero(idx)
+        flat = idx.astype(np.int64).ravel()
+        flat = np.where(flat < 0, flat + len(self), flat)
+        if len(flat) and (flat.min() < 0 or flat.max() >= len(self)):
+            raise IndexError(f"an index is out of bounds for axis 0 with size {len(self)}")
+        u, inv = np.unique(flat, return_inverse=True)
+        cut = np.r_[0, np.flatnonzero(np.diff(u) > self.GAP) + 1, len(u)]
+        parts = [self.rows(int(u[a]), int(u[b - 1]) + 1)[u[a:b] - u[a]] for a, b in zip(cut[:-1], cut[1:]) if b > a]
+        got = np.concatenate(parts) if parts else np.zeros((0, *self.shape[1:]), self.dtype)
+        return got[inv].reshape(*idx.shape, *self.shape[1:])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = self.rows(0, len(self)) if self.shape else self.rows(0, 1).reshape(())
+        return whole if dtype is None else whole.astype(dtype)
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        inputs = tuple(np.asarray(x) if isinstance(x, FileArray) else x for x in inputs)
+        return getattr(ufunc, method)(*inputs, **kwargs)
+
+    def __getattr__(self, name: str):  # astype, max, reshape, …: those of the whole array
+        if name.startswith("__") or name in ("path", "offset", "dtype", "shape", "_fd"):
+            raise AttributeError(name)
+        return getattr(np.asarray(self), name)
+
+
+def npz_arrays(path: Path) -> dict[str, FileArray]:
+    """Every array of an uncompressed .npz (:func:`write_npz`) left in the file: nothing is read until asked."""
+    return {k: FileArray(path, *v) for k, v in npz_members(path).items()}
+
+
 def write_text(path: Path, text: str) -> None:
     """Write a UTF-8 text file atomically."""
     with atomic_path(path) as tmp:

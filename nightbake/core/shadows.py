@@ -25,33 +25,32 @@ from nightbake.tolerances import EDGE_EPS, POLY_AREA_EPS, SHADOW_REL_FAR, SLAB_E
 CELL_M = 32.0    # cell of the triangle grid that finds the triangles near a lamp
 
 
-class TriangleGrid:
-    """Uniform grid over the triangles' xy bounding boxes: the triangles near a point, fast.
+class BoxGrid:
+    """Uniform grid over xy boxes: the boxes near a point, fast.
 
-    Boxes are kept in the triangles' float32 (exact: a min or max of float32 values), and the cells as a
-    CSR over their sorted keys: a city's million triangles take 20 bytes each, not a dict per cell."""
+    Boxes are kept as given (float32: a min or max of float32 corners is exact), and the cells as a CSR
+    over their sorted keys: a city's million triangles take 20 bytes each, not a dict per cell."""
 
-    def __init__(self, triangles: np.ndarray, cell: float = CELL_M):
-        tri = np.asarray(triangles)
+    def __init__(self, lo_xy: np.ndarray, hi_xy: np.ndarray, z_lo: np.ndarray, cell: float = CELL_M,
+                 keep: np.ndarray | None = None):
         self.cell = cell
-        self.lo_xy = tri[:, :, :2].min(axis=1) if len(tri) else np.zeros((0, 2), np.float32)
-        self.hi_xy = tri[:, :, :2].max(axis=1) if len(tri) else np.zeros((0, 2), np.float32)
-        self.z_lo = tri[:, :, 2].min(axis=1) if len(tri) else np.zeros(0, np.float32)
+        self.lo_xy, self.hi_xy, self.z_lo = lo_xy, hi_xy, z_lo
         self.c0, self.ny = np.zeros(2, np.int64), 1
         self.keys, self.start, self.members = np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int32)
-        if not len(tri):
+        kept = np.arange(len(lo_xy), dtype=np.int32) if keep is None else np.flatnonzero(keep).astype(np.int32)
+        if not len(kept):
             return
-        c0 = np.floor(self.lo_xy / cell).astype(np.int64)
-        c1 = np.floor(self.hi_xy / cell).astype(np.int64)
+        c0 = np.floor(lo_xy[kept] / cell).astype(np.int64)
+        c1 = np.floor(hi_xy[kept] / cell).astype(np.int64)
         self.c0, self.ny = c0.min(axis=0), int(c1[:, 1].max() - c0[:, 1].min()) + 1
         span = c1 - c0 + 1
         n = span[:, 0] * span[:, 1]
-        k = np.repeat(np.arange(len(tri), dtype=np.int32), n)
+        k = np.repeat(np.arange(len(kept)), n)
         local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
         key = self._key(c0[k, 0] + local % span[k, 0], c0[k, 1] + local // span[k, 0])
         del local
         order = np.argsort(key, kind="stable")
-        key, self.members = key[order], k[order]
+        key, self.members = key[order], kept[k[order]]
         first = np.concatenate([[True], key[1:] != key[:-1]])
         self.keys = key[first]
         self.start = np.append(np.flatnonzero(first), len(key))
@@ -60,8 +59,8 @@ class TriangleGrid:
         return (np.asarray(cx, np.int64) - self.c0[0]) * self.ny + (np.asarray(cy, np.int64) - self.c0[1])
 
     def near(self, x: float, y: float, radius: float, z_below: float = np.inf) -> np.ndarray:
-        """Indices of the triangles whose xy box comes within ``radius`` of (x, y) (square test)
-        and that reach below ``z_below``, sorted."""
+        """Indices of the boxes that come within ``radius`` of (x, y) (square test) and reach below
+        ``z_below``, sorted."""
         c = self.cell
         cx = np.arange(int(np.floor((x - radius) / c)), int(np.floor((x + radius) / c)) + 1)
         cy = np.arange(int(np.floor((y - radius) / c)), int(np.floor((y + radius) / c)) + 1)
@@ -72,10 +71,27 @@ class TriangleGrid:
         if not len(hit):
             return np.zeros(0, np.int64)
         k = np.unique(np.concatenate([self.members[self.start[h]:self.start[h + 1]] for h in hit])).astype(np.int64)
-        lo, hi = self.lo_xy[k].astype(np.float64), self.hi_xy[k].astype(np.float64)  # tested in double, as given
-        ok = ((lo[:, 0] <= x + radius) & (hi[:, 0] >= x - radius) & (lo[:, 1] <= y + radius)
-              & (hi[:, 1] >= y - radius) & (self.z_lo[k].astype(np.float64) < z_below))
-        return k[ok]
+        return k[boxes_near(self.lo_xy[k], self.hi_xy[k], self.z_lo[k], x, y, radius, z_below)]
+
+
+def boxes_near(lo_xy: np.ndarray, hi_xy: np.ndarray, z_lo: np.ndarray, x: float, y: float, radius: float,
+               z_below: float) -> np.ndarray:
+    """(k,) bool: which xy boxes come within ``radius`` of (x, y) (square test) and reach below ``z_below``,
+    tested in double as given."""
+    lo, hi = lo_xy.astype(np.float64), hi_xy.astype(np.float64)
+    return ((lo[:, 0] <= x + radius) & (hi[:, 0] >= x - radius) & (lo[:, 1] <= y + radius)
+            & (hi[:, 1] >= y - radius) & (z_lo.astype(np.float64) < z_below))
+
+
+class TriangleGrid(BoxGrid):
+    """A :class:`BoxGrid` over the triangles' xy bounding boxes: the triangles near a point."""
+
+    def __init__(self, triangles: np.ndarray, cell: float = CELL_M):
+        tri = np.asarray(triangles)
+        if not len(tri):
+            super().__init__(np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32), cell)
+            return
+        super().__init__(tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1), tri[:, :, 2].min(axis=1), cell)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ import numpy as np
 from nightbake.core.atlas import AtlasSet
 from nightbake.device.contract import BLOCK
 from nightbake.device.runtime import runtime
+from nightbake.core.region import NearTriangles
 from nightbake.core.geometry import Buildings
 from nightbake.core.lamps import Lamps
 from nightbake.tolerances import UV_DET_EPS
@@ -97,7 +98,15 @@ class ChartGrid:
         """(point, chart) for every chart whose triangles come within r_max of one of the points
         ``xy`` (m, 2), horizontally: two (k,) int64 arrays, by point, charts ascending. The charts of the
         grid cells the reach overlaps, then their boxes tested exactly."""
-        bb = self.atlases.chart_box
+        pt, cand = self._candidates(np.asarray(xy, np.float64), r_max)
+        b, p = self.atlases.chart_box[cand], xy[pt]
+        dx = np.maximum(np.maximum(b[:, 0] - p[:, 0], p[:, 0] - b[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(b[:, 1] - p[:, 1], p[:, 1] - b[:, 3]), 0.0)
+        keep = dx * dx + dy * dy <= r_max**2
+        return pt[keep], cand[keep]
+
+    def _candidates(self, xy: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """(point, chart) of the charts in the grid cells each point's reach overlaps, by point, charts ascending."""
         cell, x0, y0, cols, rows, start, charts = self._grid
         none = np.zeros(0, np.int64)
         if not len(charts) or not len(xy):
@@ -111,12 +120,7 @@ class ChartGrid:
         pt = np.repeat(pt, hi - lo)
         cand = charts[np.repeat(lo, hi - lo) + ranks(hi - lo)]
         key = np.unique(pt * self.atlases.n_charts + cand)  # a chart in several cells counts once
-        pt, cand = key // self.atlases.n_charts, key % self.atlases.n_charts
-        b, p = bb[cand], xy[pt]
-        dx = np.maximum(np.maximum(b[:, 0] - p[:, 0], p[:, 0] - b[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(b[:, 1] - p[:, 1], p[:, 1] - b[:, 3]), 0.0)
-        keep = dx * dx + dy * dy <= r_max**2
-        return pt[keep], cand[keep]
+        return key // self.atlases.n_charts, key % self.atlases.n_charts
 
     @cached_property
     def _grid(self) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
@@ -140,6 +144,30 @@ class ChartGrid:
         order = np.argsort(cell_id, kind="stable")
         start = np.concatenate([[0], np.cumsum(np.bincount(cell_id, minlength=cols * rows))]).astype(np.int64)
         return cell, x0, y0, cols, rows, start, ok[k[order]]
+
+
+class BlockCharts(ChartGrid):
+    """The charts near a point found through the blocks near it (:class:`NearTriangles`): no grid over all
+    of a city's charts. A chart's box lies in its block's, so the blocks whose box comes within the reach
+    (square test) hold every chart within it, and the answer is the grid's."""
+
+    def __init__(self, atlases: AtlasSet, near: NearTriangles):
+        super().__init__(atlases)
+        self.near = near
+        self.order = np.argsort(atlases.block, kind="stable")  # atlases by block: a block's are one run
+        self.start = np.searchsorted(atlases.block[self.order], np.arange(len(near.index.count) + 1))
+
+    def _candidates(self, xy: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+        c_start = self.atlases.atlas_charts
+        pts, cands = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        for k, (x, y) in enumerate(xy):
+            blk = self.near.blocks.near(x, y, r_max)
+            n = self.start[blk + 1] - self.start[blk]
+            atl = self.order[np.repeat(self.start[blk], n) + ranks(n)]
+            m = c_start[atl + 1] - c_start[atl]
+            cands.append(np.sort(np.repeat(c_start[atl], m) + ranks(m)))
+            pts.append(np.full(len(cands[-1]), k, np.int64))
+        return np.concatenate(pts), np.concatenate(cands)
 
 
 class FacadeTexels:

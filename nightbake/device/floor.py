@@ -19,7 +19,7 @@ import numpy as np
 
 from nightbake.core import budget
 from nightbake.core.raster import Grid
-from nightbake.core.shadows import TriangleGrid
+from nightbake.core.region import NearTriangles
 from nightbake.device.contract import BLOCK
 from nightbake.device.facades import Surfaces
 from nightbake.device.runtime import runtime
@@ -35,9 +35,8 @@ class FloorMasks:
 
     TILE = 128
 
-    def __init__(self, surfaces: Surfaces, tri_grid: TriangleGrid, texel: float, splat_radius: float,
-                 capacity: int = 1024):
-        self.surf, self.tri_grid, self.capacity = surfaces, tri_grid, capacity
+    def __init__(self, near: NearTriangles, texel: float, splat_radius: float, capacity: int = 1024):
+        self.near, self.capacity = near, capacity
         self.texel = texel
         self.R = int(np.ceil(splat_radius / texel))
         budget.require(capacity * (self.TILE + 2 * self.R) ** 2, "mask texels held", f"[photons] splat_radius_m = "
@@ -56,20 +55,22 @@ class FloorMasks:
         import pyopencl.cltypes as clt
 
         n = len(corners)
-        if not len(self.surf.b):  # an empty floor: nothing is under a building
+        if not len(self.near.b):  # an empty floor: nothing is under a building
             return np.zeros((n, side, side), np.uint8)
         rt = runtime()
         half = side * texel / 2
-        near = [self.tri_grid.near(origin[0] + (x + side / 2) * texel, origin[1] + (y + side / 2) * texel, half)
+        near = [self.near.near(origin[0] + (x + side / 2) * texel, origin[1] + (y + side / 2) * texel, half)
                 for x, y in corners]
         start = np.concatenate([[0], np.cumsum([len(k) for k in near])]).astype(np.int32)
-        tri = np.concatenate(near + [np.zeros(1, np.int64)]).astype(np.int32)
+        tri = np.concatenate(near + [np.zeros(1, np.int64)])
+        held, local = np.unique(tri, return_inverse=True)  # the kernel reads these triangles alone
+        surf = Surfaces(self.near.b.subset(held))
         mask = rt.empty((n, side, side), np.uint8)
         blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("photons", "floor_mask"), (blocks, blocks, n), np.int32(n), np.int32(side),
                   rt.to_device(np.asarray(corners, np.int32)), np.float32(texel),
-                  clt.make_float2(*origin), rt.to_device(start), rt.to_device(tri),
-                  self.surf.frames, self.surf.tri_normal, mask)
+                  clt.make_float2(*origin), rt.to_device(start), rt.to_device(local.astype(np.int32)),
+                  surf.frames, surf.tri_normal, mask)
         return rt.from_device(mask, (n, side, side), np.uint8)
 
     # ------------------------------------------------------------------ lattice tiles

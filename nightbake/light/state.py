@@ -43,6 +43,8 @@ class LightState:
                                  s.cache.capacity_lamps, ws.prepared.atlases)
         ws.manifest.cache = self.cache.record
         self.record = ws.manifest.improved
+        for key in [k for k, e in self.record.entries.items() if not (ws.out / e.file).is_file()]:
+            del self.record.entries[key]  # a share deleted by hand: its lamp is traced again (or kept from C)
         self.dir = ws.out / "improved" / "lamps"
         self._shares = Recent(lambda k: Share.load(self.ws.out / self.record.entries[k].file), SHARES_KEPT)
 
@@ -74,9 +76,9 @@ class LightState:
     @cached_property
     def tracer(self) -> PhotonTracer:
         ws = self.ws
-        b, m = ws.prepared.buildings, ws.materials()
-        return PhotonTracer(b, ws.prepared.atlases, ws.device, self.settings, m.floor_image, m.floor_albedo,
-                            m.facade_albedo, m.roof_albedo, m.glass_ior, ws.surfaces, ws.floor_masks)
+        m = ws.materials()
+        return PhotonTracer(ws.prepared, self.settings, m.floor_image, m.floor_albedo, m.facade_albedo,
+                            m.roof_albedo, m.glass_ior, ws.floor_masks)
 
     def ensure_traced(self, lamp_ids: list[str]) -> dict:
         """Make sure the lamps are computed and in the cache: trace the misses (each keeps its share of I,

@@ -14,20 +14,25 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from nightbake.core import budget, bvh as bvh_mod
-from nightbake.core.atlas import PADDING, AtlasSet, TexelArrays, build_atlases
+from nightbake.core.atlas import PADDING, TEXEL_ARRAYS, AtlasSet, TexelArrays, block_order, build_atlases
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError, NightbakeWarning
 from nightbake.core.geometry import UNDERSIDE, Buildings, load_buildings
-from nightbake.core.imageio import LUMA, read_image, srgb_to_linear, write_npz
+from nightbake.core.imageio import LUMA, npz_arrays, read_image, srgb_to_linear, write_npz
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
+from nightbake.core.region import BlockIndex, NearTriangles, in_block_order
 
-PREPARED_VERSION = 4  # bump when prepared.npz changes shape: older folders are preprocessed again
+PREPARED_VERSION = 5  # bump when prepared.npz changes shape: older folders are preprocessed again
+# the arrays per triangle, per chart and per BVH node stay in the prepared file, read as a stage asks
+IN_FILE = ("tri", "normals", "material", "block", "side", "tri_atlas", "tri_uv", "tri_chart", "tri_texel_area",
+           "chart_rect", "chart_box", "atlas_tri", "wkb", "bvh_lo", "bvh_hi", "bvh_child", "bvh_count", "bvh_order")
 MIN_TARGET_PIXELS = 16
 FAR_M = 1e5  # data farther apart than this is not one city block: say where each part lies
 
@@ -98,8 +103,8 @@ class Footprints(Sequence):
     """The blocks' footprints as WKB, each made a shapely geometry when read: no stage after preprocess
     reads them, and a city's are 300,000 Python objects."""
 
-    def __init__(self, wkb: bytes, offset: np.ndarray):
-        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)
+    def __init__(self, wkb: np.ndarray, offset: np.ndarray):
+        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)  # (bytes,) uint8, (B + 1,)
 
     def __len__(self) -> int:
         return len(self.offset) - 1
@@ -110,16 +115,22 @@ class Footprints(Sequence):
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i %= len(self)
-        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]])
+        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]].tobytes())
 
 
 @dataclass(frozen=True)
 class Prepared:
     """Everything later stages need about the scene's geometry."""
 
-    buildings: Buildings
+    buildings: Buildings  # the triangles in block order (memory-mapped when loaded)
     bvh: bvh_mod.BVH | None
     atlases: AtlasSet
+    index: BlockIndex
+
+    @cached_property
+    def near(self) -> NearTriangles:
+        """The triangles near a place, read by block."""
+        return NearTriangles(self.buildings, self.index)
 
     def save(self, path: Path) -> None:
         """Write to ``path`` (an open temporary .npz); no pickles."""
@@ -136,7 +147,9 @@ class Prepared:
             atlas_height=a.height, atlas_offset=a.offset, tri_atlas=a.tri_atlas, tri_uv=a.tri_uv,
             tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.texels.chunked("owner"),
             chart=a.texels.chunked("chart"),
-            chart_rect=a.chart_rect, chart_box=a.chart_box, version=np.array(PREPARED_VERSION),
+            chart_rect=a.chart_rect, chart_box=a.chart_box, atlas_tri_start=a.atlas_triangles[0],
+            atlas_tri=a.atlas_triangles[1], block_first=self.index.first,
+            block_count=self.index.count, block_box=self.index.box, version=np.array(PREPARED_VERSION),
         )
         if self.bvh is not None:
             arrays.update(bvh_lo=self.bvh.lo, bvh_hi=self.bvh.hi, bvh_child=self.bvh.child,
@@ -145,18 +158,19 @@ class Prepared:
 
     @classmethod
     def load(cls, path: Path) -> Prepared:
-        with np.load(path, allow_pickle=False) as z:
-            prints = Footprints(z["wkb"].tobytes(), z["wkb_offset"])
-            b = Buildings(z["tri"], z["normals"], z["material"], z["block"], z["side"],
-                          tuple(str(s) for s in z["block_names"]), prints, int(z["dropped"]))
-            tree = None
-            if "bvh_lo" in z:
-                tree = bvh_mod.BVH(z["bvh_lo"], z["bvh_hi"], z["bvh_child"], z["bvh_count"], z["bvh_order"],
-                                   int(z["bvh_depth"]))
-            a = AtlasSet(float(z["atlas_texel"]), z["atlas_block"], z["atlas_side"], z["atlas_width"],
-                         z["atlas_height"], z["atlas_offset"], z["tri_atlas"], z["tri_uv"], z["tri_chart"],
-                         z["tri_texel_area"], z["chart_rect"], z["chart_box"], TexelArrays(path=path))
-            return cls(b, tree, a)
+        z = {k: v if k in IN_FILE else np.asarray(v) for k, v in npz_arrays(path).items() if k not in TEXEL_ARRAYS}
+        prints = Footprints(z["wkb"], z["wkb_offset"])
+        b = Buildings(z["tri"], z["normals"], z["material"], z["block"], z["side"],
+                      tuple(str(s) for s in z["block_names"]), prints, int(z["dropped"]))
+        tree = None
+        if "bvh_lo" in z:
+            tree = bvh_mod.BVH(z["bvh_lo"], z["bvh_hi"], z["bvh_child"], z["bvh_count"], z["bvh_order"],
+                               int(z["bvh_depth"]))
+        a = AtlasSet(float(z["atlas_texel"]), z["atlas_block"], z["atlas_side"], z["atlas_width"],
+                     z["atlas_height"], z["atlas_offset"], z["tri_atlas"], z["tri_uv"], z["tri_chart"],
+                     z["tri_texel_area"], z["chart_rect"], z["chart_box"], TexelArrays(path=path),
+                     (z["atlas_tri_start"], z["atlas_tri"]))
+        return cls(b, tree, a, BlockIndex(z["block_first"], z["block_count"], z["block_box"]))
 
 
 def domain_reach(scene: Scene) -> list[float]:
@@ -192,10 +206,11 @@ def prepare_geometry(scene: Scene, scratch: Path | None = None) -> Prepared:
     until :meth:`Prepared.save` copies them."""
     buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
                  else Buildings.empty())
+    buildings = in_block_order(buildings, block_order(buildings))  # so a block's triangles are one range
     check_atlases(scene, buildings, scratch)
     tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
     atlases = build_atlases(buildings, scene.photons.facade_texel_m, scratch)
-    return Prepared(buildings, tree, atlases)
+    return Prepared(buildings, tree, atlases, BlockIndex.of(buildings))
 
 
 def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float],

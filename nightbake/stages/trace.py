@@ -26,19 +26,21 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from nightbake.core import budget
+from nightbake.core import budget, bvh as bvh_mod
 from nightbake.core.atlas import AtlasSelection, AtlasSet
 from nightbake.device.runtime import Deferred, runtime
-from nightbake.device.facades import ChartGrid, FacadeTexels, Surfaces
+from nightbake.device.facades import BlockCharts, FacadeTexels, Surfaces
 from nightbake.device.floor import FloorMasks
+from nightbake.device.rays import DeviceScene
 from nightbake.config import PhotonsTable
-from nightbake.core.geometry import GLASS, Buildings
+from nightbake.core.geometry import GLASS
 from nightbake.core.imageio import LUMA
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import COSINE, DEFENSIVE, ISOTROPIC, pack
 from nightbake.core.raster import Grid
+from nightbake.stages.preprocess import Prepared
 from nightbake.store.tiles import TiledMap
-from nightbake.core.shadows import Receivers, TriangleGrid, bin_tiles, shadow_polygons
+from nightbake.core.shadows import Receivers, bin_tiles, shadow_polygons
 from nightbake.device.contract import (BLOCK, FLOOR_SLOTS, LANES, LEDGER, LEDGER_ENERGIES, MAX_EDGES, PHOTON_SCENE,
                                        SHADOW_TILE, struct)
 from nightbake.tolerances import MIN_QUANTUM
@@ -159,11 +161,20 @@ def gather_pattern(n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Neighbourhood:
-    """The facade atlases within reach of a group of lamps (:meth:`PhotonTracer.neighbourhood`)."""
+    """All a group of lamps can reach (:meth:`PhotonTracer.neighbourhood`): the buildings' triangles with
+    their BVH, and the facade atlases."""
 
+    tri: np.ndarray       # (k,) int64 ascending: the scene's triangles in reach, which the kernels number 0 … k-1
+    dev: DeviceScene      # their BVH on the device
+    tri_normal: object    # their normals and materials on the device
     sel: AtlasSelection   # the atlases, numbered from 0 (their flat indices map back with ``sel.flat``)
     texels: FacadeTexels  # their texels on the device
-    splat: list           # the splat kernel's buffers: by the scene's triangles, then the atlases'
+    splat: list           # the splat kernel's buffers: by the triangles in reach, then the atlases'
+
+    @property
+    def bvh(self) -> list:
+        """The BVH arguments of the kernels."""
+        return [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
 
 
 @dataclass(frozen=True)
@@ -251,36 +262,32 @@ class LampPhotons:
 
 
 class PhotonTracer:
-    """Device buffers of one prepared scene, reused for every lamp."""
+    """The kernels of the trace over one prepared scene: each group of lamps takes the triangles and the
+    atlases within its reach to the device (:meth:`neighbourhood`), not the city's."""
 
-    def __init__(self, buildings: Buildings, atlases: AtlasSet, device, settings: TraceSettings,
-                 albedo: TiledMap | None = None, floor_albedo: float = 0.2,
-                 facade_albedo: float = 0.35, roof_albedo: float = -1.0, glass_ior: float = 1.5,
-                 surfaces: Surfaces | None = None, masks: FloorMasks | None = None):
-        self.b, self.atlases, self.dev, self.s = buildings, atlases, device, settings
+    def __init__(self, prepared: Prepared, settings: TraceSettings, albedo: TiledMap | None = None,
+                 floor_albedo: float = 0.2, facade_albedo: float = 0.35, roof_albedo: float = -1.0,
+                 glass_ior: float = 1.5, masks: FloorMasks | None = None):
+        buildings, atlases = prepared.buildings, prepared.atlases
+        self.b, self.atlases, self.near, self.s = buildings, atlases, prepared.near, settings
         self.rt = runtime()
         rt = self.rt
-        self.surfaces = surfaces if surfaces is not None else Surfaces(buildings)
-        self.tri_normal = self.surfaces.tri_normal
-        self.chart_grid = ChartGrid(atlases)
+        self.chart_grid = BlockCharts(atlases, prepared.near)
         r_t = settings.splat_radius_m / settings.facade_texel_m
         self.facade_kernel = (math.ceil(r_t), 1.0 / r_t**2)
-        # the splat reads these by the triangle a photon hit, anywhere in the scene
-        self.tri_uv = rt.to_device(atlases.tri_uv.astype(np.float32).ravel())
-        self.tri_texel_area = rt.to_device(atlases.tri_texel_area.astype(np.float32))
         self.pattern = rt.to_device(gather_pattern(settings.gather_samples))
         self.edge_pattern = rt.to_device(gather_pattern(max(settings.gather_edge, 1)))
         self.floor_image = albedo  # the floor reflectance (RGB, read per tile); None: floor_albedo everywhere
         g = albedo.grid if albedo is not None else Grid(0.0, 0.0, 1.0, 0, 0)
         # the fields of PhotonScene (nightbake/device/contract.py) but the albedo window and store_direct,
         # which each launch sets
-        self.scene = dict(seed=settings.seed, r_max=settings.r_max_m, n_nodes=device.n_nodes, ax0=g.x0, ay0=g.y0,
+        self.scene = dict(seed=settings.seed, r_max=settings.r_max_m, ax0=g.x0, ay0=g.y0,
                           atx=g.texel, aty=g.texel_y, floor_albedo=floor_albedo,
                           facade_albedo=facade_albedo, roof_albedo=roof_albedo, glass_ior=glass_ior,
                           specular_depth=settings.specular_depth, diffuse_bounces=settings.diffuse_bounces)
-        self.z_top = float(buildings.z_max) if len(buildings) else 0.0
-        self.masks = masks if masks is not None else FloorMasks(self.surfaces, TriangleGrid(buildings.triangles),
-                                                                settings.floor_texel_m, settings.splat_radius_m)
+        self.z_top = prepared.index.z_max
+        self.masks = masks if masks is not None else FloorMasks(self.near, settings.floor_texel_m,
+                                                                settings.splat_radius_m)
         self.has_glass = bool(len(buildings) and (buildings.material == GLASS).any())
 
     @property
@@ -291,18 +298,21 @@ class PhotonTracer:
         return self.s.describe(self.has_glass)
 
     def neighbourhood(self, lamps: Lamps) -> Neighbourhood:
-        """The facade atlases within reach of the lamps, on the device: all that their gather and their
-        photons' splat read (a photon landing beyond its lamp's reach is not kept)."""
+        """The triangles and the facade atlases within reach of the lamps, on the device: all that their
+        gather and their photons read (a photon leaving its lamp's reach is not followed). The triangles
+        are those of the blocks meeting a lamp's floor slot; a hit does not depend on which others the BVH
+        holds (kernels/nightbake.h: ``closest_hit``), so a lamp's maps do not depend on its group."""
         rt, a = self.rt, self.atlases
         charts = self.chart_grid.pairs_in_reach(lamps.position[:, :2], self.s.r_max_m)[1]
         sel = a.select(np.unique(a.chart_rect[charts, 0]))
         local = sel.atlases
+        tri, dev, tri_normal = self._triangles_near(lamps.position[:, :2], sel.triangles)
         tx = FacadeTexels(self.b.subset(sel.triangles), local)
         budget.require(local.n_texels, "facade texels within reach", f"{len(lamps)} lamps at a time with [aerial] "
                        f"r_max_m = {self.s.r_max_m:g} and [photons] facade_texel_m = {self.s.facade_texel_m:g}",
                        budget.BYTES_PER_ATLAS_TEXEL, "lower [aerial] r_max_m or raise [photons] facade_texel_m")
         if not self.traces_photons:
-            return Neighbourhood(sel, tx, [])
+            return Neighbourhood(tri, dev, tri_normal, sel, tx, [])
         # the facade splat's normalisers (chart-aware kernel sums; each depends on its own atlas only)
         norm = rt.empty((max(local.n_texels, 1),), np.float32)
         if local.n_texels:
@@ -310,10 +320,23 @@ class PhotonTracer:
             rt.launch(rt.kernel("photons", "facade_normaliser"), (local.n_texels,), np.int64(local.n_texels),
                       rt.to_device(texel_atlas), tx.width, rt.to_device(local.height.astype(np.int32)), tx.offset,
                       tx.chart, np.int32(self.facade_kernel[0]), np.float32(self.facade_kernel[1]), norm)
-        tri_chart = np.full(max(len(self.b), 1), -1, np.int32)  # the scene's triangles → charts near the lamps
-        tri_chart[sel.triangles] = local.tri_chart
-        return Neighbourhood(sel, tx, [self.tri_uv, rt.to_device(tri_chart), self.tri_texel_area, tx.width, tx.offset,
-                                       tx.chart, tx.chart_rect, norm])
+        # the splat reads these by the triangle a photon hit: charts of the atlases in reach, else -1
+        tri_chart = np.full(max(len(tri), 1), -1, np.int32)
+        tri_chart[np.searchsorted(tri, sel.triangles)] = local.tri_chart
+        return Neighbourhood(tri, dev, tri_normal, sel, tx, [
+            rt.to_device(a.tri_uv[tri].astype(np.float32).ravel()), rt.to_device(tri_chart),
+            rt.to_device(a.tri_texel_area[tri].astype(np.float32)), tx.width, tx.offset, tx.chart, tx.chart_rect,
+            norm])
+
+    def _triangles_near(self, xy: np.ndarray, also: np.ndarray) -> tuple[np.ndarray, DeviceScene, object]:
+        """The triangles (k,) of the blocks that meet the floor slots of lamps at ``xy`` (n, 2), and ``also``;
+        their BVH, normals and materials on the device."""
+        s = self.s
+        corner = s.slot_origin(xy)
+        tri = np.union1d(self.near.in_boxes(np.c_[corner, corner + s.slot_side * s.floor_texel_m]), also)
+        sub = self.b.subset(tri)
+        return tri, DeviceScene(bvh_mod.build(sub.triangles) if len(tri) else None, sub.triangles), \
+            Surfaces(sub).tri_normal
 
     # ------------------------------------------------------------------ per-lamp setup
     @staticmethod
@@ -378,7 +401,7 @@ class PhotonTracer:
         origin = s.slot_origin(lamps.position[:, :2])
         slot_idx = np.rint(origin / s.floor_texel_m).astype(np.int64)
         near = self.neighbourhood(lamps)
-        gather = (self._gather_floor(lamps, slot_idx), self._gather_facade(lamps, near.texels)) \
+        gather = (self._gather_floor(lamps, slot_idx, near), self._gather_facade(lamps, near)) \
             if s.direct == "gather" else None
         photons = None
         if self.traces_photons:
@@ -416,15 +439,11 @@ class PhotonTracer:
                      "flux_lm": float(lamps.flux[i])}
             yield LampPhotons(lamps.ids[i], floor[i], grid, near.sel.flat(idx), val, stats)
 
-    @property
-    def tri_grid(self) -> TriangleGrid:
-        return self.masks.tri_grid
-
     def floor_shadows(self, lamps: Lamps, slot_idx: np.ndarray) -> Receivers:
         """The shadow polygons of the buildings on each lamp's floor slot (slot texel frame)."""
         s = self.s
         t, side = s.floor_texel_m, s.slot_side
-        near = [self.tri_grid.near(q[0], q[1], s.r_max_m, z_below=q[2]) for q in lamps.position]
+        near = [self.near.near(q[0], q[1], s.r_max_m, z_below=q[2]) for q in lamps.position]
         lamp_of = np.repeat(np.arange(len(lamps)), [len(k) for k in near])
         k = np.concatenate(near + [np.zeros(0, np.int64)])
         to_2d = np.zeros((len(k), 2, 4))
@@ -435,7 +454,8 @@ class PhotonTracer:
         n = len(lamps)
         return bin_tiles(box, lamp_of[pair], np.full(n, side), np.full(n, side), edges)
 
-    def _gather_floor(self, lamps: Lamps, slot_idx: np.ndarray, raster: bool = True) -> Deferred:
+    def _gather_floor(self, lamps: Lamps, slot_idx: np.ndarray, near: Neighbourhood, raster: bool = True
+                      ) -> Deferred:
         """(n, side, side) float32 lux of direct light gathered on the lamps' floor slots (deferred);
         visibility from the shadow polygons (``raster``) or from shadow rays through the BVH."""
         rt, s = self.rt, self.s
@@ -447,10 +467,10 @@ class PhotonTracer:
         out, edge = rt.empty((nl, side, side), np.float32), rt.empty((nl, side, side), np.uint8)
         slots = struct(FLOOR_SLOTS, n_slots=nl, side=side, texel=s.floor_texel_m, r_max=s.r_max_m, z_top=self.z_top,
                        raster=raster, tiles_x=-(-side // SHADOW_TILE))
-        floor_args = [slots, rt.to_device(slot_idx.astype(np.int32)), self.tri_normal, rt.to_device(state),
+        floor_args = [slots, rt.to_device(slot_idx.astype(np.int32)), near.tri_normal, rt.to_device(state),
                       *(rt.to_device(a) for a in poly)]
         lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
-        bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
+        bvh = near.bvh
         blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), *floor_args, *lamp_args,
                   np.int32(s.gather_samples), self.pattern, np.int32(s.gather_edge), *bvh, out, edge)
@@ -459,10 +479,10 @@ class PhotonTracer:
                       np.int32(s.gather_edge), self.edge_pattern, *bvh, out, edge)
         return rt.fetch(out, (nl, side, side), np.float32)
 
-    def _gather_facade(self, lamps: Lamps, tx: FacadeTexels) -> Deferred:
-        """Each lamp's direct light gathered on the facade texels (of ``tx``) it may light (deferred): a list
+    def _gather_facade(self, lamps: Lamps, near: Neighbourhood) -> Deferred:
+        """Each lamp's direct light gathered on the facade texels (of ``near``) it may light (deferred): a list
         of (flat texels (k,) int64, lux (k,) float32) per lamp, in the order of its blocks."""
-        rt, s = self.rt, self.s
+        rt, s, tx = self.rt, self.s, near.texels
         rows, lamp = tx.lit_pairs(lamps, s.r_max_m)
         blk = tx.blocks[0][rows]
         n = len(blk)
@@ -470,7 +490,7 @@ class PhotonTracer:
         if n:
             blocks = rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32))
             lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
-            bvh = [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
+            bvh = near.bvh
             rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n), blocks, np.float32(s.r_max_m),
                       np.float32(s.facade_texel_m), *lamp_args, np.int32(s.gather_samples), self.pattern,
                       np.int32(s.gather_edge), *bvh, tx.tri_normal, *tx.bufs, out, edge)
@@ -516,7 +536,7 @@ class PhotonTracer:
         k_bin, k_facade = rt.kernel("photons", "bin_floor"), rt.kernel("photons", "splat_facade")
         k_reduce = rt.kernel("photons", "reduce_ledger")
         chart_local_buf = rt.to_device(layout.chart_local)
-        scene_args = self._scene_args(store_direct, lamps)
+        scene_args = self._scene_args(near, store_direct, lamps)
         # chunks (lamp, first photon, count) of at most CHUNK photons, launched BATCH_PHOTONS at a time;
         # results never depend on the split (integer sums), only on each photon's id
         chunks = [(i, c0, min(CHUNK, n_ph - c0)) for i in range(nl) for c0 in range(0, n_ph, CHUNK)]
@@ -577,10 +597,10 @@ class PhotonTracer:
         """A chunk table of one chunk: lamp 0 from its photon 0."""
         return [np.int32(1), self.rt.to_device(np.zeros(1, np.int32)), self.rt.to_device(np.zeros((1, 2), np.int32))]
 
-    def _scene_args(self, store_direct: bool = True, lamps: Lamps | None = None) -> list:
-        """SCENE_ARGS of kernels/photons.cl, with the floor reflectance within reach of ``lamps`` (every
-        photon stays within its lamp's reach; None: all of it); ``store_direct`` off leaves first diffuse
-        hits to the gather."""
+    def _scene_args(self, near: Neighbourhood, store_direct: bool = True, lamps: Lamps | None = None) -> list:
+        """SCENE_ARGS of kernels/photons.cl: the triangles of ``near``, the floor reflectance within reach of
+        ``lamps`` (every photon stays within its lamp's reach; None: all of it); ``store_direct`` off leaves
+        first diffuse hits to the gather."""
         window = np.zeros(1, np.float32)
         c0 = r0 = w = h = 0
         if self.floor_image is not None:
@@ -594,8 +614,9 @@ class PhotonTracer:
             if c1 > c0 and r1 > r0:  # a photon's bounce sees the reflectance's luminance
                 window = self.floor_image.read(slice(r0, r1), slice(c0, c1)) @ LUMA.astype(np.float32)
                 w, h = c1 - c0, r1 - r0
-        scene = struct(PHOTON_SCENE, **self.scene, ac0=c0, ar0=r0, aw=w, ah=h, store_direct=store_direct)
-        return [scene, self.dev.nodes, self.dev.tris, self.tri_normal,
+        scene = struct(PHOTON_SCENE, **self.scene, n_nodes=near.dev.n_nodes, ac0=c0, ar0=r0, aw=w, ah=h,
+                       store_direct=store_direct)
+        return [scene, near.dev.nodes, near.dev.tris, near.tri_normal,
                 self.rt.to_device(np.ascontiguousarray(window, np.float32))]
 
     # ------------------------------------------------------------------ single steps (tests, checks)
@@ -618,6 +639,8 @@ class PhotonTracer:
         rt, s = self.rt, self.s
         n = len(origin)
         D = 1 + s.diffuse_bounces
+        near = Neighbourhood(*self._triangles_near(np.asarray(centre, np.float64)[None, :2], np.zeros(0, np.int64)),
+                             None, None, [])
         o4 = np.zeros((n, 4), np.float32)
         d4 = np.zeros((n, 4), np.float32)
         o4[:, :3], o4[:, 3], d4[:, :3] = origin, energy, direction
@@ -627,7 +650,9 @@ class PhotonTracer:
         pos = np.array([[centre[0], centre[1], 0.0, 0.0]], np.float32)
         rt.launch(rt.kernel("photons", "trace"), (n,), np.int32(n), *self._single_chunk(), rt.to_device(o4), rt.to_device(d4),
             rt.to_device(pos), rt.to_device(np.array([1.0 / q])), rt.to_device(np.zeros((1, 2), np.uint32)),
-            *self._scene_args(), hit_a, hit_prim, ledger)
+            *self._scene_args(near), hit_a, hit_prim, ledger)
         led = rt.from_device(ledger, (n, len(LEDGER)), np.int64).sum(axis=0)
-        return (rt.from_device(hit_a, (n, D, 4), np.float32), rt.from_device(hit_prim, (n, D), np.int32),
+        prim = rt.from_device(hit_prim, (n, D), np.int32)
+        prim = np.where(prim >= 0, near.tri[np.maximum(prim, 0)] if len(near.tri) else 0, prim).astype(np.int32)
+        return (rt.from_device(hit_a, (n, D, 4), np.float32), prim,
                 {name: float(v * q) for name, v in zip(LEDGER_ENERGIES, led)})
