@@ -44,11 +44,16 @@ def test_block_order_keeps_each_blocks_triangles_and_makes_them_one_range():
     assert index.z_max == float(b.triangles[..., 2].max())
 
 
-def test_near_is_what_a_grid_of_every_triangle_finds():
+@pytest.mark.parametrize("kept", [1 << 20, 50])
+def test_near_is_what_a_grid_of_every_triangle_finds(monkeypatch, kept):
     """Points inside, between and far outside the blocks, radii below and above the cells, heights that cut
-    some triangles: the same sorted triangles as the grid over all of them."""
+    some triangles: the same sorted triangles as the grid over all of them, whether the boxes of the blocks
+    used last are kept or dropped at once."""
+    from nightbake.core import region
+
+    monkeypatch.setattr(region, "BOXES_KEPT", kept)
     b = random_city()
-    s = in_block_order(b, np.arange(len(b.block_names)))
+    s = in_block_order(b, np.random.default_rng(5).permutation(len(b.block_names)))
     near, grid = NearTriangles(s, BlockIndex.of(s), cell=40.0), TriangleGrid(s.triangles, cell=16.0)
     rng = np.random.default_rng(6)
     found = 0
@@ -57,7 +62,9 @@ def test_near_is_what_a_grid_of_every_triangle_finds():
             want = grid.near(x, y, r, z_below)
             np.testing.assert_array_equal(near.near(x, y, r, z_below), want)
             found += len(want)
-    assert found > 1000
+    assert found > 1000 and near._held == sum(len(v) for v in near._boxes.values())
+    last = near.blocks.near(*s.triangles[5, 0, :2], 0.0, 5.0)  # the blocks of the last query
+    assert near._held <= kept or len(near._boxes) == len(last)
 
 
 def test_in_boxes_holds_every_triangle_that_meets_a_box_and_whole_blocks_only():

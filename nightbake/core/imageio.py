@@ -183,11 +183,12 @@ class FileArray(np.lib.mixins.NDArrayOperatorsMixin):
         flat = np.where(flat < 0, flat + len(self), flat)
         if len(flat) and (flat.min() < 0 or flat.max() >= len(self)):
             raise IndexError(f"an index is out of bounds for axis 0 with size {len(self)}")
-        u, inv = np.unique(flat, return_inverse=True)
+        ascending = bool((np.diff(flat) > 0).all())  # as a stage mostly asks: no sort needed
+        u, inv = (flat, None) if ascending else np.unique(flat, return_inverse=True)
         cut = np.r_[0, np.flatnonzero(np.diff(u) > self.GAP) + 1, len(u)]
         parts = [self.rows(int(u[a]), int(u[b - 1]) + 1)[u[a:b] - u[a]] for a, b in zip(cut[:-1], cut[1:]) if b > a]
         got = np.concatenate(parts) if parts else np.zeros((0, *self.shape[1:]), self.dtype)
-        return got[inv].reshape(*idx.shape, *self.shape[1:])
+        return (got if inv is None else got[inv]).reshape(*idx.shape, *self.shape[1:])
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         whole = self.rows(0, len(self)) if self.shape else self.rows(0, 1).reshape(())

@@ -2,13 +2,14 @@
 
 Preprocess stores the triangles block after block, the blocks in the Morton order of their atlases
 (:func:`in_block_order`), with each block's range of triangles and the box around them
-(:class:`BlockIndex`). The prepared file is memory-mapped, so a query reads the triangles of the blocks
-it finds and no others: a lamp's trace, a floor tile's masks and a page of facades hold the triangles
-within their reach, not the city's.
+(:class:`BlockIndex`). The triangles stay in the prepared file (:class:`nightbake.core.imageio.FileArray`),
+so a query reads the triangles of the blocks it finds and no others: a group of lamps, a floor tile's
+masks and a page of facades hold the triangles within their reach, not the city's.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,7 @@ from nightbake.core.geometry import Buildings
 from nightbake.core.shadows import BoxGrid, boxes_near
 
 BLOCK_CELL_M = 64.0  # cell of the grid over the blocks' boxes
+BOXES_KEPT = 1 << 20  # triangles whose boxes a query keeps for the next (20 bytes each)
 
 
 def in_block_order(b: Buildings, block_order: np.ndarray) -> Buildings:
@@ -65,12 +67,14 @@ class BlockIndex:
 
 
 class NearTriangles:
-    """The triangles near a place, read by block from (memory-mapped) buildings stored in block order."""
+    """The triangles near a place, read block by block from buildings stored in block order."""
 
     def __init__(self, buildings: Buildings, index: BlockIndex, cell: float = BLOCK_CELL_M):
         self.b, self.index = buildings, index
         box = index.box
         self.blocks = BoxGrid(box[:, :2], box[:, 3:5], box[:, 2], cell, keep=index.count > 0)
+        self._boxes: OrderedDict[int, np.ndarray] = OrderedDict()  # block → its triangles' boxes, last used last
+        self._held = 0  # triangles in _boxes
 
     def triangles_of(self, blocks: np.ndarray) -> np.ndarray:
         """(k,) int64 ascending: the triangles of ``blocks``."""
@@ -80,10 +84,29 @@ class NearTriangles:
     def near(self, x: float, y: float, radius: float, z_below: float = np.inf) -> np.ndarray:
         """What ``TriangleGrid(triangles).near`` answers: the triangles whose xy box comes within ``radius``
         of (x, y) (square test) and that reach below ``z_below``, sorted."""
-        k = self.triangles_of(self.blocks.near(x, y, radius, z_below))
-        tri = self.b.triangles[k]
-        return k[boxes_near(tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1), tri[:, :, 2].min(axis=1),
-                            x, y, radius, z_below)]
+        blk = self.blocks.near(x, y, radius, z_below)
+        blk = blk[np.argsort(self.index.first[blk], kind="stable")]  # their triangles in ascending order
+        box = self._triangle_boxes(blk)
+        k = ranges(self.index.first[blk], self.index.count[blk])
+        return k[boxes_near(box[:, :2], box[:, 2:4], box[:, 4], x, y, radius, z_below)]
+
+    def _triangle_boxes(self, blocks: np.ndarray) -> np.ndarray:
+        """(k, 5) float32 x lo, y lo, x hi, y hi, z lo of the triangles of ``blocks``, block after block: the
+        boxes of the blocks used last are kept (neighbouring queries share most of their blocks)."""
+        first, count = self.index.first, self.index.count
+        missing = np.array([b for b in blocks.tolist() if b not in self._boxes], np.int64)
+        if len(missing):
+            tri = self.b.triangles[ranges(first[missing], count[missing])]
+            box = np.concatenate([tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1), tri[:, :, 2:].min(axis=1)], 1)
+            for b, part in zip(missing.tolist(), np.split(box, np.cumsum(count[missing])[:-1])):
+                self._boxes[b] = part
+                self._held += len(part)
+        for b in blocks.tolist():
+            self._boxes.move_to_end(b)
+        out = np.concatenate([self._boxes[b] for b in blocks.tolist()] + [np.zeros((0, 5), np.float32)])
+        while self._held > BOXES_KEPT and len(self._boxes) > len(blocks):
+            self._held -= len(self._boxes.popitem(last=False)[1])
+        return out
 
     def in_boxes(self, boxes: np.ndarray) -> np.ndarray:
         """(k,) int64 ascending: the triangles of every block whose xy box meets one of ``boxes`` (n, 4)

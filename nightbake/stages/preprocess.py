@@ -122,7 +122,7 @@ class Footprints(Sequence):
 class Prepared:
     """Everything later stages need about the scene's geometry."""
 
-    buildings: Buildings  # the triangles in block order (memory-mapped when loaded)
+    buildings: Buildings  # the triangles in block order (left in the file when loaded: FileArray)
     bvh: bvh_mod.BVH | None
     atlases: AtlasSet
     index: BlockIndex
