@@ -41,10 +41,6 @@ class Buildings:
     def __len__(self) -> int:
         return len(self.triangles)
 
-    @property
-    def z_max(self) -> float:
-        return float(self.triangles[..., 2].max()) if len(self) else 0.0
-
     def bounds_xy(self) -> tuple[float, float, float, float] | None:
         if not len(self):
             return None

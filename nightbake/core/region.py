@@ -78,7 +78,7 @@ class NearTriangles:
 
     def triangles_of(self, blocks: np.ndarray) -> np.ndarray:
         """(k,) int64 ascending: the triangles of ``blocks``."""
-        blocks = np.sort(np.asarray(blocks, np.int64))
+        blocks = np.asarray(blocks, np.int64)
         return np.sort(ranges(self.index.first[blocks], self.index.count[blocks]))
 
     def near(self, x: float, y: float, radius: float, z_below: float = np.inf) -> np.ndarray:
