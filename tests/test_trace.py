@@ -240,12 +240,13 @@ def test_bounces_read_the_floor_reflectance_near_their_lamps_only(tmp_path, monk
                          'bounds = [-100.0, -30.0, 100.0, 30.0]\n',
                    photons={"per_lamp": 20000, "diffuse_bounces": 2})
     tracer = ws.light.tracer
-    scene, *_, window = tracer._scene_args(tracer.neighbourhood(ws.lamps.subset([0])), True, ws.lamps.subset([0]))
+    scene, *_, window = tracer._scene_args(tracer.neighbourhood(ws.lamps.subset([0])).scene, True,
+                                           ws.lamps.subset([0]))
     whole = tracer.floor_image.grid
     assert 0 < scene["aw"] * scene["ah"] < whole.width * whole.height / 4
     got = {r.lamp_id: r for r in tracer.trace(ws.lamps)}
     plain = tracer._scene_args
-    monkeypatch.setattr(tracer, "_scene_args", lambda near, store_direct=True, lamps=None: plain(near, store_direct))
+    monkeypatch.setattr(tracer, "_scene_args", lambda scene, store_direct=True, lamps=None: plain(scene, store_direct))
     for r in tracer.trace(ws.lamps):
         assert np.array_equal(r.floor, got[r.lamp_id].floor) and r.stats == got[r.lamp_id].stats
         assert np.array_equal(r.facade_value, got[r.lamp_id].facade_value)

@@ -81,7 +81,12 @@ class Surfaces:
             nrm[:, :3] = buildings.normals
             nrm[:, 3] = buildings.material.astype(np.int32).view(np.float32)
         self.tri_normal = rt.to_device(nrm)  # xyz: normal, w: material (int bits)
-        self.frames = rt.to_device(surface_frames(buildings))
+
+    @cached_property
+    def frames(self):
+        """v0, e1, e2 of each triangle on the device, uploaded when first asked (a trace's BVH needs the
+        normals alone)."""
+        return runtime().to_device(surface_frames(self.b))
 
 
 class ChartGrid:

@@ -160,21 +160,28 @@ def gather_pattern(n: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Neighbourhood:
-    """All a group of lamps can reach (:meth:`PhotonTracer.neighbourhood`): the buildings' triangles with
-    their BVH, and the facade atlases."""
+class Reach:
+    """The buildings' triangles within reach of some lamps (:meth:`PhotonTracer.reach`), on the device."""
 
-    tri: np.ndarray       # (k,) int64 ascending: the scene's triangles in reach, which the kernels number 0 … k-1
-    dev: DeviceScene      # their BVH on the device
-    tri_normal: object    # their normals and materials on the device
-    sel: AtlasSelection   # the atlases, numbered from 0 (their flat indices map back with ``sel.flat``)
-    texels: FacadeTexels  # their texels on the device
-    splat: list           # the splat kernel's buffers: by the triangles in reach, then the atlases'
+    tri: np.ndarray       # (k,) int64 ascending: the scene's triangles, which the kernels number 0 … k-1
+    dev: DeviceScene      # their BVH
+    tri_normal: object    # their normals and materials
 
     @property
     def bvh(self) -> list:
         """The BVH arguments of the kernels."""
         return [self.dev.nodes, self.dev.tris, np.int32(self.dev.n_nodes)]
+
+
+@dataclass(frozen=True)
+class Neighbourhood:
+    """All a group of lamps can reach (:meth:`PhotonTracer.neighbourhood`): the triangles and the facade
+    atlases."""
+
+    scene: Reach          # the triangles
+    sel: AtlasSelection   # the atlases, numbered from 0 (their flat indices map back with ``sel.flat``)
+    texels: FacadeTexels  # their texels on the device
+    splat: list           # the splat kernel's buffers: by the triangles in reach, then the atlases'
 
 
 @dataclass(frozen=True)
@@ -306,13 +313,13 @@ class PhotonTracer:
         charts = self.chart_grid.pairs_in_reach(lamps.position[:, :2], self.s.r_max_m)[1]
         sel = a.select(np.unique(a.chart_rect[charts, 0]))
         local = sel.atlases
-        tri, dev, tri_normal = self._triangles_near(lamps.position[:, :2], sel.triangles)
+        scene = self.reach(lamps.position[:, :2], sel.triangles)
         tx = FacadeTexels(self.b.subset(sel.triangles), local)
         budget.require(local.n_texels, "facade texels within reach", f"{len(lamps)} lamps at a time with [aerial] "
                        f"r_max_m = {self.s.r_max_m:g} and [photons] facade_texel_m = {self.s.facade_texel_m:g}",
                        budget.BYTES_PER_ATLAS_TEXEL, "lower [aerial] r_max_m or raise [photons] facade_texel_m")
         if not self.traces_photons:
-            return Neighbourhood(tri, dev, tri_normal, sel, tx, [])
+            return Neighbourhood(scene, sel, tx, [])
         # the facade splat's normalisers (chart-aware kernel sums; each depends on its own atlas only)
         norm = rt.empty((max(local.n_texels, 1),), np.float32)
         if local.n_texels:
@@ -321,22 +328,22 @@ class PhotonTracer:
                       rt.to_device(texel_atlas), tx.width, rt.to_device(local.height.astype(np.int32)), tx.offset,
                       tx.chart, np.int32(self.facade_kernel[0]), np.float32(self.facade_kernel[1]), norm)
         # the splat reads these by the triangle a photon hit: charts of the atlases in reach, else -1
+        tri = scene.tri
         tri_chart = np.full(max(len(tri), 1), -1, np.int32)
         tri_chart[np.searchsorted(tri, sel.triangles)] = local.tri_chart
-        return Neighbourhood(tri, dev, tri_normal, sel, tx, [
+        return Neighbourhood(scene, sel, tx, [
             rt.to_device(a.tri_uv[tri].astype(np.float32).ravel()), rt.to_device(tri_chart),
             rt.to_device(a.tri_texel_area[tri].astype(np.float32)), tx.width, tx.offset, tx.chart, tx.chart_rect,
             norm])
 
-    def _triangles_near(self, xy: np.ndarray, also: np.ndarray) -> tuple[np.ndarray, DeviceScene, object]:
-        """The triangles (k,) of the blocks that meet the floor slots of lamps at ``xy`` (n, 2), and ``also``;
-        their BVH, normals and materials on the device."""
+    def reach(self, xy: np.ndarray, also: np.ndarray) -> Reach:
+        """The triangles of the blocks that meet the floor slots of lamps at ``xy`` (n, 2), and ``also``."""
         s = self.s
         corner = s.slot_origin(xy)
         tri = np.union1d(self.near.in_boxes(np.c_[corner, corner + s.slot_side * s.floor_texel_m]), also)
         sub = self.b.subset(tri)
-        return tri, DeviceScene(bvh_mod.build(sub.triangles) if len(tri) else None, sub.triangles), \
-            Surfaces(sub).tri_normal
+        return Reach(tri, DeviceScene(bvh_mod.build(sub.triangles) if len(tri) else None, sub.triangles),
+                     Surfaces(sub).tri_normal)
 
     # ------------------------------------------------------------------ per-lamp setup
     @staticmethod
@@ -467,10 +474,10 @@ class PhotonTracer:
         out, edge = rt.empty((nl, side, side), np.float32), rt.empty((nl, side, side), np.uint8)
         slots = struct(FLOOR_SLOTS, n_slots=nl, side=side, texel=s.floor_texel_m, r_max=s.r_max_m, z_top=self.z_top,
                        raster=raster, tiles_x=-(-side // SHADOW_TILE))
-        floor_args = [slots, rt.to_device(slot_idx.astype(np.int32)), near.tri_normal, rt.to_device(state),
+        floor_args = [slots, rt.to_device(slot_idx.astype(np.int32)), near.scene.tri_normal, rt.to_device(state),
                       *(rt.to_device(a) for a in poly)]
         lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
-        bvh = near.bvh
+        bvh = near.scene.bvh
         blocks = -(-side // BLOCK)
         rt.launch(rt.kernel("gather", "gather_floor"), (blocks, blocks, nl), *floor_args, *lamp_args,
                   np.int32(s.gather_samples), self.pattern, np.int32(s.gather_edge), *bvh, out, edge)
@@ -490,7 +497,7 @@ class PhotonTracer:
         if n:
             blocks = rt.to_device(np.concatenate([lamp[:, None], blk], axis=1).astype(np.int32))
             lamp_args = [*self._lamp_args(lamps)[:3], *self._profile_args(lamps)]
-            bvh = near.bvh
+            bvh = near.scene.bvh
             rt.launch(rt.kernel("gather", "gather_facade"), (n,), np.int32(n), blocks, np.float32(s.r_max_m),
                       np.float32(s.facade_texel_m), *lamp_args, np.int32(s.gather_samples), self.pattern,
                       np.int32(s.gather_edge), *bvh, tx.tri_normal, *tx.bufs, out, edge)
@@ -536,7 +543,7 @@ class PhotonTracer:
         k_bin, k_facade = rt.kernel("photons", "bin_floor"), rt.kernel("photons", "splat_facade")
         k_reduce = rt.kernel("photons", "reduce_ledger")
         chart_local_buf = rt.to_device(layout.chart_local)
-        scene_args = self._scene_args(near, store_direct, lamps)
+        scene_args = self._scene_args(near.scene, store_direct, lamps)
         # chunks (lamp, first photon, count) of at most CHUNK photons, launched BATCH_PHOTONS at a time;
         # results never depend on the split (integer sums), only on each photon's id
         chunks = [(i, c0, min(CHUNK, n_ph - c0)) for i in range(nl) for c0 in range(0, n_ph, CHUNK)]
@@ -597,8 +604,8 @@ class PhotonTracer:
         """A chunk table of one chunk: lamp 0 from its photon 0."""
         return [np.int32(1), self.rt.to_device(np.zeros(1, np.int32)), self.rt.to_device(np.zeros((1, 2), np.int32))]
 
-    def _scene_args(self, near: Neighbourhood, store_direct: bool = True, lamps: Lamps | None = None) -> list:
-        """SCENE_ARGS of kernels/photons.cl: the triangles of ``near``, the floor reflectance within reach of
+    def _scene_args(self, scene: Reach, store_direct: bool = True, lamps: Lamps | None = None) -> list:
+        """SCENE_ARGS of kernels/photons.cl: the triangles of ``scene``, the floor reflectance within reach of
         ``lamps`` (every photon stays within its lamp's reach; None: all of it); ``store_direct`` off leaves
         first diffuse hits to the gather."""
         window = np.zeros(1, np.float32)
@@ -614,9 +621,9 @@ class PhotonTracer:
             if c1 > c0 and r1 > r0:  # a photon's bounce sees the reflectance's luminance
                 window = self.floor_image.read(slice(r0, r1), slice(c0, c1)) @ LUMA.astype(np.float32)
                 w, h = c1 - c0, r1 - r0
-        scene = struct(PHOTON_SCENE, **self.scene, n_nodes=near.dev.n_nodes, ac0=c0, ar0=r0, aw=w, ah=h,
-                       store_direct=store_direct)
-        return [scene, near.dev.nodes, near.dev.tris, near.tri_normal,
+        fields = struct(PHOTON_SCENE, **self.scene, n_nodes=scene.dev.n_nodes, ac0=c0, ar0=r0, aw=w, ah=h,
+                        store_direct=store_direct)
+        return [fields, scene.dev.nodes, scene.dev.tris, scene.tri_normal,
                 self.rt.to_device(np.ascontiguousarray(window, np.float32))]
 
     # ------------------------------------------------------------------ single steps (tests, checks)
@@ -639,8 +646,7 @@ class PhotonTracer:
         rt, s = self.rt, self.s
         n = len(origin)
         D = 1 + s.diffuse_bounces
-        near = Neighbourhood(*self._triangles_near(np.asarray(centre, np.float64)[None, :2], np.zeros(0, np.int64)),
-                             None, None, [])
+        scene = self.reach(np.asarray(centre, np.float64)[None, :2], np.zeros(0, np.int64))
         o4 = np.zeros((n, 4), np.float32)
         d4 = np.zeros((n, 4), np.float32)
         o4[:, :3], o4[:, 3], d4[:, :3] = origin, energy, direction
@@ -650,9 +656,9 @@ class PhotonTracer:
         pos = np.array([[centre[0], centre[1], 0.0, 0.0]], np.float32)
         rt.launch(rt.kernel("photons", "trace"), (n,), np.int32(n), *self._single_chunk(), rt.to_device(o4), rt.to_device(d4),
             rt.to_device(pos), rt.to_device(np.array([1.0 / q])), rt.to_device(np.zeros((1, 2), np.uint32)),
-            *self._scene_args(near), hit_a, hit_prim, ledger)
+            *self._scene_args(scene), hit_a, hit_prim, ledger)
         led = rt.from_device(ledger, (n, len(LEDGER)), np.int64).sum(axis=0)
         prim = rt.from_device(hit_prim, (n, D), np.int32)
-        prim = np.where(prim >= 0, near.tri[np.maximum(prim, 0)] if len(near.tri) else 0, prim).astype(np.int32)
+        prim = np.where(prim >= 0, scene.tri[np.maximum(prim, 0)] if len(scene.tri) else 0, prim).astype(np.int32)
         return (rt.from_device(hit_a, (n, D, 4), np.float32), prim,
                 {name: float(v * q) for name, v in zip(LEDGER_ENERGIES, led)})
