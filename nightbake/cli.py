@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import signal
+import threading
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -395,6 +397,24 @@ def sample_city(folder: Annotated[Path, typer.Argument(help="Where to write the 
         err.print(f"sample city written: {scene}")
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C. CPython ends a process by SIGINT, whatever caught it, once a plain KeyboardInterrupt
+    has left code run by eval() of a string (pyopencl's import does that); a subclass keeps exit 130."""
+
+
+def _interrupt(signum: int, frame) -> None:
+    """Raise Interrupted, or, inside an import, ask again shortly: a native module's initialisation
+    (pyopencl's, OpenImageIO's) aborts the process on any exception raised within it."""
+    while frame is not None and not frame.f_code.co_filename.startswith("<frozen importlib"):
+        frame = frame.f_back
+    if frame is None:
+        raise Interrupted
+    again = threading.Timer(0.05, signal.raise_signal, (signum,))
+    again.daemon = True
+    again.start()
+
+
 def main() -> None:
     """Console-script entry point."""
+    signal.signal(signal.SIGINT, _interrupt)
     app(prog_name="nightbake")

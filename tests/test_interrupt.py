@@ -67,6 +67,43 @@ def test_killed_runs_leave_no_half_written_output_and_rerun_to_the_same_result(t
     assert_same_outputs(out, fresh)
 
 
+INTERRUPTED = """
+import os, signal, sys, time
+from nightbake.cli import _interrupt
+{install}
+try:
+    {work}
+except KeyboardInterrupt:
+    sys.exit(130)
+sys.exit(0)
+"""
+
+
+def interrupted(tmp_path: Path, work: str, install: bool = True) -> subprocess.CompletedProcess:
+    """Run ``work`` as ``python -m``, as the CLI runs, with (or without) the CLI's Ctrl-C handler."""
+    code = INTERRUPTED.format(install="signal.signal(signal.SIGINT, _interrupt)" if install else "", work=work)
+    (tmp_path / "interrupted_main.py").write_text(code)
+    return subprocess.run([sys.executable, "-m", "interrupted_main"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=60)
+
+
+def test_ctrl_c_inside_eval_of_a_string_still_exits_130(tmp_path):
+    work = 'eval("(os.kill(os.getpid(), signal.SIGINT), time.sleep(5))")'
+    assert interrupted(tmp_path, work, install=False).returncode == -signal.SIGINT  # CPython's own ending
+    p = interrupted(tmp_path, work)
+    assert p.returncode == 130, p.stderr
+
+
+def test_ctrl_c_during_an_import_waits_for_the_import_to_finish(tmp_path):
+    # a native module's initialisation aborts the process on an exception: the module must load whole
+    (tmp_path / "slow_module.py").write_text("import os, signal, time\n"
+                                            "os.kill(os.getpid(), signal.SIGINT)\n"
+                                            "time.sleep(0.3)\n"
+                                            "print('loaded', flush=True)\n")
+    p = interrupted(tmp_path, "import slow_module; time.sleep(5); print('not interrupted')")
+    assert p.returncode == 130 and p.stdout == "loaded\n", (p.stdout, p.stderr)
+
+
 def test_a_second_command_waits_for_the_first(tmp_path):
     scene = make_scene(tmp_path / "scene", lamps())
     out = tmp_path / "out"
