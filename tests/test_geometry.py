@@ -6,7 +6,8 @@ import trimesh
 
 from nightbake.core.atlas import build_atlases
 from nightbake.errors import NightbakeWarning
-from nightbake.core.geometry import EXTERIOR, INTERIOR, ROOF, UNDERSIDE, WALL, load_buildings
+from nightbake.core import geometry
+from nightbake.core.geometry import EXTERIOR, INTERIOR, ROOF, UNDERSIDE, WALL, equal_rows, load_buildings
 
 from conftest import box_mesh, write_boxes
 
@@ -49,6 +50,20 @@ def test_degenerate_triangles_are_dropped_and_counted(tmp_path):
     trimesh.Trimesh(v, f, process=False).export(str(tmp_path / "d.ply"))
     b = load_buildings(tmp_path / "d.ply", np.zeros(2))
     assert len(b) == 12 and b.dropped == 2
+
+
+@pytest.mark.parametrize("collide", [False, True])
+def test_equal_rows_labels_rows_as_np_unique_does(monkeypatch, collide):
+    rng = np.random.default_rng(3)
+    rows = rng.integers(-2, 3, (3 * geometry.ROWS_AT_ONCE + 17, 4)) * 10**12  # many repeats, large words
+    if collide:  # every hash alike: the check finds it and np.unique answers
+        monkeypatch.setattr(geometry, "_row_hash", lambda r: np.zeros(len(r), np.uint64))
+    label, first = equal_rows(lambda i: rows[i], len(rows))
+    _, want_first, want = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    assert sorted(first) == sorted(want_first) and len(first) == 625  # the first of each of the 5⁴ rows
+    assert np.array_equal(rows[first[label]], rows)  # each row is its label's first
+    same = label[:, None] == label[None, :300]
+    assert np.array_equal(same, want.ravel()[:, None] == want.ravel()[None, :300])
 
 
 def test_world_coordinates_become_local_exactly(tmp_path):

@@ -609,9 +609,10 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
 
 
 def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, height: np.ndarray,
-               offset: np.ndarray, tris: np.ndarray, t0: int, t1: int, chunk: int = CHUNK_TEXELS // 4) -> np.ndarray:
+               offset: np.ndarray, tris: np.ndarray, t0: int, t1: int, chunk: int = CHUNK_TEXELS // 16) -> np.ndarray:
     """(t1 - t0,) int32: a triangle (of ``tris``, whose atlases hold texels t0 … t1) whose UV triangle
-    holds each texel centre, -1 none.
+    holds each texel centre, -1 none. ``chunk`` candidate texels are tested at a time, each with some
+    160 bytes of temporaries (a quarter of CHUNK_TEXELS made preprocessing's peak).
 
     Texel centres on an edge shared by two triangles go to either; both lie in one chart.
     """

@@ -119,14 +119,14 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     """
     if not 1 <= leaf_size < 1 << LEAF_BITS:
         raise ValueError(f"leaf_size {leaf_size}: a leaf holds 1 to {(1 << LEAF_BITS) - 1} triangles")
-    tri = np.asarray(triangles, np.float64)
+    tri = np.asarray(triangles)  # not copied to float64: min and max are exact, the mean sums in float64
     n = len(tri)
     # the triangles of the current level's inner nodes, node after node: bounds (float32, rounded
     # outward, so every box built from them holds its triangles), centroid, index (int32 bits)
     work = np.empty((n, 10), np.float32)
     work[:, 0:3] = np.nextafter(tri.min(axis=1).astype(np.float32), np.float32(-np.inf))
     work[:, 3:6] = np.nextafter(tri.max(axis=1).astype(np.float32), np.float32(np.inf))
-    work[:, 6:9] = tri.mean(axis=1)
+    work[:, 6:9] = tri.mean(axis=1, dtype=np.float64)
     work[:, 9] = np.arange(n, dtype=np.int32).view(np.float32)
     done = np.empty_like(work)  # the records in their final BVH slots
     child = np.zeros(max(2 * n - 1, 1), np.int64)

@@ -8,7 +8,7 @@ the block's footprint). Roofs go with the exterior facades; undersides
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -81,6 +81,38 @@ def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
     return [order[cuts[k]:cuts[k + 1]] for k in range(n)]
 
 
+ROWS_AT_ONCE = 1 << 16  # rows hashed per step of equal_rows
+
+
+def equal_rows(rows: Callable[[np.ndarray], np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which of n rows of integers, ``rows(indices)`` → (k, m) int64, are equal: a label (n,) int64 per
+    row (equal rows, equal labels; dense from 0) and the first row (L,) of each label.
+
+    Rows are compared by a 64-bit hash, a chunk at a time, and every row is then checked against its
+    label's first: np.unique over the rows themselves would hold several copies of all of them (a city
+    has 10⁶ triangles). A hash collision falls back to that.
+    """
+    chunks = [np.arange(s, min(n, s + ROWS_AT_ONCE)) for s in range(0, n, ROWS_AT_ONCE)]
+    h = np.concatenate([_row_hash(rows(c)) for c in chunks] + [np.zeros(0, np.uint64)])
+    _, first, label = np.unique(h, return_index=True, return_inverse=True)
+    if all(np.array_equal(rows(c), rows(first[label[c]])) for c in chunks):
+        return label.ravel(), first
+    _, first, label = np.unique(rows(np.arange(n)), axis=0, return_index=True, return_inverse=True)
+    return label.ravel(), first
+
+
+def _row_hash(rows: np.ndarray) -> np.ndarray:
+    """(k,) uint64 hash of rows (k, m) int64: splitmix64's finaliser over the row's words."""
+    words = np.ascontiguousarray(rows, np.int64).view(np.uint64)
+    h = np.full(len(rows), rows.shape[1], np.uint64)
+    for w in words.T:
+        z = h ^ w
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        h = z ^ (z >> np.uint64(31))
+    return h
+
+
 def _union(geoms):
     import shapely
 
@@ -126,27 +158,32 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
     if not tris:  # trimesh reads many files it does not understand as nothing at all
         raise NightbakeError("no triangles in the file: not a mesh trimesh can read (leave out [buildings] "
                              "for an empty floor)", path)
-    return np.concatenate(tris), names, np.concatenate(part), glass
+    return (tris[0] if len(tris) == 1 else np.concatenate(tris)), names, np.concatenate(part), glass
 
 
 def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     """Load the buildings mesh, drop degenerate triangles, find blocks and facade sides."""
     tri, names, part, glass = load_mesh_triangles(path)
-    tri = tri - np.array([origin[0], origin[1], 0.0])
+    tri -= np.array([origin[0], origin[1], 0.0])
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area2 = np.linalg.norm(n, axis=1)
     keep = area2 > 2 * MIN_AREA_M2
     dropped = int((~keep).sum())
-    tri, n, area2, part = tri[keep], n[keep], area2[keep], part[keep]
+    if dropped:
+        tri, n, area2, part = tri[keep], n[keep], area2[keep], part[keep]
     # a triangle given twice is one surface: light gathered on both copies would count it twice
-    r = np.round(tri, REPEAT_DECIMALS)
-    order = np.lexsort((r[..., 2], r[..., 1], r[..., 0]), axis=-1)  # corners in one order, whatever the winding
-    _, first = np.unique(np.take_along_axis(r, order[..., None], axis=1).reshape(len(r), 9), axis=0,
-                         return_index=True)
+    scale = 10.0 ** REPEAT_DECIMALS
+
+    def corners(i: np.ndarray) -> np.ndarray:  # (k, 9) rounded, in one order whatever the winding
+        r = np.rint(tri[i] * scale).astype(np.int64)
+        order = np.lexsort((r[..., 2], r[..., 1], r[..., 0]), axis=-1)
+        return np.take_along_axis(r, order[..., None], axis=1).reshape(len(i), 9)
+
     unique = np.zeros(len(tri), bool)
-    unique[first] = True
-    dropped += int((~unique).sum())
-    tri, n, area2, part = tri[unique], n[unique], area2[unique], part[unique]
+    unique[equal_rows(corners, len(tri))[1]] = True
+    if not unique.all():
+        dropped += int((~unique).sum())
+        tri, n, area2, part = tri[unique], n[unique], area2[unique], part[unique]
     if len(tri) == 0:
         raise NightbakeError(f"all {dropped} triangles are degenerate (zero area)", path)
     normals = n / area2[:, None]
@@ -186,13 +223,17 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     from scipy.sparse.csgraph import connected_components
 
     verts = tri.reshape(-1, 3)
-    _, vid = np.unique(np.round(verts, 5), axis=0, return_inverse=True)
-    vid = vid.reshape(-1, 3)
-    nt, nv = len(tri), int(vid.max()) + 1
-    rows = np.repeat(np.arange(nt), 3)
-    graph = coo_matrix((np.ones(3 * nt), (rows, nt + vid.ravel())), shape=(nt + nv, nt + nv))
+    vid = equal_rows(lambda i: np.rint(verts[i] * 1e5).astype(np.int64), len(verts))[0].reshape(-1, 3)
+    nv = int(vid.max()) + 1
+    # a triangle joins its corners: the graph of the vertices alone is half the size of triangles + vertices
+    edges = np.concatenate([vid[:, :2], vid[:, 1:]]).astype(np.int32)
+    graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
     _, label = connected_components(graph, directed=False)
-    _, part = np.unique(label[:nt], return_inverse=True)
+    # parts numbered by their first triangle
+    _, first, of_tri = np.unique(label[vid[:, 0]], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    part = rank[of_tri.ravel()]
     prints = [_footprint(tri[i], material[i]) for i in index_groups(part, part.max() + 1)]
     tree = shapely.STRtree(prints)
     a, b = tree.query(prints, predicate="dwithin", distance=TOUCH_M)

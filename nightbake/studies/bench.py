@@ -652,15 +652,13 @@ def big_city(folder: Path, n_lamps: int, seed: int = 11) -> Path:
 CITY_STAGES = ("preprocess", "bake L", "bake facades", "trace", "improve")
 
 
-def _city_stage(stage: str, n_lamps: int, folder: str) -> dict:
+def _city_stage(stage: str, folder: str) -> dict:
     """In a fresh process, one stage of the big city in ``folder`` (after the stages before it): its
     seconds and the process's peak memory — each stage's own, since nothing is left from the others."""
     from nightbake import pipeline
     from nightbake.config import load_scene
     from nightbake.progress import Reporter
 
-    if stage == "preprocess":
-        big_city(Path(folder) / "scene", n_lamps)
     ws = pipeline.Workspace(load_scene(Path(folder) / "scene" / "scene.toml"), Path(folder) / "out",
                             Reporter(quiet=True))
     out: dict = {}
@@ -698,9 +696,12 @@ def _city_stages(n_lamps: int, folder: str) -> dict:
     import multiprocessing
 
     rows: dict = {"seconds": {}, "peak_mb": {}}
-    for stage in CITY_STAGES:
+    for stage in ("generate",) + CITY_STAGES:  # the generator's memory is not preprocess's
         with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            r = pool.submit(_city_stage, stage, n_lamps, folder).result()
+            if stage == "generate":
+                pool.submit(big_city, Path(folder) / "scene", n_lamps).result()
+                continue
+            r = pool.submit(_city_stage, stage, folder).result()
         rows["seconds"][stage], rows["peak_mb"][stage] = r.pop("seconds"), r.pop("peak_mb")
         rows.update(r)
     rows.update(lamps=n_lamps, out=str(Path(folder) / "out"), scene=str(Path(folder) / "scene" / "scene.toml"))
