@@ -5,7 +5,7 @@ import math
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings
 from nightbake.core.lamps import load_lamps
-from nightbake.studies.bench import big_city
+from nightbake.studies.bench import big_city, machine_scaling
 
 
 def test_big_city_has_n_lamps_and_about_n_over_1_2_buildings(tmp_path):
@@ -41,3 +41,11 @@ def test_the_aerial_benchmark_times_every_size_against_numpy():
     assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024)]
     assert rows[0]["seconds"] > 0 and rows[0]["numpy_seconds_scaled"] > 0
     assert any("numpy (baseline)" in line for line in lines)
+
+
+def test_machine_scaling_times_one_process_then_two_at_once():
+    probes = machine_scaling(runs=2, work={"cpu": 300_000, "memory": 4})
+    assert set(probes) == {"cpu", "memory"}
+    for one, two in probes.values():
+        # two runs at once take about one run's time on 2 cores, two on 1: never less than one alone
+        assert 0 < one < 10 and 0.7 * one < two < 2.5 * one, (one, two)

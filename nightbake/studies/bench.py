@@ -733,6 +733,46 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int,
         return time.perf_counter() - t0
 
 
+PROBE_WORK = {"cpu": 20_000_000, "memory": 100}  # per probe run: loop iterations, passes over 64 MB (1–2 s)
+
+
+def _probe(kind: str, n: int) -> float:
+    """Seconds of work two processes share nothing of: a pure-Python integer loop ("cpu"), or passes
+    that read and write 64 MB arrays ("memory": the bandwidth both processes draw on)."""
+    t = time.perf_counter()
+    if kind == "cpu":
+        s = 0
+        for i in range(n):
+            s += i * i
+    else:
+        a, b = np.ones(1 << 23), np.empty(1 << 23)
+        for _ in range(n):
+            np.multiply(a, 1.0000001, out=b)
+            a, b = b, a
+    return time.perf_counter() - t
+
+
+def machine_scaling(runs: int = CLUSTER_RUNS, work: dict[str, int] = PROBE_WORK) -> dict[str, tuple[float, float]]:
+    """This machine's own speed-up of 2 processes over 1, per probe: (median seconds of one run alone,
+    median of two at once, one in each process), ``runs`` times each — the ceiling of any 2-worker
+    speed-up measured in the same hour is 2 × the first over the second."""
+    import concurrent.futures
+    import multiprocessing
+
+    out = {}
+    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(_probe, ["cpu", "cpu"], [1, 1]))  # both processes started
+        for kind, n in work.items():
+            one, two = [], []
+            for _ in range(runs):
+                one.append(pool.submit(_probe, kind, n).result())
+                t = time.perf_counter()
+                list(pool.map(_probe, [kind, kind], [n, n]))
+                two.append(time.perf_counter() - t)
+            out[kind] = (float(np.median(one)), float(np.median(two)))
+    return out
+
+
 def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: list[int] | None = None) -> list[dict]:
     """A generated city of N lamps and about N/1.2 buildings per size: seconds and peak memory per stage
     (each stage in a fresh process), the growth exponent of each in lamps, and the speed-up of tracing on
@@ -792,7 +832,12 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         say(f"trace of {len(r['cluster_sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of "
             f"{CLUSTER_RUNS} runs (range): {', '.join(parts)}; 2 one-core workers over 1: "
             f"{secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: {secs[1, 2] / secs[2, 1]:.2f}×")
-        rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}))
+        machine = machine_scaling(CLUSTER_RUNS, {k: max(1, n // 10) for k, n in PROBE_WORK.items()} if quick
+                                  else PROBE_WORK)
+        say("this machine's own speed-up of 2 processes over 1 on work that shares nothing, medians of "
+            f"{CLUSTER_RUNS} runs: " + ", ".join(f"{kind} {2 * one / two:.2f}× ({one:.2f} s alone, {two:.2f} s for "
+                                                  "two at once)" for kind, (one, two) in machine.items()))
+        rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}, machine=machine))
     return rows
 
 
