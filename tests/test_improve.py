@@ -11,6 +11,7 @@ import pytest
 from nightbake import pipeline
 from nightbake.stages.bake import aerial_map
 from nightbake.stages.compose import tone_map
+from nightbake.stages.improve import _box
 from nightbake.config import load_camera, load_scene
 from nightbake.core.imageio import read_exr, write_exr, write_png
 from nightbake.light.lighting import view_lighting
@@ -38,6 +39,15 @@ def total_flux(ws):
     g = ws.floor_grid(ws.scene.improve.texel_m)
     m = pipeline.run_measure(ws, (g.x0, g.y0, g.x1, g.y1), ws.scene.photons.floor_texel_m, "total")
     return m.summary()["flux_lm"], m
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+def test_box_is_the_mean_of_the_texels_each_coarse_texel_covers(factor):
+    image = np.random.default_rng(factor).random((8 * factor, 12 * factor)).astype(np.float32) ** 4 * 1e4
+    want = image.astype(np.float64).reshape(8, factor, 12, factor).mean(axis=(1, 3))
+    got = _box(image, factor)
+    assert got.dtype == np.float32 and got.shape == (8, 12)
+    assert np.allclose(got, want, rtol=4 * factor**2 * np.finfo(np.float32).eps, atol=0)
 
 
 def test_flux_is_kept_when_a_lamp_moves_between_cache_and_I(tmp_path):

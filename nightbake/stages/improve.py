@@ -2,8 +2,8 @@
 
 - A computed lamp's **share** of I (:class:`Share`): its floor photon map — whose slot
   is aligned with I's grid and whose texels divide I's by a power of two — box-averaged
-  down to I's texels (OpenImageIO's ImageBufAlgo.resize with a box filter: the exact mip
-  of the map), and its facade map at half the facade texel (mip level 1, averaged over
+  down to I's texels (each coarse texel the mean of the fine texels it covers: the exact
+  mip of the map), and its facade map at half the facade texel (mip level 1, averaged over
   chart texels only: box-resize of E·coverage divided by box-resize of the coverage, so
   illuminance stays right at chart edges and the flux is kept). Shares are kept per lamp
   (``improved/lamps/KEY.npz``) after the lamp leaves the cache.
@@ -38,15 +38,17 @@ FACADES_KEPT = 4096  # improved facade atlases a view keeps
 
 
 def _box(image: np.ndarray, factor: int) -> np.ndarray:
-    """(H, W) → (H/factor, W/factor) box average by OpenImageIO (an exact mip for integer factors)."""
-    import OpenImageIO as oiio
-
+    """(H, W) → (H/factor, W/factor) float32 box average, H and W multiples of ``factor``: the sum of
+    the factor² strided sub-images (a lamp's share makes several of these: OpenImageIO's resize took
+    40× as long on a 320² floor map)."""
+    image = np.asarray(image, np.float32)
     if factor == 1:
-        return image.astype(np.float32)
-    h, w = image.shape
-    buf = oiio.ImageBuf(np.ascontiguousarray(image, np.float32)[:, :, None])
-    out = oiio.ImageBufAlgo.resize(buf, "box", roi=oiio.ROI(0, w // factor, 0, h // factor, 0, 1, 0, 1))
-    return np.asarray(out.get_pixels(oiio.FLOAT))[:, :, 0]
+        return image.copy()
+    out = np.zeros((image.shape[0] // factor, image.shape[1] // factor), np.float32)
+    for i in range(factor):
+        for j in range(factor):
+            out += image[i::factor, j::factor]
+    return out * np.float32(1.0 / factor**2)
 
 
 def coarse_shape(atlases: AtlasSet, a: int) -> tuple[int, int]:
