@@ -227,7 +227,7 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     nv = int(vid.max()) + 1
     # a triangle joins its corners: the graph of the vertices alone is half the size of triangles + vertices
     edges = np.concatenate([vid[:, :2], vid[:, 1:]]).astype(np.int32)
-    graph = coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
+    graph = coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
     _, label = connected_components(graph, directed=False)
     # parts numbered by their first triangle
     _, first, of_tri = np.unique(label[vid[:, 0]], return_index=True, return_inverse=True)
