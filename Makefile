@@ -50,7 +50,8 @@ pictures: demo
 	$(BIN)/nightbake render-glb $(OUT)/export/city.glb --camera sample_city/cameras/aerial.json \
 	  --out $(OUT)/views/aerial-glb.png
 	for v in aerial aerial-glb street street-L crossing crossing-photons; do \
-	  $(BIN)/oiiotool $(OUT)/views/$$v.png --resize 960x540 --compression jpeg:88 -o sample_city/pictures/$$v.jpg; \
+	  $(BIN)/oiiotool --nosoftwareattrib $(OUT)/views/$$v.png --resize 960x540 --compression jpeg:88 \
+	    -o sample_city/pictures/$$v.jpg; \
 	done
 
 # the browser view's script, committed: three.js and nightbake/exports/web/viewer.js bundled (needs npm)
@@ -64,7 +65,7 @@ viewer: $(STAMP)
 neukolln: $(STAMP)
 	$(BIN)/nightbake import-osm ../shared/data/osm/neukolln.osm --out out/neukolln-scene
 	$(BIN)/nightbake run out/neukolln-scene --out out/neukolln
-	$(BIN)/oiiotool out/neukolln/views/aerial.png --resize 960x540 --compression jpeg:88 \
+	$(BIN)/oiiotool --nosoftwareattrib out/neukolln/views/aerial.png --resize 960x540 --compression jpeg:88 \
 	  -o sample_city/pictures/neukolln-aerial.jpg
 	$(BIN)/nightbake report out/neukolln-scene --out out/neukolln
 	cp out/neukolln/report/roads/108.png sample_city/pictures/neukolln-road.png
