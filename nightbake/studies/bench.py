@@ -453,13 +453,14 @@ def bench_compose(say: Callable[[str], None] = print, quick: bool = False) -> li
 
 # ----------------------------------------------------------------------------- cost growth
 
-def _measure(task: str, arg) -> tuple[float, float]:
-    """Run one growth point in a fresh process: (seconds of the work alone, peak memory MB)."""
-    import multiprocessing as mp
+def in_fresh_process(fn: Callable, *args):
+    """``fn(*args)`` in a fresh (spawned, not daemonic: it may start processes of its own) process, so
+    that its peak memory is its own."""
+    import concurrent.futures
+    import multiprocessing
 
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        return pool.apply(_growth_point, (task, arg))
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
 
 
 def _growth_point(task: str, arg) -> tuple[float, float]:
@@ -583,7 +584,7 @@ def bench_growth(say: Callable[[str], None] = print, quick: bool = False) -> lis
     say("|---|---|---|---|---|---|---|")
     for stage, task, axis, values, quick_values in GROWTH:
         sizes = quick_values if quick else values
-        points = [_measure(task, v) for v in sizes]
+        points = [in_fresh_process(_growth_point, task, v) for v in sizes]  # (seconds, peak MB)
         secs = np.array([p[0] for p in points])
         mem = np.array([p[-1] for p in points])
         xs = np.array([p[2] for p in points] if task == "trace_triangles" else sizes, np.float64)
@@ -692,16 +693,10 @@ def _city_stage(stage: str, folder: str) -> dict:
 
 def _city_stages(n_lamps: int, folder: str) -> dict:
     """Generate a big city and run each stage in a fresh process: seconds and peak memory per stage."""
-    import concurrent.futures
-    import multiprocessing
-
     rows: dict = {"seconds": {}, "peak_mb": {}}
-    for stage in ("generate",) + CITY_STAGES:  # the generator's memory is not preprocess's
-        with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            if stage == "generate":
-                pool.submit(big_city, Path(folder) / "scene", n_lamps).result()
-                continue
-            r = pool.submit(_city_stage, stage, folder).result()
+    in_fresh_process(big_city, Path(folder) / "scene", n_lamps)  # the generator's memory is not preprocess's
+    for stage in CITY_STAGES:
+        r = in_fresh_process(_city_stage, stage, folder)
         rows["seconds"][stage], rows["peak_mb"][stage] = r.pop("seconds"), r.pop("peak_mb")
         rows.update(r)
     rows.update(lamps=n_lamps, out=str(Path(folder) / "out"), scene=str(Path(folder) / "scene" / "scene.toml"))
