@@ -5,7 +5,7 @@ import math
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings
 from nightbake.core.lamps import load_lamps
-from nightbake.studies.bench import big_city, machine_scaling
+from nightbake.studies.bench import _compose_growth, big_city, machine_scaling
 
 
 def test_big_city_has_n_lamps_and_about_n_over_1_2_buildings(tmp_path):
@@ -49,3 +49,8 @@ def test_machine_scaling_times_one_process_then_two_at_once():
     for one, two in probes.values():
         # two runs at once take about one run's time on 2 cores, two on 1: never less than one alone
         assert 0 < one < 10 and 0.7 * one < two < 2.5 * one, (one, two)
+
+
+def test_the_compose_growth_point_renders_a_view_of_the_untraced_sample_city():
+    # a view of lamps no one traced shows L_remaining: the point bakes it before the clock starts
+    assert 0 < _compose_growth(57_600) < 60

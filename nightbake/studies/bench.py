@@ -555,6 +555,7 @@ def _compose_growth(pixels: int) -> float:
         ws = pipeline.Workspace(scene, Path(tmp) / "o", Reporter(quiet=True))
         pipeline.run_preprocess(ws)
         pipeline.run_bake(ws)
+        pipeline.run_improve(ws)  # L_remaining, which a view of untraced lamps shows
         cam = load_camera(scene.compose.cameras[0], scene.origin)
         w = int(round(math.sqrt(pixels * 16 / 9)))
         cam = replace(cam, width=w, height=max(1, pixels // w))
