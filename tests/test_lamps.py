@@ -63,3 +63,46 @@ def test_rng_keys_depend_on_id_not_row(tmp_path):
     b = load(tmp_path, "id,x,y,z,flux_lm\nB,0,0,8,1\nA,0,0,8,1\n")
     np.testing.assert_array_equal(a.rng_key[0], b.rng_key[1])
     assert not np.array_equal(a.rng_key[0], a.rng_key[1])
+
+
+def mixed_rows(n):
+    """n valid rows that use every optional column, several profiles and blank cells."""
+    rows = ["id,x,y,z,flux_lm,profile,azimuth_deg,tilt_deg,dimming"]
+    for i in range(n):
+        rows.append(f"L{i},{1000 + 3.25 * i},{-7.5 * i},{4 + i % 5},{1000 + 17 * i},"
+                    f"{['', 'cosine:2', 'isotropic', 'cosine:0.5'][i % 4]},{(37 * i) % 360 - 180},"
+                    f"{['', 5, -12.5][i % 3]},{['', 0.5, 1][i % 3]}")
+    return "\n".join(rows) + "\n\n"
+
+
+def test_a_chunk_read_by_columns_equals_the_rows_read_one_by_one(tmp_path, monkeypatch):
+    import nightbake.core.lamps as L
+
+    monkeypatch.setattr(L, "CHUNK_ROWS", 7)
+    fast = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
+    monkeypatch.setattr(L._LampTable, "_columns", lambda self, chunk: None)  # every chunk row by row
+    slow = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
+    assert fast.ids == slow.ids and len(fast) == 40
+    for name in ("position", "flux", "profile_index", "azimuth_deg", "tilt_deg"):
+        a, b = getattr(fast, name), getattr(slow, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    assert [p.name for p in fast.profiles] == [p.name for p in slow.profiles] == ["isotropic", "cosine:2", "cosine:0.5"]
+    assert fast.flux[1] == (1000 + 17) * 0.5 and fast.position[2].tolist() == [6.5, -15.0, 6.0]
+
+
+@pytest.mark.parametrize("line, column, value, message", [
+    (11, 0, "L2", "duplicate lamp id 'L2' (first on line 4)"),
+    (9, 3, "-3", "z = -3: a lamp must hang above the floor"),
+    (7, 5, "cosine:-2", "cosine:N needs"),
+])
+def test_a_bad_row_in_any_chunk_names_its_own_line(tmp_path, monkeypatch, line, column, value, message):
+    import nightbake.core.lamps as L
+
+    monkeypatch.setattr(L, "CHUNK_ROWS", 3)  # the bad rows lie in the third and fourth chunks
+    lines = mixed_rows(12).splitlines()
+    cells = lines[line - 1].split(",")
+    cells[column] = value
+    lines[line - 1] = ",".join(cells)
+    with pytest.raises(NightbakeError) as e:
+        load(tmp_path, "\n".join(lines) + "\n")
+    assert message in str(e.value) and e.value.line == line

@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
+import re
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -101,9 +102,12 @@ class Lamps:
         return Lamps((), np.zeros((0, 3)), z, np.zeros(0, np.int32), (), z, z)
 
 
+_LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+\Z")  # a line and its end: read lazily, not split up front
+
+
 def _csv_rows(text: str, path: Path):
     """(line, cells) of each CSV row; a malformed row (an unclosed quote) is an error naming its line."""
-    reader = csv.reader(text.splitlines(), strict=True)
+    reader = csv.reader((m.group() for m in _LINE.finditer(text)), strict=True)
     while True:
         try:
             cells = next(reader)
@@ -112,6 +116,9 @@ def _csv_rows(text: str, path: Path):
         except csv.Error as e:
             raise NightbakeError(f"malformed CSV: {e}", path, reader.line_num) from None
         yield reader.line_num, cells
+
+
+CHUNK_ROWS = 8192  # rows parsed at a time: the parse holds one chunk's cells, never the whole file's
 
 
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spectrum: str = NEUTRAL) -> Lamps:
@@ -130,28 +137,133 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
         raise NightbakeError(f"unknown column {unknown[0]!r} (known: {', '.join(REQUIRED + OPTIONAL)})", path, 1)
     if len(set(header)) != len(header):
         raise NightbakeError("duplicate column in header", path, 1)
-    col = {c: header.index(c) for c in header}
-
-    ids: list[str] = []
-    seen: dict[str, int] = {}
-    rows: list[tuple[float, ...]] = []
-    profile_of_row: list[int] = []
-    profiles: list[Profile] = []
-    profile_ids: dict[str, int] = {}
-    spectra: list[str] = []
-    spectrum_of: dict[str, str] = {}
+    table = _LampTable(path, header, default_profile, default_spectrum)
+    chunk: list[tuple[int, list[str]]] = []
     for line, cells in rows_of:
-        if not cells or all(not c.strip() for c in cells):
-            continue
-        if len(cells) != len(header):
-            raise NightbakeError(f"expected {len(header)} cells, found {len(cells)}", path, line)
-        get = {c: cells[i].strip() for c, i in col.items()}
+        if any(map(str.strip, cells)):
+            chunk.append((line, cells))
+        if len(chunk) == CHUNK_ROWS:
+            table.add(chunk)
+            chunk = []
+    table.add(chunk)
+    return table.lamps(origin)
+
+
+class _LampTable:
+    """The lamps read so far, a chunk of rows at a time. A chunk is parsed column by column; one with any
+    fault is parsed again row by row (:meth:`_row`, the reference), which raises at its first bad line."""
+
+    def __init__(self, path: Path, header: list[str], default_profile: str, default_spectrum: str):
+        self.path, self.width = path, len(header)
+        self.col = {c: header.index(c) for c in header}
+        self.default_profile, self.default_spectrum = default_profile, default_spectrum
+        self.ids: list[str] = []
+        self.seen: dict[str, int] = {}  # id → its line
+        self.values: list[np.ndarray] = []  # (k, 6) per chunk: x, y, z, flux × dimming, azimuth, tilt (world)
+        self.profile_rows: list[np.ndarray] = []  # (k,) int32 per chunk
+        self.profiles: list[Profile] = []
+        self.profile_ids: dict[str, int] = {}
+        self.spectra: list[str] = []
+        self.spectrum_of: dict[str, str] = {}
+
+    def add(self, chunk: list[tuple[int, list[str]]]) -> None:
+        if not chunk:
+            return
+        got = self._columns(chunk)
+        if got is None:
+            rows = [self._row(line, cells) for line, cells in chunk]
+            got = (np.array([r[0] for r in rows], np.float64).reshape(-1, 6), np.array([r[1] for r in rows], np.int32),
+                   [r[2] for r in rows], [r[3] for r in rows])
+        values, prof, ids, spectra = got
+        for line_and_cells, lamp_id in zip(chunk, ids):
+            self.seen[lamp_id] = line_and_cells[0]
+        self.ids += ids
+        self.spectra += spectra
+        self.values.append(values)
+        self.profile_rows.append(prof)
+
+    def lamps(self, origin: np.ndarray) -> Lamps:
+        if not self.ids:
+            return Lamps((), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int32), tuple(self.profiles),
+                         np.zeros(0), np.zeros(0))
+        a = np.concatenate(self.values)
+        position = a[:, :3].copy()
+        position[:, :2] -= np.asarray(origin, np.float64)[:2]
+        return Lamps(tuple(self.ids), position, a[:, 3].copy(), np.concatenate(self.profile_rows),
+                     tuple(self.profiles), a[:, 4].copy(), a[:, 5].copy(), tuple(self.spectra))
+
+    def _profile(self, spec: str, line: int) -> int:
+        if spec not in self.profile_ids:
+            self.profiles.append(resolve_profile(spec, self.path.parent, self.path, line))
+            self.profile_ids[spec] = len(self.profiles) - 1
+        return self.profile_ids[spec]
+
+    def _spectrum(self, sp: str, line: int) -> str:
+        if sp not in self.spectrum_of:
+            self.spectrum_of[sp] = check_spectrum(sp, self.path.parent, self.path, line)
+        return self.spectrum_of[sp]
+
+    def _columns(self, chunk: list[tuple[int, list[str]]]):
+        """(values (k, 6), profile indices (k,), ids, spectra) of a chunk every row of which is valid, else None."""
+        if any(len(cells) != self.width for _, cells in chunk):
+            return None
+        cols = list(zip(*(cells for _, cells in chunk)))
+        get = {c: [v.strip() for v in cols[i]] for c, i in self.col.items()}
+        ids = get["id"]
+        if not all(ids) or len(set(ids)) != len(ids) or any(i in self.seen for i in ids):
+            return None
+
+        def number(name: str, default: float | None = None) -> np.ndarray:
+            raw = get.get(name)
+            if raw is None:
+                return np.full(len(ids), default, np.float64)
+            return np.array([float(v) if v or default is None else default for v in raw], np.float64)
+        try:
+            x, y, z, tilt = number("x"), number("y"), number("z"), number("tilt_deg", 0.0)
+            azimuth, dimming = number("azimuth_deg", 0.0), number("dimming", 1.0)
+            lines = [line for line, _ in chunk]
+            prof = np.array([self._profile(s or self.default_profile, line)
+                             for s, line in zip(get.get("profile", [""] * len(ids)), lines)], np.int32)
+            spectra = [self._spectrum(s or self.default_spectrum, line)
+                       for s, line in zip(get.get("spectrum", [""] * len(ids)), lines)]
+        except (ValueError, NightbakeError):  # the row-by-row parse says which line, and what
+            return None
+        flux = np.empty(len(ids))
+        lumens = {}  # (profile, tilt) → the file's output at that tilt
+        for k, raw in enumerate(get["flux_lm"]):
+            if raw:
+                try:
+                    flux[k] = float(raw)
+                except ValueError:
+                    return None
+                continue
+            p = self.profiles[prof[k]]
+            file_lm = p.meta.get("integrated_lm") if p.kind == TABLE else None
+            if file_lm is None:
+                return None
+            key = (int(prof[k]), float(tilt[k]))
+            if key not in lumens:
+                lumens[key] = float(file_lm) * tilt_factor(p, tilt[k])
+            flux[k] = lumens[key]
+        values = np.stack([x, y, z, flux * dimming, azimuth, tilt], axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            ok = (np.isfinite(values).all(axis=1) & (np.abs(x) <= MAX_COORD_M) & (np.abs(y) <= MAX_COORD_M)
+                  & (Z_RANGE_M[0] <= z) & (z <= Z_RANGE_M[1]) & (np.abs(tilt) <= 90.0)
+                  & (np.abs(azimuth) <= 360.0) & (flux >= 0) & (dimming >= 0) & (flux * dimming <= MAX_FLUX_LM))
+        return (values, prof, ids, spectra) if ok.all() else None
+
+    def _row(self, line: int, cells: list[str]) -> tuple[tuple[float, ...], int, str, str]:
+        """One row, checked in full: (x, y, z, flux × dimming, azimuth, tilt), profile index, id, spectrum."""
+        path = self.path
+        if len(cells) != self.width:
+            raise NightbakeError(f"expected {self.width} cells, found {len(cells)}", path, line)
+        get = {c: cells[i].strip() for c, i in self.col.items()}
         lamp_id = get["id"]
         if not lamp_id:
             raise NightbakeError("empty lamp id", path, line)
-        if lamp_id in seen:
-            raise NightbakeError(f"duplicate lamp id {lamp_id!r} (first on line {seen[lamp_id]})", path, line)
-        seen[lamp_id] = line
+        if lamp_id in self.seen:
+            raise NightbakeError(f"duplicate lamp id {lamp_id!r} (first on line {self.seen[lamp_id]})", path, line)
+        self.seen[lamp_id] = line
 
         def number(name: str, default: float | None = None, lo: float = -math.inf, hi: float = math.inf) -> float:
             raw = get.get(name, "")
@@ -173,15 +285,9 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
             raise NightbakeError(f"z = {z:g}: a lamp must hang above the floor (z > 0)", path, line)
         if not Z_RANGE_M[0] <= z <= Z_RANGE_M[1]:
             raise NightbakeError(f"z = {z:g} m must lie in [{Z_RANGE_M[0]:g}, {Z_RANGE_M[1]:g}]", path, line)
-        spec = get.get("profile", "") or default_profile
-        if spec not in profile_ids:
-            profile_ids[spec] = len(profiles)
-            profiles.append(resolve_profile(spec, path.parent, path, line))
-        prof = profiles[profile_ids[spec]]
-        sp = get.get("spectrum", "") or default_spectrum
-        if sp not in spectrum_of:
-            spectrum_of[sp] = check_spectrum(sp, path.parent, path, line)
-        spectra.append(spectrum_of[sp])
+        k = self._profile(get.get("profile", "") or self.default_profile, line)
+        prof = self.profiles[k]
+        sp = self._spectrum(get.get("spectrum", "") or self.default_spectrum, line)
         tilt = number("tilt_deg", 0.0)
         if not -90.0 <= tilt <= 90.0:
             raise NightbakeError(f"tilt_deg = {tilt:g} must lie in [-90, 90]", path, line)
@@ -201,13 +307,4 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
         if not flux * dimming <= MAX_FLUX_LM:
             raise NightbakeError(f"flux_lm = {flux * dimming:g} lm is more than the {MAX_FLUX_LM:g} lm float32 maps can carry",
                                  path, line)
-        ids.append(lamp_id)
-        rows.append((x - origin[0], y - origin[1], z, flux * dimming, number("azimuth_deg", 0.0, -360.0, 360.0), tilt))
-        profile_of_row.append(profile_ids[spec])
-
-    if not ids:
-        return Lamps((), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int32), tuple(profiles),
-                     np.zeros(0), np.zeros(0))
-    a = np.array(rows, dtype=np.float64)
-    return Lamps(tuple(ids), a[:, :3].copy(), a[:, 3].copy(), np.array(profile_of_row, np.int32),
-                 tuple(profiles), a[:, 4].copy(), a[:, 5].copy(), tuple(spectra))
+        return (x, y, z, flux * dimming, number("azimuth_deg", 0.0, -360.0, 360.0), tilt), k, lamp_id, sp
