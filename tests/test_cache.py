@@ -7,6 +7,7 @@ import numpy as np
 from nightbake import pipeline
 from nightbake.config import load_scene
 from nightbake.core.imageio import read_exr
+from nightbake.store.manifest import SCHEMA, LampState, Manifest
 
 from conftest import write_scene
 
@@ -36,8 +37,9 @@ def test_lru_eviction_and_state(tmp_path):
     assert c["lru"] == [ws.light.keys[i] for i in ("L2", "L0", "L3")] and sorted(c["entries"]) == sorted(c["lru"])
     assert (c["hits"], c["misses"], c["evictions"], c["capacity"]) == (1, 4, 1, 3)
     states = manifest(tmp_path)["lamps"]
-    assert states["L1"]["state"] == "improved" and states["L3"]["state"] == "cached"
-    assert states["L4"] == {"state": "aerial", "key": None}
+    assert states["improved"]["L1"] == ws.light.keys["L1"] and states["cached"]["L3"] == ws.light.keys["L3"]
+    assert "L4" in states["aerial"] and len(states["aerial"]) + len(states["improved"]) + len(states["cached"]) == 5
+    assert ws.manifest.lamps["L4"].state == "aerial" and ws.manifest.lamps["L0"].state == "cached"
     slots = [rec["slot"] for rec in c["entries"].values()]
     assert len(set(slots)) == 3 and max(slots) < 3   # the freed slot was reused
 
@@ -103,3 +105,19 @@ def test_a_torn_page_drops_its_entries(tmp_path):
     again = pipeline.Workspace(load_scene(tmp_path / "s"), tmp_path / "out")
     assert again.light.ensure_traced(["L0", "L1"])["traced"] == 2
     np.testing.assert_array_equal(again.light.floor_map("L1")[0], ws.light.floor_map("L1")[0])
+
+
+def test_a_folder_of_schema_2_keeps_its_lamp_states_and_is_rewritten_in_the_present_schema(tmp_path):
+    ws = ws_for(tmp_path, capacity=1)
+    ws.light.ensure_traced(["L0", "L1"])  # L0 improved, L1 cached, the others aerial
+    path = tmp_path / "out" / "manifest.json"
+    now = json.loads(path.read_text())
+    per_lamp = {i: {"state": "aerial", "key": None} for i in now["lamps"]["aerial"]}
+    per_lamp.update({i: {"state": st, "key": k} for st in ("improved", "cached") for i, k in now["lamps"][st].items()})
+    assert sorted(per_lamp) == [f"L{i}" for i in range(5)] and per_lamp["L0"]["state"] == "improved"
+    path.write_text(json.dumps({**now, "schema": "nightbake-manifest/2", "lamps": per_lamp}))
+    m = Manifest(tmp_path / "out")
+    assert [m.lamps[i] for i in per_lamp] == [LampState(v["state"], v["key"]) for v in per_lamp.values()]
+    m.save()
+    again = json.loads(path.read_text())
+    assert again["schema"] == SCHEMA and again["lamps"] == now["lamps"]

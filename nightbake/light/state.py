@@ -25,7 +25,7 @@ from nightbake.light.cache import PhotonCache
 from nightbake.stages.improve import FACADE_LEVEL, ImprovedMaps, Share, coarse_shape
 from nightbake.stages.trace import PhotonTracer, TraceSettings
 from nightbake.store import keys as K
-from nightbake.store.manifest import ImprovedEntry, LampState
+from nightbake.store.manifest import ImprovedEntry, LampStates
 from nightbake.store.pages import page_key
 from nightbake.store.tiles import TiledMap, TileId, Tiling
 
@@ -316,9 +316,7 @@ class LightState:
         pages = K.digest([[k, s] for k, s in scales])
         self.cache.flush(self.cache.facade_parts(scales) if self.cache.record.facade_key != pages else None)
         self.cache.record.facade_key = pages
-        in_cache = set(cached)
-        m.lamps = {i: LampState("cached" if i in in_cache else "improved" if i in computed else "aerial", computed.get(i))
-                   for i in lamps.ids}
+        m.lamps = LampStates.of(lamps.ids, computed, set(cached))
         m.photons = {i: {**self.record.entries[k].stats, "flux_lm": float(lamps.flux[lamps.index_of(i)]),
                          "computed_with_lm": self.record.entries[k].flux_lm} for i, k in computed.items()}
         m.save()

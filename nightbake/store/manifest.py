@@ -6,7 +6,7 @@ the scene, with size, mtime and sha256), ``products`` (each product's validity k
 see :mod:`nightbake.store.keys`), ``stages`` (per stage: status, seconds, what it
 did), ``outputs`` (every file with sha256, shape, channels, units, world↔texel
 transform), ``aerial`` (the lamps each aerial map holds), ``cache`` (the photon
-cache's entries and LRU order), ``improved`` (the lamps in I), ``lamps`` (per-lamp
+cache's entries and LRU order), ``improved`` (the lamps in I), ``lamps`` (each lamp's
 state), ``photons`` (per-lamp statistics) and ``views``.
 
 Each section is a small typed record; the manifest is rewritten atomically after
@@ -28,7 +28,7 @@ from typing import Any
 from nightbake.core.imageio import atomic_path
 from nightbake.errors import NightbakeError
 
-SCHEMA = "nightbake-manifest/2"
+SCHEMA = "nightbake-manifest/3"
 
 
 def sha256_file(path: Path) -> str:
@@ -211,6 +211,53 @@ class LampState(Record):
 
 
 @dataclass
+class LampStates(Record):
+    """Every lamp's state, stored by state: the ids of the ``aerial`` lamps (in lamp order) and, for the
+    ``improved`` and ``cached`` ones, their keys — a city's 100,000 lamps are a list of ids, not 100,000
+    records. Reads as a mapping id → :class:`LampState`."""
+
+    aerial: list[str] = field(default_factory=list)
+    improved: dict[str, str] = field(default_factory=dict)
+    cached: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, ids, computed: dict[str, str], cached: set[str]) -> LampStates:
+        """The states of lamps ``ids``: cached (in ``cached``), else improved (in ``computed``: their keys),
+        else aerial."""
+        return cls([i for i in ids if i not in computed], {i: k for i, k in computed.items() if i not in cached},
+                   {i: k for i, k in computed.items() if i in cached})
+
+    @classmethod
+    def from_json(cls, data: dict) -> LampStates:
+        if set(data) <= {"aerial", "improved", "cached"}:
+            return cls(list(data.get("aerial", [])), dict(data.get("improved", {})), dict(data.get("cached", {})))
+        # nightbake-manifest/2 kept a record per lamp
+        out = cls()
+        for i, v in data.items():
+            if v["state"] == "aerial":
+                out.aerial.append(i)
+            else:
+                getattr(out, v["state"])[i] = v["key"]
+        return out
+
+    def __getitem__(self, lamp_id: str) -> LampState:
+        for state in ("cached", "improved"):
+            key = getattr(self, state).get(lamp_id)
+            if key is not None:
+                return LampState(state, key)
+        if lamp_id in self.aerial:
+            return LampState("aerial")
+        raise KeyError(lamp_id)
+
+    def __len__(self) -> int:
+        return len(self.aerial) + len(self.improved) + len(self.cached)
+
+    def values(self) -> list[LampState]:
+        return [LampState("aerial")] * len(self.aerial) + [LampState(st, k) for st in ("improved", "cached")
+                                                           for k in getattr(self, st).values()]
+
+
+@dataclass
 class ViewRecord(Record):
     camera: str
     close: bool
@@ -219,7 +266,8 @@ class ViewRecord(Record):
 
 
 SECTIONS: dict[str, type] = {"inputs": InputRecord, "outputs": OutputRecord, "stages": StageRecord,
-                             "aerial": AerialRecord, "lamps": LampState, "views": ViewRecord}
+                             "aerial": AerialRecord, "views": ViewRecord}
+READABLE = ("nightbake-manifest/2", SCHEMA)  # /2 differs only in its lamp states (LampStates.from_json)
 
 
 class Manifest:
@@ -235,7 +283,7 @@ class Manifest:
             except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise NightbakeError(f"corrupt manifest ({e}); delete the output folder to start over",
                                      self.path, getattr(e, "lineno", None)) from None
-            if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+            if not isinstance(data, dict) or data.get("schema") not in READABLE:
                 got = data.get("schema") if isinstance(data, dict) else None
                 raise NightbakeError(f"manifest schema {got!r} is not {SCHEMA!r} (another nightbake version "
                                      "made this folder); use a fresh output folder", self.path)
@@ -248,7 +296,7 @@ class Manifest:
             self.outputs: dict[str, OutputRecord] = self._section(data, "outputs")
             self.stages: dict[str, StageRecord] = self._section(data, "stages")
             self.aerial: dict[str, AerialRecord] = self._section(data, "aerial")
-            self.lamps: dict[str, LampState] = self._section(data, "lamps")
+            self.lamps = LampStates.from_json(data.get("lamps") or {})
             self.views: dict[str, ViewRecord] = self._section(data, "views")
             self.cache: CacheRecord | None = CacheRecord.from_json(data["cache"]) if data.get("cache") else None
             self.improved = ImprovedRecord.from_json(data.get("improved") or {})
