@@ -20,6 +20,7 @@ import numpy as np
 
 from nightbake.config import Scene
 from nightbake.core.atlas import AtlasMaps
+from nightbake.core.budget import release_freed_memory
 from nightbake.core.geometry import GLASS
 from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
 from nightbake.core.lamps import Lamps, load_lamps
@@ -449,6 +450,7 @@ class Workspace:
             else:
                 path.unlink(missing_ok=True)
                 new[part] = [key, None]
+            release_freed_memory()
             if progress:
                 progress(done)
         for part in set(stale) - set(new):

@@ -9,6 +9,8 @@ or a crash in a library.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 import os
 from pathlib import Path
@@ -85,3 +87,20 @@ def require_disk(count: float, what: str, cause: str, bytes_each: float, folder:
 def grid_texels(width_m: float, height_m: float, texel_m: float) -> float:
     """Texels of a grid covering width × height metres (float: never overflows)."""
     return (math.ceil(width_m / texel_m) + 1.0) * (math.ceil(height_m / texel_m) + 1.0)
+
+
+@functools.cache
+def _malloc_trim():
+    try:
+        return ctypes.CDLL(None).malloc_trim  # glibc's
+    except (OSError, AttributeError):  # another C library: its own policy
+        return None
+
+
+def release_freed_memory() -> None:
+    """Give the pages the C heap holds free back to the system. The arrays of one tile or page are freed
+    into the heap, whose resident size would otherwise stay at its high-water mark, and that mark
+    creeps up with the number of tiles and pages a stage writes."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
