@@ -228,10 +228,8 @@ class LampStates(Record):
                    {i: k for i, k in computed.items() if i in cached})
 
     @classmethod
-    def from_json(cls, data: dict) -> LampStates:
-        if set(data) <= {"aerial", "improved", "cached"}:
-            return cls(list(data.get("aerial", [])), dict(data.get("improved", {})), dict(data.get("cached", {})))
-        # nightbake-manifest/2 kept a record per lamp
+    def from_records(cls, data: dict) -> LampStates:
+        """The states as nightbake-manifest/2 kept them: a record per lamp."""
         out = cls()
         for i, v in data.items():
             if v["state"] == "aerial":
@@ -267,7 +265,7 @@ class ViewRecord(Record):
 
 SECTIONS: dict[str, type] = {"inputs": InputRecord, "outputs": OutputRecord, "stages": StageRecord,
                              "aerial": AerialRecord, "views": ViewRecord}
-READABLE = ("nightbake-manifest/2", SCHEMA)  # /2 differs only in its lamp states (LampStates.from_json)
+READABLE = ("nightbake-manifest/2", SCHEMA)  # /2 differs only in its lamp states (LampStates.from_records)
 
 
 class Manifest:
@@ -296,7 +294,9 @@ class Manifest:
             self.outputs: dict[str, OutputRecord] = self._section(data, "outputs")
             self.stages: dict[str, StageRecord] = self._section(data, "stages")
             self.aerial: dict[str, AerialRecord] = self._section(data, "aerial")
-            self.lamps = LampStates.from_json(data.get("lamps") or {})
+            lamps = data.get("lamps") or {}
+            self.lamps = (LampStates.from_records(lamps) if data.get("schema") == "nightbake-manifest/2"
+                          else LampStates.from_json(lamps))
             self.views: dict[str, ViewRecord] = self._section(data, "views")
             self.cache: CacheRecord | None = CacheRecord.from_json(data["cache"]) if data.get("cache") else None
             self.improved = ImprovedRecord.from_json(data.get("improved") or {})
