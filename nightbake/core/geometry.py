@@ -8,6 +8,7 @@ the block's footprint). Roofs go with the exterior facades; undersides
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -92,10 +93,12 @@ def equal_rows(rows: Callable[[np.ndarray], np.ndarray], n: int) -> tuple[np.nda
     label's first: np.unique over the rows themselves would hold several copies of all of them (a city
     has 10⁶ triangles). A hash collision falls back to that.
     """
-    chunks = [np.arange(s, min(n, s + ROWS_AT_ONCE)) for s in range(0, n, ROWS_AT_ONCE)]
-    h = np.concatenate([_row_hash(rows(c)) for c in chunks] + [np.zeros(0, np.uint64)])
+    def chunks():  # made as asked: the index arrays of all chunks would be 8 bytes a row more at the peak
+        return (np.arange(s, min(n, s + ROWS_AT_ONCE)) for s in range(0, n, ROWS_AT_ONCE))
+    h = np.concatenate([_row_hash(rows(c)) for c in chunks()] + [np.zeros(0, np.uint64)])
     _, first, label = np.unique(h, return_index=True, return_inverse=True)
-    if all(np.array_equal(rows(c), rows(first[label[c]])) for c in chunks):
+    del h
+    if all(np.array_equal(rows(c), rows(first[label[c]])) for c in chunks()):
         return label.ravel(), first
     _, first, label = np.unique(rows(np.arange(n)), axis=0, return_index=True, return_inverse=True)
     return label.ravel(), first
@@ -158,6 +161,8 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
     if not tris:  # trimesh reads many files it does not understand as nothing at all
         raise NightbakeError("no triangles in the file: not a mesh trimesh can read (leave out [buildings] "
                              "for an empty floor)", path)
+    del scene, geom
+    gc.collect()  # a trimesh scene is a web of cycles: its arrays (60 MB for a city's PLY) would outlive it
     return (tris[0] if len(tris) == 1 else np.concatenate(tris)), names, np.concatenate(part), glass
 
 
