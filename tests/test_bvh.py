@@ -40,6 +40,17 @@ def test_structure_invariants():
         assert np.all(t.min(axis=(0, 1)) >= tree.lo[k]) and np.all(t.max(axis=(0, 1)) <= tree.hi[k])
 
 
+def test_the_split_weighed_a_few_nodes_at_a_time_gives_the_same_tree(monkeypatch):
+    tri = random_soup(5000, seed=3).astype(np.float32)
+    whole = bvh.build(tri)
+    monkeypatch.setattr(bvh, "NODES_AT_ONCE", 3)  # every level of more than 3 inner nodes in several parts
+    parts = bvh.build(tri)
+    for name in ("lo", "hi", "child", "count", "order"):
+        a, b = getattr(whole, name), getattr(parts, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    assert whole.depth == parts.depth > 8
+
+
 def test_reference_traversal_equals_brute_force():
     tri = random_soup(1500)
     tree = bvh.build(tri)

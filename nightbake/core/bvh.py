@@ -19,6 +19,7 @@ from nightbake.device.contract import BVH_DEPTH, LEAF_BITS
 LEAF_SIZE = 4     # at most 2^LEAF_BITS - 1
 SAH_BINS = 16     # centroid slabs the surface area heuristic weighs per node
 FAR = 1e30        # where empty 4-wide slots put their (point) boxes
+NODES_AT_ONCE = 4096  # nodes whose slabs are weighed at once: (nodes, bins, 3) arrays stay small
 
 
 @dataclass(frozen=True)
@@ -121,16 +122,18 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
         raise ValueError(f"leaf_size {leaf_size}: a leaf holds 1 to {(1 << LEAF_BITS) - 1} triangles")
     tri = np.asarray(triangles)  # not copied to float64: min and max are exact, the mean sums in float64
     n = len(tri)
-    # the triangles of the current level's inner nodes, node after node: bounds (float32, rounded
-    # outward, so every box built from them holds its triangles), centroid, index (int32 bits)
-    work = np.empty((n, 10), np.float32)
-    work[:, 0:3] = np.nextafter(tri.min(axis=1).astype(np.float32), np.float32(-np.inf))
-    work[:, 3:6] = np.nextafter(tri.max(axis=1).astype(np.float32), np.float32(np.inf))
-    work[:, 6:9] = tri.mean(axis=1, dtype=np.float64)
-    work[:, 9] = np.arange(n, dtype=np.int32).view(np.float32)
-    done = np.empty_like(work)  # the records in their final BVH slots
-    child = np.zeros(max(2 * n - 1, 1), np.int64)
-    count = np.zeros(max(2 * n - 1, 1), np.int64)
+    # each triangle's bounds (float32, rounded outward, so every box built from them holds its
+    # triangles) and centroid; they stay in place: a level moves the 4-byte indices ``idx`` of its
+    # inner nodes' triangles, node after node, not the records (a city has 10⁶ triangles)
+    rec = np.empty((n, 9), np.float32)
+    rec[:, 0:3] = np.nextafter(tri.min(axis=1).astype(np.float32), np.float32(-np.inf))
+    rec[:, 3:6] = np.nextafter(tri.max(axis=1).astype(np.float32), np.float32(np.inf))
+    rec[:, 6:9] = tri.mean(axis=1, dtype=np.float64)
+    idx = np.arange(n, dtype=np.int32)
+    order = np.empty(n, np.int32)  # BVH triangle slot → triangle
+    child = np.zeros(max(2 * n - 1, 1), np.int32)
+    count = np.zeros(max(2 * n - 1, 1), np.int32)
+    key_type = np.int32 if n * bins < 2**31 else np.int64
     # nodes of the current level: first slot, size, node index
     lv_start, lv_size, lv_node = np.array([0]), np.array([n]), np.array([0])
     levels = [0]  # first node of each level: breadth first, a level's nodes are contiguous
@@ -138,50 +141,45 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     while len(lv_start):
         leaf = lv_size <= leaf_size
         child[lv_node[leaf]], count[lv_node[leaf]] = lv_start[leaf], lv_size[leaf]
-        row0 = np.concatenate([[0], np.cumsum(lv_size)[:-1]])  # each node's first row in ``work``
-        if leaf.any():  # leaves leave the work array for their final slots
+        row0 = np.concatenate([[0], np.cumsum(lv_size)[:-1]])  # each node's first row in ``idx``
+        if leaf.any():  # leaves leave the level for their final slots
             rows = np.repeat(row0[leaf], lv_size[leaf]) + _ranks(lv_size[leaf])
-            done[np.repeat(lv_start[leaf], lv_size[leaf]) + _ranks(lv_size[leaf])] = work[rows]
-            keep = np.repeat(~leaf, lv_size)
-            work = work[keep]
+            order[np.repeat(lv_start[leaf], lv_size[leaf]) + _ranks(lv_size[leaf])] = idx[rows]
+            idx = idx[np.repeat(~leaf, lv_size)]
         inner = ~leaf
         if not inner.any():
             break
         s, m, node = lv_start[inner], lv_size[inner], lv_node[inner]
         k = len(m)
         first = np.concatenate([[0], np.cumsum(m)[:-1]])
-        seg = np.repeat(np.arange(k), m)
-        c = work[:, 6:9]
-        cmin = np.minimum.reduceat(c, first, axis=0)
-        ext = np.maximum.reduceat(c, first, axis=0) - cmin
+        seg = np.repeat(np.arange(k, dtype=np.int32), m)
+        cmin, ext = np.empty((k, 3), np.float32), np.empty((k, 3), np.float32)
+        for j in range(3):  # the centroids' box of each node, an axis at a time
+            cj = rec[idx, 6 + j]
+            cmin[:, j] = np.minimum.reduceat(cj, first)
+            ext[:, j] = np.maximum.reduceat(cj, first) - cmin[:, j]
         axis = np.argmax(ext, axis=1)
         span = ext[np.arange(k), axis]
-        ca = np.take_along_axis(c, axis[seg, None], axis=1)[:, 0]
+        ca = rec[idx, 6 + axis[seg]]
         with np.errstate(invalid="ignore", divide="ignore"):
-            b = np.where(span[seg] > 0, (ca - cmin[seg, axis[seg]]) / span[seg] * np.float32(bins), 0.0)
+            b = np.where(span[seg] > 0, (ca - cmin[np.arange(k), axis][seg]) / span[seg] * np.float32(bins), 0.0)
+        del ca
         b = np.clip(b.astype(np.int64), 0, bins - 1)
         # sort each node's triangles by slab: the slabs' counts and bounds, and any split, follow
-        key = seg * bins + b
+        key = seg.astype(key_type) * bins + b.astype(key_type)
+        del seg, b
         perm = np.argsort(key, kind="stable")
-        work, key = work[perm], key[perm]
+        idx, key = idx[perm], key[perm]
+        del perm
         heads = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-        cnt = np.zeros(k * bins, np.int64)
-        blo = np.full((k * bins, 3), np.inf, np.float32)
-        bhi = np.full((k * bins, 3), -np.inf, np.float32)
-        cnt[key[heads]] = np.diff(np.append(heads, len(key)))
-        blo[key[heads]] = np.minimum.reduceat(work[:, 0:3], heads, axis=0)
-        bhi[key[heads]] = np.maximum.reduceat(work[:, 3:6], heads, axis=0)
-        cnt, blo, bhi = cnt.reshape(k, bins), blo.reshape(k, bins, 3), bhi.reshape(k, bins, 3)
-        # split after slab j (j = 0 … bins-2): left = slabs ≤ j
-        l_lo, l_hi = np.minimum.accumulate(blo, axis=1), np.maximum.accumulate(bhi, axis=1)
-        r_lo = np.minimum.accumulate(blo[:, ::-1], axis=1)[:, ::-1]
-        r_hi = np.maximum.accumulate(bhi[:, ::-1], axis=1)[:, ::-1]
-        n_l = np.cumsum(cnt, axis=1)[:, :-1]
-        cost = _surface(l_lo[:, :-1], l_hi[:, :-1]) * n_l + _surface(r_lo[:, 1:], r_hi[:, 1:]) * (m[:, None] - n_l)
-        cost = np.where((n_l > 0) & (n_l < m[:, None]), cost, np.inf)
-        split = np.argmin(cost, axis=1)
-        # nodes that binning cannot split (all centroids in one slab) are cut in the middle
-        n_left = np.where(np.isfinite(cost[np.arange(k), split]), n_l[np.arange(k), split], m // 2)
+        n_left = np.empty(k, np.int64)
+        cut = np.searchsorted(key[heads], np.arange(0, k + NODES_AT_ONCE, NODES_AT_ONCE).clip(max=k) * bins)
+        for c0, (h0, h1) in enumerate(zip(cut[:-1], cut[1:])):  # the nodes' slabs, some nodes at a time
+            nodes = slice(c0 * NODES_AT_ONCE, min(k, (c0 + 1) * NODES_AT_ONCE))
+            t0, t1 = int(heads[h0]), int(heads[h1]) if h1 < len(heads) else len(key)
+            n_left[nodes] = _split(rec[idx[t0:t1]], key[heads[h0:h1]] - nodes.start * bins, heads[h0:h1] - t0,
+                                   m[nodes], bins)
+        del key
         kids = total + 2 * np.arange(k)
         child[node] = kids
         levels.append(total)
@@ -190,13 +188,36 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
         lv_size = np.stack([n_left, m - n_left], axis=1).ravel()
         lv_node = np.stack([kids, kids + 1], axis=1).ravel()
 
-    child_all = child[:total].astype(np.int32)
-    count_all = count[:total].astype(np.int32)
-    lo, hi = _node_bounds(child_all, count_all, done[:, 0:3], done[:, 3:6], levels + [total])
+    child_all, count_all = child[:total].copy(), count[:total].copy()
+    del child, count
+    lo, hi = _node_bounds(child_all, count_all, rec[order, 0:3], rec[order, 3:6], levels + [total])
     if len(levels) > BVH_DEPTH:
         raise RuntimeError(f"BVH depth {len(levels)} exceeds the kernel stack ({BVH_DEPTH})")
-    return BVH(lo, hi, child_all, count_all, np.ascontiguousarray(done[:, 9]).view(np.int32).copy(),
-               depth=len(levels))
+    return BVH(lo, hi, child_all, count_all, order, depth=len(levels))
+
+
+def _split(rec: np.ndarray, key: np.ndarray, heads: np.ndarray, m: np.ndarray, bins: int) -> np.ndarray:
+    """Where k nodes split by the surface area heuristic: their triangles' records (t, 9) sorted by node
+    and slab, the (node, slab) key and first record of each occupied slab, the nodes' sizes (k,).
+    Returns the triangles (k,) left of each split."""
+    k = len(m)
+    cnt = np.zeros(k * bins, np.int64)
+    blo = np.full((k * bins, 3), np.inf, np.float32)
+    bhi = np.full((k * bins, 3), -np.inf, np.float32)
+    cnt[key] = np.diff(np.append(heads, len(rec)))
+    blo[key] = np.minimum.reduceat(rec[:, 0:3], heads, axis=0)
+    bhi[key] = np.maximum.reduceat(rec[:, 3:6], heads, axis=0)
+    cnt, blo, bhi = cnt.reshape(k, bins), blo.reshape(k, bins, 3), bhi.reshape(k, bins, 3)
+    # split after slab j (j = 0 … bins-2): left = slabs ≤ j
+    l_lo, l_hi = np.minimum.accumulate(blo, axis=1), np.maximum.accumulate(bhi, axis=1)
+    r_lo = np.minimum.accumulate(blo[:, ::-1], axis=1)[:, ::-1]
+    r_hi = np.maximum.accumulate(bhi[:, ::-1], axis=1)[:, ::-1]
+    n_l = np.cumsum(cnt, axis=1)[:, :-1]
+    cost = _surface(l_lo[:, :-1], l_hi[:, :-1]) * n_l + _surface(r_lo[:, 1:], r_hi[:, 1:]) * (m[:, None] - n_l)
+    cost = np.where((n_l > 0) & (n_l < m[:, None]), cost, np.inf)
+    split = np.argmin(cost, axis=1)
+    # nodes that binning cannot split (all centroids in one slab) are cut in the middle
+    return np.where(np.isfinite(cost[np.arange(k), split]), n_l[np.arange(k), split], m // 2)
 
 
 def _ranks(sizes: np.ndarray) -> np.ndarray:
