@@ -535,15 +535,11 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
         sides.append(side)
         widths.append(width)
         heights.append(height)
+    del meshes, jobs  # every block's welded mesh: not needed while the texels are rasterised
     widths_a = np.array(widths, np.int32)
     heights_a = np.array(heights, np.int32)
     offset = np.concatenate([[0], np.cumsum(widths_a.astype(np.int64) * heights_a)]).astype(np.int64)
-    world_area = 0.5 * np.linalg.norm(np.cross(b.triangles[:, 1] - b.triangles[:, 0],
-                                               b.triangles[:, 2] - b.triangles[:, 0]), axis=1)
-    e1, e2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    texel_area = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
-                          texel_m**2).astype(np.float32)
+    texel_area = _texel_area(b.triangles, tri_uv, texel_m)
     writer, extent = _TexelWriter(scratch, int(offset[-1])), _ChartExtent(chart_base)
     t_start, tri_order = triangles_by_atlas(tri_atlas, len(widths_a))
     runs = atlas_runs(offset, CHUNK_TEXELS)
@@ -558,6 +554,16 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
                     tri_atlas, tri_uv, tri_chart, texel_area, rect, box, writer.arrays())
 
 
+def _texel_area(triangles: np.ndarray, tri_uv: np.ndarray, texel_m: float) -> np.ndarray:
+    """(n,) float32 m² of surface per texel of each triangle (texel_m² where its UV triangle is degenerate)."""
+    world_area = 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0],
+                                               triangles[:, 2] - triangles[:, 0]), axis=1)
+    e1, e2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
+    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
+                    texel_m**2).astype(np.float32)
+
+
 class _ChartExtent:
     """The texel rectangle of every chart, grown run by run of its texels."""
 
@@ -568,16 +574,19 @@ class _ChartExtent:
         self.y1 = np.full(n_charts, -1)
 
     def add(self, chart: np.ndarray, t0: int, offset: np.ndarray, width: np.ndarray) -> None:
-        """Charts (k,) of the texels t0 … t0 + k of the flat array."""
-        texels = t0 + np.flatnonzero(chart >= 0)
-        c = chart[texels - t0]
-        a = np.searchsorted(offset, texels, side="right") - 1
-        local = texels - offset[a]
-        x, y = local % width[a], local // width[a]
-        np.minimum.at(self.x0, c, x)
-        np.minimum.at(self.y0, c, y)
-        np.maximum.at(self.x1, c, x)
-        np.maximum.at(self.y1, c, y)
+        """Charts (k,) of the texels t0 … t0 + k of the flat array, a sixteenth of a step at a time (each
+        texel takes some 60 bytes of temporaries)."""
+        for s in range(0, len(chart), CHUNK_TEXELS // 16):
+            part = chart[s:s + CHUNK_TEXELS // 16]
+            texels = t0 + s + np.flatnonzero(part >= 0)
+            c = part[texels - t0 - s]
+            a = np.searchsorted(offset, texels, side="right") - 1
+            local = texels - offset[a]
+            x, y = local % width[a], local // width[a]
+            np.minimum.at(self.x0, c, x)
+            np.minimum.at(self.y0, c, y)
+            np.maximum.at(self.x1, c, x)
+            np.maximum.at(self.y1, c, y)
 
 
 def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tri_uv: np.ndarray,
