@@ -1,9 +1,9 @@
 """Bounding volume hierarchy over the building triangles, built with vectorised numpy.
 
-The build sorts triangle centroids along a 63-bit Morton curve and splits
-every node at the highest differing bit of its codes (a linear BVH). Each
-level of the tree is one vectorised step, so a million triangles build in a
-couple of seconds. The kernels traverse a 4-wide collapse of it (:func:`widen`, see
+The build is top down and breadth first: each node's triangles are binned by
+centroid and split where the surface area heuristic says (:func:`build`). Each
+level of the tree is one vectorised step over 4-byte triangle indices, so a
+million triangles build in a few seconds and some 120 bytes each. The kernels traverse a 4-wide collapse of it (:func:`widen`, see
 ``kernels/nightbake.h``): one node visit tests four boxes at once, the shape
 incoherent photon rays on a CPU like best. Compose and the tracer share it.
 """
