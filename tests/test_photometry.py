@@ -74,3 +74,11 @@ def test_generated_street_ies_round_trips(tmp_path):
     t = math.radians(60)
     assert p.intensity(t, math.radians(90)) > 1.5 * p.intensity(t, math.radians(270))
     assert p.intensity(math.radians(95), 0.0) == 0.0
+
+
+@pytest.mark.parametrize("second_deg", [2.2250738585e-313, 1e-3])  # a denormal step, a step too fine
+def test_angles_too_close_for_the_kernel_tables_are_refused(second_deg):
+    theta = [0.0, second_deg, 90.0, 135.0, 180.0]
+    with pytest.raises(ValueError, match="too close for the kernel tables"):
+        from_table("close.ies", theta, [0.0, 360.0], np.full((5, 2), 100.0))
+    from_table("fine.ies", [0.0, 0.01, 90.0, 135.0, 180.0], [0.0, 360.0], np.full((5, 2), 100.0))

@@ -316,7 +316,9 @@ def _interval_lut(a: np.ndarray) -> tuple[np.ndarray, float]:
     """Uniform bins over [0, a[-1]], none wider than the narrowest interval → the interval
     holding each bin's start (the kernel then needs one comparison to finish the search)."""
     step = float(np.diff(a).min())
-    n = int(math.ceil(a[-1] / step)) + 1
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        bins = a[-1] / step
+    n = int(math.ceil(bins)) + 1 if bins < LUT_MAX else LUT_MAX + 1  # bins is inf for a denormal step
     if n > LUT_MAX:
         raise ValueError(f"angles {math.degrees(step):.2g}° apart are too close for the kernel tables")
     starts = np.arange(n) * step
