@@ -81,6 +81,7 @@ def test_a_chunk_read_by_columns_equals_the_rows_read_one_by_one(tmp_path, monke
     monkeypatch.setattr(L, "CHUNK_ROWS", 7)
     fast = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
     monkeypatch.setattr(L._LampTable, "_columns", lambda self, chunk: None)  # every chunk row by row
+    monkeypatch.setattr(L, "_LAST", {})  # not the parse just made
     slow = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
     assert fast.ids == slow.ids and len(fast) == 40
     for name in ("position", "flux", "profile_index", "azimuth_deg", "tilt_deg"):
@@ -106,3 +107,23 @@ def test_a_bad_row_in_any_chunk_names_its_own_line(tmp_path, monkeypatch, line, 
     with pytest.raises(NightbakeError) as e:
         load(tmp_path, "\n".join(lines) + "\n")
     assert message in str(e.value) and e.value.line == line
+
+
+def test_the_same_file_is_parsed_once_until_it_or_a_photometric_file_it_names_changes(tmp_path, monkeypatch):
+    import nightbake.core.lamps as L
+    from nightbake.photometry.write import street_luminaire_ies
+
+    parses = []
+    parse = L._parse
+    monkeypatch.setattr(L, "_parse", lambda *a: parses.append(1) or parse(*a))
+    ies = tmp_path / "street.ies"
+    ies.write_text(street_luminaire_ies("street", 10000.0, 0.8))
+    text = "id,x,y,z,flux_lm,profile\nA,10,20,8,,street.ies\nB,0,0,6,3000,cosine:2\n"
+    a = load(tmp_path, text, origin=(10.0, 0.0))
+    b = load(tmp_path, text)  # as a command reads it a second time, with another origin
+    assert len(parses) == 1 and a.profiles is b.profiles
+    assert a.position[0].tolist() == [0.0, 20.0, 8.0] and b.position[0].tolist() == [10.0, 20.0, 8.0]
+    assert a.flux[0] == b.flux[0] == pytest.approx(10000.0, rel=1e-6)
+    ies.write_text(street_luminaire_ies("street", 12000.0, 0.8))  # the photometric file changed
+    assert load(tmp_path, text).flux[0] == pytest.approx(12000.0, rel=1e-6) and len(parses) == 2
+    assert load(tmp_path, text.replace("3000", "4000")).flux[1] == 4000.0 and len(parses) == 3

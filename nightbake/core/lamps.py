@@ -121,9 +121,43 @@ def _csv_rows(text: str, path: Path):
 CHUNK_ROWS = 8192  # rows parsed at a time: the parse holds one chunk's cells, never the whole file's
 
 
+_LAST: dict = {}  # the last file parsed: its key → (its lamps in world coordinates, the files they read)
+
+
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spectrum: str = NEUTRAL) -> Lamps:
-    """Parse and validate the lamps CSV; errors name the file and line."""
+    """Parse and validate the lamps CSV; errors name the file and line. A command reads it twice (the
+    scene's origin, then the workspace): the same text, with the profile and spectrum files it names
+    unchanged, is parsed once."""
     text = read_text(path, "utf-8-sig")
+    key = (str(path), default_profile, default_spectrum, hashlib.sha256(text.encode("utf-8")).hexdigest())
+    hit = _LAST.get(key)
+    if hit is None or hit[1] != _files_read(hit[0]):
+        world = _parse(text, path, default_profile, default_spectrum)
+        _LAST.clear()
+        _LAST[key] = hit = (world, _files_read(world))
+    w = hit[0]
+    position = w.position.copy()
+    position[:, :2] -= np.asarray(origin, np.float64)[:2]
+    return Lamps(w.ids, position, w.flux.copy(), w.profile_index.copy(), w.profiles, w.azimuth_deg.copy(),
+                 w.tilt_deg.copy(), w.spectrum)
+
+
+def _files_read(lamps: Lamps) -> list:
+    """(path, size, mtime_ns) of the photometric and spectrum files the lamps were read with."""
+    paths = [p.meta["path"] for p in lamps.profiles if p.kind == TABLE and "path" in p.meta]
+    paths += [sp for sp in dict.fromkeys(lamps.spectrum) if sp.endswith(".csv")]
+    out = []
+    for f in paths:
+        try:
+            st = Path(f).stat()
+            out.append((f, st.st_size, st.st_mtime_ns))
+        except OSError:
+            out.append((f, None, None))
+    return out
+
+
+def _parse(text: str, path: Path, default_profile: str, default_spectrum: str) -> Lamps:
+    """The lamps of a CSV's text, in world coordinates."""
     rows_of = _csv_rows(text, path)
     try:
         header = [h.strip() for h in next(rows_of)[1]]
@@ -146,7 +180,7 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
             table.add(chunk)
             chunk = []
     table.add(chunk)
-    return table.lamps(origin)
+    return table.lamps()
 
 
 class _LampTable:
@@ -182,14 +216,12 @@ class _LampTable:
         self.values.append(values)
         self.profile_rows.append(prof)
 
-    def lamps(self, origin: np.ndarray) -> Lamps:
+    def lamps(self) -> Lamps:
         if not self.ids:
             return Lamps((), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int32), tuple(self.profiles),
                          np.zeros(0), np.zeros(0))
         a = np.concatenate(self.values)
-        position = a[:, :3].copy()
-        position[:, :2] -= np.asarray(origin, np.float64)[:2]
-        return Lamps(tuple(self.ids), position, a[:, 3].copy(), np.concatenate(self.profile_rows),
+        return Lamps(tuple(self.ids), a[:, :3].copy(), a[:, 3].copy(), np.concatenate(self.profile_rows),
                      tuple(self.profiles), a[:, 4].copy(), a[:, 5].copy(), tuple(self.spectra))
 
     def _profile(self, spec: str, line: int) -> int:
