@@ -31,6 +31,7 @@ from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
 CHUNK_TEXELS = 1 << 22  # texels a step of the atlas building holds temporaries for
+PART_TEXELS = CHUNK_TEXELS // 16  # texels whose per-texel temporaries (60 to 160 bytes) a step makes at once
 
 
 class TexelArrays:
@@ -574,10 +575,9 @@ class _ChartExtent:
         self.y1 = np.full(n_charts, -1)
 
     def add(self, chart: np.ndarray, t0: int, offset: np.ndarray, width: np.ndarray) -> None:
-        """Charts (k,) of the texels t0 … t0 + k of the flat array, a sixteenth of a step at a time (each
-        texel takes some 60 bytes of temporaries)."""
-        for s in range(0, len(chart), CHUNK_TEXELS // 16):
-            part = chart[s:s + CHUNK_TEXELS // 16]
+        """Charts (k,) of the texels t0 … t0 + k of the flat array, PART_TEXELS at a time."""
+        for s in range(0, len(chart), PART_TEXELS):
+            part = chart[s:s + PART_TEXELS]
             texels = t0 + s + np.flatnonzero(part >= 0)
             c = part[texels - t0 - s]
             a = np.searchsorted(offset, texels, side="right") - 1
@@ -618,7 +618,7 @@ def _chart_bounds(b: Buildings, tri_chart: np.ndarray, tri_atlas: np.ndarray, tr
 
 
 def _rasterise(tri_uv: np.ndarray, tri_atlas: np.ndarray, width: np.ndarray, height: np.ndarray,
-               offset: np.ndarray, tris: np.ndarray, t0: int, t1: int, chunk: int = CHUNK_TEXELS // 16) -> np.ndarray:
+               offset: np.ndarray, tris: np.ndarray, t0: int, t1: int, chunk: int = PART_TEXELS) -> np.ndarray:
     """(t1 - t0,) int32: a triangle (of ``tris``, whose atlases hold texels t0 … t1) whose UV triangle
     holds each texel centre, -1 none. ``chunk`` candidate texels are tested at a time, each with some
     160 bytes of temporaries (a quarter of CHUNK_TEXELS made preprocessing's peak).
