@@ -92,24 +92,42 @@ def test_atlases_cover_every_lit_triangle(tmp_path):
     assert np.all(at.chart[at.owner >= 0] == at.tri_chart[at.owner[at.owner >= 0]])
 
 
+CALLS = [0]  # pack calls in this process
+
+
 def hang_once(verts, faces, texel_m, keep=None):
-    """pack_chart, except that the first call anywhere (a marker file says) never returns: a hung xatlas."""
+    """pack_chart, except that the first second call of a process anywhere (a marker file says) never
+    returns: a hung xatlas."""
     import os
     import time
     from pathlib import Path
 
     from nightbake.core.atlas import pack_chart
 
-    try:  # created atomically: of two workers starting together, one alone hangs
-        os.close(os.open(Path(os.environ["NIGHTBAKE_TEST_HANG"]), os.O_CREAT | os.O_EXCL))
-    except FileExistsError:
-        return pack_chart(verts, faces, texel_m, keep)
-    time.sleep(3600)
+    CALLS[0] += 1
+    if CALLS[0] == 2:
+        try:  # created atomically: of two workers starting together, one alone hangs
+            os.close(os.open(Path(os.environ["NIGHTBAKE_TEST_HANG"]), os.O_CREAT | os.O_EXCL))
+            time.sleep(3600)
+        except FileExistsError:
+            pass
+    return pack_chart(verts, faces, texel_m, keep)
 
 
-def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
-    from nightbake.core.atlas import pack_all, pack_chart
+def slow_start(verts, faces, texel_m, keep=None):
+    """pack_chart, slower than the pool's patience for a process's first atlas only."""
+    import time
 
+    from nightbake.core.atlas import pack_chart
+
+    CALLS[0] += 1
+    if CALLS[0] == 1:
+        time.sleep(2.0)
+    return pack_chart(verts, faces, texel_m, keep)
+
+
+def box_jobs(tmp_path) -> list:
+    """The (verts, faces) meshes of 8 box buildings' atlases."""
     b = load_buildings(write_boxes(tmp_path / "city.ply", [(10.0 * k, 0, 10.0 * k + 6, 6, 5 + k) for k in range(8)]),
                        np.zeros(2))
     jobs = []
@@ -117,12 +135,37 @@ def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(
         sel = np.flatnonzero((b.block == blk) & (b.material != UNDERSIDE))
         uniq, inv = np.unique(np.round(b.triangles[sel].reshape(-1, 3), 4), axis=0, return_inverse=True)
         jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
-    here = [pack_chart(v, f, 0.5) for v, f in jobs]
-    monkeypatch.setenv("NIGHTBAKE_TEST_HANG", str(tmp_path / "hung"))
-    with pytest.warns(NightbakeWarning, match="xatlas hung 1 time in 8 facade atlases"):
-        pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, seconds=5.0, min_jobs=1)
-    assert (tmp_path / "hung").exists() and len(pooled) == len(here) == 8
+    return jobs
+
+
+def assert_same_atlases(here: list, pooled: list) -> None:
+    assert len(pooled) == len(here)
     for (w, h, uv, ch), (w2, h2, uv2, ch2) in zip(here, pooled):
         assert (w, h) == (w2, h2)
         np.testing.assert_array_equal(uv, uv2)
         np.testing.assert_array_equal(ch, ch2)
+
+
+def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
+    from nightbake.core.atlas import pack_all, pack_chart
+
+    jobs = box_jobs(tmp_path)
+    here = [pack_chart(v, f, 0.5) for v, f in jobs]
+    monkeypatch.setenv("NIGHTBAKE_TEST_HANG", str(tmp_path / "hung"))
+    with pytest.warns(NightbakeWarning, match="xatlas hung 1 time in 8 facade atlases"):
+        pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, seconds=1.0, min_jobs=1)
+    assert (tmp_path / "hung").exists()
+    assert_same_atlases(here, pooled)
+
+
+def test_a_process_first_atlas_may_take_longer_than_the_patience_for_the_others(tmp_path):
+    import warnings
+
+    from nightbake.core.atlas import POOL_FIRST, pack_all, pack_chart
+
+    jobs = box_jobs(tmp_path)
+    assert 1.0 * POOL_FIRST > 2.0 + 5.0  # the sleep and a process's start-up
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NightbakeWarning)  # a worker killed as hung would warn
+        pooled = pack_all(jobs, 0.5, pack=slow_start, workers=1, seconds=1.0, min_jobs=1)
+    assert_same_atlases([pack_chart(v, f, 0.5) for v, f in jobs], pooled)

@@ -407,7 +407,8 @@ def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float, keep: list 
 
 
 POOL_MIN_JOBS = 200    # meshes from which packing goes to worker processes (each starts in about a second)
-POOL_SECONDS = 10.0    # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
+POOL_SECONDS = 2.0     # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
+POOL_FIRST = 10.0      # times that for a process's first atlas: its start-up, or the atlas a worker was killed on
 POOL_RESTARTS = 1000
 
 
@@ -426,7 +427,9 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
     wait forever in ``xatlas::Destroy`` (on this machine about once in 10⁴ atlases). A worker sends each
     atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
-    atlas, so a hang costs ``seconds`` and loses nothing."""
+    atlas, so a hang costs ``seconds`` and loses nothing. A box building packs in half a millisecond: 2 s
+    is thousands of times that, and the first atlas of a process, which may be one too slow for that, is
+    given ``POOL_FIRST`` times as long."""
     import multiprocessing
     import time
     from multiprocessing.connection import wait
@@ -441,7 +444,7 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     bounds = np.linspace(0, len(jobs), n + 1).astype(int)
     todo = {w: [int(bounds[w]), int(bounds[w + 1])] for w in range(n) if bounds[w + 1] > bounds[w]}  # next, end
     out: list = [None] * len(jobs)
-    running: dict = {}  # worker → (process, connection, time of its last news)
+    running: dict = {}  # worker → (process, connection, time of its last news, its first atlas)
     restarts = 0
 
     def start(w: int) -> None:
@@ -450,13 +453,13 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
         proc = ctx.Process(target=_pack_worker, args=(jobs[lo:hi], lo, texel_m, there, pack), daemon=True)
         proc.start()
         there.close()
-        running[w] = (proc, here, time.monotonic())
+        running[w] = (proc, here, time.monotonic(), lo)
     try:
         for w in todo:
             start(w)
         done = 0
         while done < len(jobs):
-            by_conn = {c: w for w, (_, c, _) in running.items()}
+            by_conn = {c: w for w, (_, c, *_) in running.items()}
             for conn in wait(list(by_conn), timeout=1.0):
                 w = by_conn[conn]
                 try:
@@ -470,13 +473,14 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
                     continue
                 out[k], todo[w][0] = result, k + 1
                 done += 1
-                running[w] = (running[w][0], conn, time.monotonic())
+                proc, _, _, first = running[w]
+                running[w] = (proc, conn, time.monotonic(), first)
             now = time.monotonic()
-            for w, (proc, conn, last) in list(running.items()):
+            for w, (proc, conn, last, first) in list(running.items()):
                 lo, hi = todo[w]
                 if lo >= hi:
                     continue
-                if now - last > seconds + 1e-3 * len(jobs[lo][1]):
+                if now - last > (seconds + 1e-3 * len(jobs[lo][1])) * (POOL_FIRST if lo == first else 1.0):
                     proc.kill()
                     conn.close()
                     restarts += 1
@@ -484,7 +488,7 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
                         raise NightbakeError(f"xatlas hung {restarts} times packing the facade atlases")
                     start(w)
     finally:
-        for proc, conn, _ in running.values():
+        for proc, conn, *_ in running.values():
             proc.kill()  # a worker whose last atlas hangs in xatlas::Destroy
             conn.close()
     if restarts:
