@@ -66,6 +66,35 @@ def test_equal_rows_labels_rows_as_np_unique_does(monkeypatch, collide):
     assert np.array_equal(same, want.ravel()[:, None] == want.ravel()[None, :300])
 
 
+def square(x0: float, y0: float, side: float, z: float = 5.0) -> list:
+    """Two roof triangles (counter-clockwise) covering a square."""
+    a, b, c, d = (x0, y0, z), (x0 + side, y0, z), (x0 + side, y0 + side, z), (x0, y0 + side, z)
+    return [(a, b, c), (a, c, d)]
+
+
+def test_footprints_made_a_step_of_groups_at_a_time_are_each_group_s_union(monkeypatch):
+    import shapely
+
+    wall = [((0, 0, 0), (4, 0, 0), (4, 0, 3)), ((0, 0, 0), (4, 0, 3), (0, 0, 3))]
+    groups = [square(0, 0, 1) + square(1, 0, 1),   # two squares side by side: one 2 × 1 rectangle
+              wall,                                # no roof: the hull of its corners, a segment
+              [((0, 0, 5), (1, 0, 5), (0.5, 1e-9, 5))],  # a sliver roof (5e-10 m², below MIN_AREA_M2): nothing
+              square(0, 0, 1) + square(3, 0, 2),   # apart: two polygons, 1 + 4 m²
+              square(0, 0, 1) + wall]              # a roof and a wall: the roof's square
+    tri = np.array([t for g in groups for t in g], np.float64)
+    label = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    material = np.where(label == 1, WALL, ROOF)
+    material[len(tri) - 2:] = WALL
+    monkeypatch.setattr(geometry, "FOOTPRINTS_AT_ONCE", 2)  # three steps, one of one group
+    prints = geometry._footprints(tri, material, label, len(groups))
+    assert [round(p.area, 9) for p in prints] == [2.0, 0.0, 0.0, 5.0, 1.0]
+    assert prints[0].geom_type == "Polygon" and prints[3].geom_type == "MultiPolygon" and prints[2].is_empty
+    assert prints[1].geom_type == "LineString" and prints[1].length == 4.0
+    monkeypatch.setattr(geometry, "FOOTPRINTS_AT_ONCE", 8192)
+    assert [shapely.to_wkb(p) for p in geometry._footprints(tri, material, label, len(groups))] == \
+        [shapely.to_wkb(p) for p in prints]
+
+
 def test_world_coordinates_become_local_exactly(tmp_path):
     origin = np.array([500000.0, 6700000.0])
     shifted = [(x0 + origin[0], y0 + origin[1], x1 + origin[0], y1 + origin[1], h) for x0, y0, x1, y1, h in RING]

@@ -192,6 +192,7 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
     if len(tri) == 0:
         raise NightbakeError(f"all {dropped} triangles are degenerate (zero area)", path)
     normals = n / area2[:, None]
+    del n, area2
     is_glass = np.asarray(glass, bool)[part]
     material = np.where(is_glass, GLASS,
                         np.where(normals[:, 2] > 0.5, ROOF, np.where(normals[:, 2] < -0.5, UNDERSIDE, WALL)))
@@ -200,25 +201,56 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
         block_of_part = [nm.split("/")[0] for nm in names]
         block_names = sorted(set(block_of_part))
         block = np.array([block_names.index(b) for b in block_of_part], np.int32)[part]
-        footprints = [_footprint(tri[i], material[i]) for i in index_groups(block, len(block_names))]
+        footprints = _footprints(tri, material, block, len(block_names))
     else:
         block, footprints = _computed_blocks(tri, material)
         block_names = [f"block_{i:04d}" for i in range(len(footprints))]
     side = _facade_sides(tri, normals, material, block, footprints)
-    return Buildings(tri.astype(np.float32), normals.astype(np.float32), material.astype(np.uint8),
+    tri = tri.astype(np.float32)  # one at a time: a float64 array is freed before the next is copied
+    normals = normals.astype(np.float32)
+    return Buildings(tri, normals, material.astype(np.uint8),
                      block.astype(np.int32), side, tuple(block_names), tuple(footprints), dropped)
 
 
-def _footprint(tri: np.ndarray, material: np.ndarray):
-    """Union of the xy projections of the horizontal-ish triangles (roofs, undersides)."""
+FOOTPRINTS_AT_ONCE = 8192  # groups per step of _footprints: a city's flat triangles as shapely objects are 100 MB
+
+
+def _footprints(tri: np.ndarray, material: np.ndarray, label: np.ndarray, n: int) -> list:
+    """The footprint of each of n groups of triangles (``label`` (k,) in [0, n)): the union of the xy
+    projections of its horizontal-ish triangles (roofs, undersides), or the convex hull of its corners
+    where it has none. Shapely makes them a step of groups at a time, in a few calls a step."""
     import shapely
 
-    flat = tri[(material == ROOF) | (material == UNDERSIDE)]
-    if len(flat) == 0:
-        return shapely.MultiPoint(tri[..., :2].reshape(-1, 2)).convex_hull
-    polys = shapely.polygons(np.concatenate([flat[:, :, :2], flat[:, :1, :2]], axis=1))
-    polys = polys[shapely.area(polys) > MIN_AREA_M2]
-    return shapely.union_all(polys).buffer(0)
+    groups = index_groups(label, n)
+    flat = (material == ROOF) | (material == UNDERSIDE)
+    out = []
+    for g0 in range(0, n, FOOTPRINTS_AT_ONCE):
+        members = groups[g0:g0 + FOOTPRINTS_AT_ONCE]
+        idx = np.concatenate(members + [np.zeros(0, np.int64)])
+        of = np.repeat(np.arange(len(members)), [len(m) for m in members])[flat[idx]]
+        xy = tri[idx[flat[idx]], :, :2]
+        polys = shapely.polygons(np.concatenate([xy, xy[:, :1]], axis=1))
+        big = shapely.area(polys) > MIN_AREA_M2
+        unions = shapely.buffer(_unions(polys[big], of[big], len(members)), 0)
+        has_flat = np.bincount(of, minlength=len(members)) > 0
+        out += [unions[k] if has_flat[k] else shapely.MultiPoint(tri[m][..., :2].reshape(-1, 2)).convex_hull
+                for k, m in enumerate(members)]
+    return out
+
+
+def _unions(geoms: np.ndarray, label: np.ndarray, n: int) -> np.ndarray:
+    """(n,) object: shapely.union_all of each label's geometries (``label`` (k,) in [0, n), each label's in
+    their order), one call for all the labels of one count."""
+    import shapely
+
+    order = np.argsort(label, kind="stable")
+    count = np.bincount(label, minlength=n)
+    start = np.concatenate([[0], np.cumsum(count)])
+    out = np.empty(n, object)
+    for c in np.unique(count):
+        which = np.flatnonzero(count == c)
+        out[which] = shapely.union_all(geoms[order[start[which, None] + np.arange(c)]].reshape(len(which), c), axis=1)
+    return out
 
 
 def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray, list]:
@@ -239,13 +271,12 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(len(first))
     part = rank[of_tri.ravel()]
-    prints = [_footprint(tri[i], material[i]) for i in index_groups(part, part.max() + 1)]
-    tree = shapely.STRtree(prints)
-    a, b = tree.query(prints, predicate="dwithin", distance=TOUCH_M)
+    prints = np.empty(part.max() + 1, object)
+    prints[:] = _footprints(tri, material, part, len(prints))
+    a, b = shapely.STRtree(prints).query(prints, predicate="dwithin", distance=TOUCH_M)
     _, group = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(prints),) * 2),
                                     directed=False)
-    blocks = [shapely.union_all([prints[p] for p in members]) for members in index_groups(group, group.max() + 1)]
-    return group[part].astype(np.int32), blocks
+    return group[part].astype(np.int32), list(_unions(prints, group, group.max() + 1))
 
 
 def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, block: np.ndarray,
@@ -256,8 +287,13 @@ def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, bl
     side = np.zeros(len(tri), np.uint8)
     vertical = (material == WALL) | (material == GLASS)
     of_block = index_groups(block, len(footprints))
-    for b, fp in enumerate(footprints):
-        closed = fp.buffer(TOUCH_M).buffer(-TOUCH_M)
+    prints = np.empty(len(footprints), object)
+    prints[:] = footprints
+    # a convex footprint (a box building's) closes without holes: only the others are closed
+    bent = np.concatenate([np.zeros(0, np.int64)] + [
+        s + np.flatnonzero(shapely.area(p) < shapely.area(shapely.convex_hull(p)))
+        for s in range(0, len(prints), FOOTPRINTS_AT_ONCE) for p in [prints[s:s + FOOTPRINTS_AT_ONCE]]])
+    for b, closed in zip(bent, shapely.buffer(shapely.buffer(prints[bent], TOUCH_M), -TOUCH_M)):
         holes = [shapely.Polygon(r) for g in getattr(closed, "geoms", [closed])
                  if isinstance(g, shapely.Polygon) for r in g.interiors]
         if not holes:
