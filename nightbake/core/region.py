@@ -18,7 +18,7 @@ from nightbake.core.geometry import Buildings
 from nightbake.core.shadows import BoxGrid, boxes_near
 
 BLOCK_CELL_M = 64.0  # cell of the grid over the blocks' boxes
-BOXES_KEPT = 1 << 20  # triangles whose boxes a query keeps for the next (20 bytes each)
+BOXES_KEPT = 1 << 17  # triangles whose boxes a query keeps for the next (20 bytes each, and an entry per block)
 
 
 def in_block_order(b: Buildings, block_order: np.ndarray) -> Buildings:
