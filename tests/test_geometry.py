@@ -125,8 +125,8 @@ CALLS = [0]  # pack calls in this process
 
 
 def hang_once(verts, faces, texel_m, keep=None):
-    """pack_chart, except that the first second call of a process anywhere (a marker file says) never
-    returns: a hung xatlas."""
+    """pack_chart, except that the second call of one process (the first process there, a marker file
+    says) never returns: a hung xatlas, after an atlas sent."""
     import os
     import time
     from pathlib import Path
