@@ -3,9 +3,10 @@
 The build is top down and breadth first: each node's triangles are binned by
 centroid and split where the surface area heuristic says (:func:`build`). Each
 level of the tree is one vectorised step over 4-byte triangle indices, so a
-million triangles build in a few seconds and some 120 bytes each. The kernels traverse a 4-wide collapse of it (:func:`widen`, see
-``kernels/nightbake.h``): one node visit tests four boxes at once, the shape
-incoherent photon rays on a CPU like best. Compose and the tracer share it.
+million triangles build in a few seconds and some 120 bytes each. The kernels
+traverse a 4-wide collapse of it (:func:`widen`, see ``kernels/nightbake.h``):
+one node visit tests four boxes at once, the shape incoherent photon rays on a
+CPU like best. Compose and the tracer share it.
 """
 
 from __future__ import annotations

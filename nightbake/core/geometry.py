@@ -215,15 +215,15 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
 FOOTPRINTS_AT_ONCE = 8192  # groups per step of _footprints: a city's flat triangles as shapely objects are 100 MB
 
 
-def _footprints(tri: np.ndarray, material: np.ndarray, label: np.ndarray, n: int) -> list:
-    """The footprint of each of n groups of triangles (``label`` (k,) in [0, n)): the union of the xy
-    projections of its horizontal-ish triangles (roofs, undersides), or the convex hull of its corners
-    where it has none. Shapely makes them a step of groups at a time, in a few calls a step."""
+def _footprints(tri: np.ndarray, material: np.ndarray, label: np.ndarray, n: int) -> np.ndarray:
+    """(n,) object: the footprint of each of n groups of triangles (``label`` (k,) in [0, n)): the union
+    of the xy projections of its horizontal-ish triangles (roofs, undersides), or the convex hull of its
+    corners where it has none. Shapely makes them a step of groups at a time, in a few calls a step."""
     import shapely
 
     groups = index_groups(label, n)
     flat = (material == ROOF) | (material == UNDERSIDE)
-    out = []
+    out = np.empty(n, object)
     for g0 in range(0, n, FOOTPRINTS_AT_ONCE):
         members = groups[g0:g0 + FOOTPRINTS_AT_ONCE]
         idx = np.concatenate(members + [np.zeros(0, np.int64)])
@@ -233,8 +233,9 @@ def _footprints(tri: np.ndarray, material: np.ndarray, label: np.ndarray, n: int
         big = shapely.area(polys) > MIN_AREA_M2
         unions = shapely.buffer(_unions(polys[big], of[big], len(members)), 0)
         has_flat = np.bincount(of, minlength=len(members)) > 0
-        out += [unions[k] if has_flat[k] else shapely.MultiPoint(tri[m][..., :2].reshape(-1, 2)).convex_hull
-                for k, m in enumerate(members)]
+        out[g0:g0 + len(members)] = [unions[k] if has_flat[k] else
+                                     shapely.MultiPoint(tri[m][..., :2].reshape(-1, 2)).convex_hull
+                                     for k, m in enumerate(members)]
     return out
 
 
@@ -253,7 +254,7 @@ def _unions(geoms: np.ndarray, label: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray, list]:
+def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Connected parts (shared vertices) → footprints → touching footprints form a block."""
     import shapely
     from scipy.sparse import coo_matrix
@@ -271,29 +272,26 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(len(first))
     part = rank[of_tri.ravel()]
-    prints = np.empty(part.max() + 1, object)
-    prints[:] = _footprints(tri, material, part, len(prints))
+    prints = _footprints(tri, material, part, part.max() + 1)
     a, b = shapely.STRtree(prints).query(prints, predicate="dwithin", distance=TOUCH_M)
     _, group = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(prints),) * 2),
                                     directed=False)
-    return group[part].astype(np.int32), list(_unions(prints, group, group.max() + 1))
+    return group[part].astype(np.int32), _unions(prints, group, group.max() + 1)
 
 
 def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, block: np.ndarray,
-                  footprints: list) -> np.ndarray:
+                  footprints: np.ndarray) -> np.ndarray:
     """INTERIOR for walls and glass that face a hole (courtyard) of their block's footprint."""
     import shapely
 
     side = np.zeros(len(tri), np.uint8)
     vertical = (material == WALL) | (material == GLASS)
     of_block = index_groups(block, len(footprints))
-    prints = np.empty(len(footprints), object)
-    prints[:] = footprints
     # a convex footprint (a box building's) closes without holes: only the others are closed
     bent = np.concatenate([np.zeros(0, np.int64)] + [
         s + np.flatnonzero(shapely.area(p) < shapely.area(shapely.convex_hull(p)))
-        for s in range(0, len(prints), FOOTPRINTS_AT_ONCE) for p in [prints[s:s + FOOTPRINTS_AT_ONCE]]])
-    for b, closed in zip(bent, shapely.buffer(shapely.buffer(prints[bent], TOUCH_M), -TOUCH_M)):
+        for s in range(0, len(footprints), FOOTPRINTS_AT_ONCE) for p in [footprints[s:s + FOOTPRINTS_AT_ONCE]]])
+    for b, closed in zip(bent, shapely.buffer(shapely.buffer(footprints[bent], TOUCH_M), -TOUCH_M)):
         holes = [shapely.Polygon(r) for g in getattr(closed, "geoms", [closed])
                  if isinstance(g, shapely.Polygon) for r in g.interiors]
         if not holes:
