@@ -336,6 +336,17 @@ def profile(file: Annotated[str, typer.Argument(help="An .ies or .ldt file (file
 
 
 @command()
+def device() -> None:
+    """The OpenCL device kernels run on here, and why any device tried before it was passed over."""
+    from nightbake.device.runtime import runtime
+
+    rt = runtime()  # a NightbakeError (exit 2) when no device here builds a kernel
+    for name, said in rt.passed_over.items():
+        print(f"passed over: {name}: {said}")
+    print(f"device: {rt.identity}")
+
+
+@command()
 def bench(what: Annotated[str, typer.Argument(help="A suite (bake, trace, compose, growth, city, ...), or a SCENE: the "
                                                   "speed–accuracy trade measured on it")],
           out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Where the trade study writes "

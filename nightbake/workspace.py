@@ -126,6 +126,14 @@ class Workspace:
         return K.domain_key(self.lamps, self.geometry_key, preprocess.domain_reach(s), s.floor.bounds, s.scene.origin,
                             s.grid.cell_m)
 
+    @cached_property
+    def kernel_device(self) -> str:
+        """The OpenCL platform, device and driver the kernels run on: every kernel-made map's bits depend
+        on them, so its key does."""
+        from nightbake.device.runtime import runtime
+
+        return runtime().identity
+
     # ------------------------------------------------------------------ products
     @cached_property
     def prepared(self) -> preprocess.Prepared:
@@ -285,7 +293,8 @@ class Workspace:
                              f"a {grid.width * grid.texel:.4g} × {grid.height * grid.texel:.4g} m floor",
                              "raise [aerial] texel_m", self.out, s.path, s.line_of("aerial", "texel_m"))
         tiling = self.tiling(grid)
-        base = K.digest({"grid": grid.transform(), "r_max": s.aerial.r_max_m, "tile": tiling.side})
+        base = K.digest({"grid": grid.transform(), "r_max": s.aerial.r_max_m, "tile": tiling.side,
+                         "device": self.kernel_device})
         members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
         sig = K.aerial_signatures(lamps)
         keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
@@ -312,7 +321,7 @@ class Workspace:
         from it, the others are baked."""
         s, m, a = self.scene, self.manifest, self.prepared.atlases
         r_max = s.aerial.r_max_m
-        base = K.digest({"geometry": self.geometry_key, "r_max": r_max})
+        base = K.digest({"geometry": self.geometry_key, "r_max": r_max, "device": self.kernel_device})
         sig = K.aerial_signatures(lamps)
         starts = self.facade_pages()
         near, keys = {}, {}

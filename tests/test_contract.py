@@ -2,6 +2,7 @@
 define none of them and use all, struct layouts agree with the device compiler, builds say nothing."""
 
 import re
+import uuid
 import warnings
 
 import numpy as np
@@ -88,9 +89,14 @@ def test_the_splat_weight_is_the_kernels():
     assert got[0] == 1 and got[-1] == 0
 
 
+def uncached(source: str) -> str:
+    """``source`` made new to pyopencl's cache of built programs, which keeps the binary, not the log."""
+    return f"{source}\n// build {uuid.uuid4()}\n"
+
+
 @pytest.mark.parametrize("name", sorted(f.stem for f in kernel_dir().glob("*.cl")))
 def test_kernels_build_without_compiler_warnings(name):
-    source = (kernel_dir() / f"{name}.cl").read_text(encoding="utf-8")
+    source = uncached((kernel_dir() / f"{name}.cl").read_text(encoding="utf-8"))
     variants = [{"KIND": k} for k in (contract.KIND_ISOTROPIC, contract.KIND_COSINE, contract.KIND_TABLE)] \
         if name == "aerial" else [None]  # the aerial kernel is built per profile kind
     for defines in variants:
@@ -101,7 +107,7 @@ def test_kernels_build_without_compiler_warnings(name):
 
 def test_compiler_warnings_reach_python():
     with pytest.warns(KernelBuildWarning, match=r"(?s)talkative\.cl.*talkative\.cl:1:.*parentheses"):
-        runtime().build("talkative", "__kernel void probe(__global int *o) { if (o[0] = 3) o[1] = 2; }")
+        runtime().build("talkative", uncached("__kernel void probe(__global int *o) { if (o[0] = 3) o[1] = 2; }"))
 
 
 def test_a_struct_names_all_its_fields():

@@ -266,3 +266,28 @@ def test_removing_every_building_leaves_no_stale_facade_maps(tmp_path):
     assert not any("facade" in n for n in products(out))
     assert not list(out.rglob("facade_*.exr")) and not list(out.rglob("page_*.exr"))
     assert_same_outputs(out, fresh_run(scene, tmp_path, "bare"))
+
+
+def test_another_opencl_device_remakes_every_kernel_made_map(tmp_path, monkeypatch):
+    """A kernel's low bits are its compiler's: after a change of OpenCL platform, device or driver, L, its
+    facade twin and every traced lamp are made again (the prepared geometry is kept), as a fresh run."""
+    from nightbake.device import runtime
+
+    def part_keys(out: Path) -> dict[str, str]:
+        """The key of every tile of L and every page of its facade twin."""
+        info = {n: Manifest(out).outputs[n].info for n in ("L", "L_facade")}
+        return {f"{n} {part}": key for n, i in info.items() for part, (key, _) in i[i["kind"]].items()}
+
+    scene = make_scene(tmp_path / "scene", lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    before = part_keys(out)
+    was = runtime.identity
+    monkeypatch.setattr(runtime, "identity", lambda device: was(device) + " (driver update)")
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").status == "skipped"
+    after = part_keys(out)
+    assert sorted(after) == sorted(before) == ["L 0_0", "L_facade 0_1"]
+    assert all(after[p] != before[p] for p in before)  # every tile and page baked again
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "device"))

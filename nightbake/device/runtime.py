@@ -5,13 +5,19 @@ module is the one place that knows where they are (source checkout or
 installed package). Every build gets the host-kernel contract
 (nightbake/device/contract.py): its constants as ``-D`` defines, its structs
 declared ahead of the source. What the compiler says about a build comes back
-as a :class:`KernelBuildWarning`. The device is PoCL's CPU device unless
-``NIGHTBAKE_CL_DEVICE`` names another (a substring of the device name).
+as a :class:`KernelBuildWarning`. The device is the first CPU device that builds a
+kernel, PoCL's before any other, unless ``NIGHTBAKE_CL_DEVICE`` names one (a substring
+of the device or platform name). PoCL from PyPI (3.0, LLVM 14) builds nothing on CPUs
+newer than its LLVM (AMD Zen 5: "unknown target CPU 'generic'"); there Intel's OpenCL
+CPU runtime, the ``opencl-intel`` extra, stands in.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import sys
 import warnings
 from dataclasses import dataclass, field
 from functools import cache, cached_property
@@ -35,6 +41,13 @@ def kernel_dir() -> Path:
 
 
 LOCAL = {1: (64,), 2: (8, 1), 3: (8, 1, 1)}  # work-group shape per number of dimensions
+PROBE = "__kernel void nightbake_probe(__global int *a) { a[0] = 1; }"
+INTEL_CPU_LIB = Path(sys.prefix) / "lib" / "libintelocl.so"  # where pip puts intel-opencl-rt
+# what a build log holds that is no news: Intel's runtime reports every stage of a build and the
+# optimiser's remarks on every kernel
+PROGRESS = re.compile(r"(Compilation|Linking|Device build) (started|done)|Options used by backend compiler:.*"
+                      r"|Kernel .* was (successfully vectorized.*|not vectorized)|remark: .*"
+                      r"|Done\.|Reload Program Binary Object\.")
 
 
 class KernelBuildError(NightbakeError):
@@ -50,8 +63,13 @@ class CLRuntime:
     context: object
     queue: object
     device: object
+    passed_over: dict[str, str] = field(default_factory=dict)  # device → why it was not chosen
     _programs: dict = field(default_factory=dict)
     _kernels: dict = field(default_factory=dict)
+
+    @property
+    def identity(self) -> str:
+        return identity(self.device)
 
     def kernel(self, program: str, name: str, defines: dict[str, int | float] | None = None):
         """A kernel object, retrieved once per program build (retrieval is not free)."""
@@ -82,13 +100,12 @@ class CLRuntime:
         # the source keeps its own file name and line numbers in the compiler's messages
         text = self.preamble + f'#line 1 "{name}.cl"\n' + source
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cl.CompilerWarning)  # pyopencl's notice of a log, shown below
+            with no_notice():
                 program = cl.Program(self.context, text).build(options=options)
         except cl.RuntimeError as e:
             raise KernelBuildError(f"building {name}.cl with {' '.join(options)} failed:\n{e}",
                                    kernel_dir() / f"{name}.cl") from None
-        log = program.get_build_info(self.device, cl.program_build_info.LOG).strip()
+        log = build_news(program.get_build_info(self.device, cl.program_build_info.LOG))
         if log:
             warnings.warn(f"{name}.cl: the OpenCL compiler says:\n{log}", KernelBuildWarning, stacklevel=2)
         return program
@@ -102,7 +119,8 @@ class CLRuntime:
 
         decls = []
         for name, dtype in contract.STRUCTS.items():
-            matched, decl = match_dtype_to_c_struct(self.device, name, dtype, self.context)
+            with no_notice():  # it builds a program to ask the device for the layout
+                matched, decl = match_dtype_to_c_struct(self.device, name, dtype, self.context)
             if matched != dtype:
                 raise KernelBuildError(f"struct {name}: the device lays it out as {matched}, not as {dtype}; "
                                        "add the padding to its dtype in nightbake/device/contract.py")
@@ -162,6 +180,21 @@ class CLRuntime:
         return out
 
 
+@contextlib.contextmanager
+def no_notice():
+    """Without pyopencl's notice that a build log is not empty: :func:`build_news` says what it holds."""
+    import pyopencl as cl
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", cl.CompilerWarning)
+        yield
+
+
+def build_news(log: str) -> str:
+    """A build log without the lines that only report progress."""
+    return "\n".join(line for line in log.strip().splitlines() if not PROGRESS.fullmatch(line.strip())).strip()
+
+
 class Deferred:
     """An array the device is still filling; :meth:`result` waits for it."""
 
@@ -178,15 +211,47 @@ class Deferred:
         return self.array
 
 
-@cache
-def runtime() -> CLRuntime:
-    """The process-wide OpenCL context, queue and device."""
+def identity(device) -> str:
+    """What a kernel's bits depend on besides its inputs: the platform, the device and its driver."""
+    return f"{device.platform.name} {device.platform.version}; {device.name}; {device.driver_version}"
+
+
+def register_intel_cpu_runtime() -> None:
+    """Show the OpenCL loader the Intel CPU runtime where pip installed it (the .icd file the wheel
+    brings names a path of the machine it was built on). Takes effect before the loader's first use."""
+    if INTEL_CPU_LIB.is_file():
+        known = [p for p in os.environ.get("OCL_ICD_FILENAMES", "").split(":") if p]
+        if str(INTEL_CPU_LIB) not in known:
+            os.environ["OCL_ICD_FILENAMES"] = ":".join([*known, str(INTEL_CPU_LIB)])
+
+
+def probe(device) -> tuple[object | None, str]:
+    """A context on ``device`` if it builds a kernel, with "", or None and the errors its compiler gave."""
+    import pyopencl as cl
+
+    context = cl.Context([device])
     try:
-        import pyopencl as cl
-    except ImportError as e:  # pragma: no cover - dependency problem
-        raise NightbakeError(f"pyopencl is not importable: {e}") from None
-    wanted = os.environ.get("NIGHTBAKE_CL_DEVICE", "").lower()
-    devices = [d for p in cl.get_platforms() for d in p.get_devices()]
+        with no_notice():
+            cl.Program(context, PROBE).build()
+    except cl.RuntimeError as e:
+        errors = [line.strip() for line in str(e).splitlines() if line.lstrip().startswith("error")]
+        return None, "; ".join(errors) or str(e).splitlines()[0]
+    return context, ""
+
+
+def preference(device) -> tuple[bool, bool]:
+    """Sort key of the devices tried: PoCL's first, then other CPUs, then the rest."""
+    import pyopencl as cl
+
+    return ("portable computing language" not in device.platform.name.lower(),
+            not device.type & cl.device_type.CPU)
+
+
+def choose(devices: list, wanted: str, try_build=probe) -> tuple[object, object, dict[str, str]]:
+    """The device kernels run on, its context, and why each device tried before it was passed over.
+
+    ``wanted`` (NIGHTBAKE_CL_DEVICE, lower case) picks by name; else the first device in
+    :func:`preference` order that builds :data:`PROBE`."""
     if not devices:
         raise NightbakeError("no OpenCL device found (is pocl-binary-distribution installed?)")
     if wanted:
@@ -194,8 +259,30 @@ def runtime() -> CLRuntime:
         if not chosen:
             names = ", ".join(d.name for d in devices)
             raise NightbakeError(f"NIGHTBAKE_CL_DEVICE={wanted!r} matches no device (have: {names})")
-    else:
-        chosen = [d for d in devices if "portable computing language" in d.platform.name.lower()] or devices
-    device = chosen[0]
-    context = cl.Context([device])
-    return CLRuntime(context, cl.CommandQueue(context), device)
+        context, said = try_build(chosen[0])
+        if context is None:
+            raise NightbakeError(f"NIGHTBAKE_CL_DEVICE={wanted!r}: {chosen[0].name} builds no kernel ({said})")
+        return chosen[0], context, {}
+    passed: dict[str, str] = {}
+    for device in sorted(devices, key=preference):
+        context, said = try_build(device)
+        if context is not None:
+            return device, context, passed
+        passed[f"{device.name} ({device.platform.name.strip()})"] = said
+    why = "; ".join(f"{name}: {said}" for name, said in passed.items())
+    hint = (" PoCL from PyPI (3.0, LLVM 14) does not know this CPU: install Intel's OpenCL CPU runtime, "
+            "pip install 'nightbake[opencl-intel]'" if "unknown target CPU" in why else "")
+    raise NightbakeError(f"no OpenCL device here builds a kernel ({why}).{hint}")
+
+
+@cache
+def runtime() -> CLRuntime:
+    """The process-wide OpenCL context, queue and device."""
+    register_intel_cpu_runtime()
+    try:
+        import pyopencl as cl
+    except ImportError as e:  # pragma: no cover - dependency problem
+        raise NightbakeError(f"pyopencl is not importable: {e}") from None
+    devices = [d for p in cl.get_platforms() for d in p.get_devices()]
+    device, context, passed = choose(devices, os.environ.get("NIGHTBAKE_CL_DEVICE", "").lower())
+    return CLRuntime(context, cl.CommandQueue(context), device, passed)

@@ -100,7 +100,8 @@ def connect(workers: int | None, scheduler: str | None, cores_per_worker: int | 
         raise NightbakeError(f"--workers {workers}: give at least 1")
     # each worker's OpenCL device gets its share of the cores: N workers, not N × cores threads
     share = str(cores_per_worker or max(1, budget.cores() // workers))
-    env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share}  # PoCL 3, PoCL ≥ 4
+    # PoCL 3, PoCL ≥ 4, Intel's CPU runtime
+    env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share, "DPCPP_CPU_NUM_CUS": share}
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env, silence_logs=40) as cluster, distributed.Client(cluster) as client:
         yield Cluster(client, workers)

@@ -56,7 +56,8 @@ class LightState:
         m = ws.materials()
         floor = ws.albedo_key if m.floor_image is not None else m.floor_albedo
         mats = st.materials_read(ws.has_glass, floor, m.facade_albedo, m.roof_albedo, m.glass_ior)
-        return K.lamp_keys(ws.lamps, K.trace_context(st.relevant(ws.has_glass), ws.geometry_key, mats))
+        return K.lamp_keys(ws.lamps, K.trace_context(st.relevant(ws.has_glass), ws.geometry_key, mats,
+                                                        ws.kernel_device))
 
     def scale(self, lamp_id: str, computed_with: float) -> float:
         """Present flux over the flux a lamp's maps were computed with."""

@@ -14,9 +14,12 @@ floor albedo              orthophoto and night photo contents, [floor] bounds,
 domain, lamp grid         the lamps' ids and positions, the reach and margins of
                           the maps, the floor bounds, the buildings (geometry key)
 L, its facade twin        per lamp a *signature* (position, flux, orientation,
-                          profile content); the map's *base* (grid, reach)
+                          profile content); the map's *base* (grid, reach, the
+                          OpenCL device)
 a lamp's photon maps      trace settings, geometry key, the materials the tracer
-                          reads, the lamp's id (its random key), position,
+                          reads, the OpenCL device (platform, device, driver: a
+                          kernel's low bits are its compiler's), the lamp's id
+                          (its random key), position,
                           orientation and profile content — not its flux: maps
                           are linear in flux, a flux change rescales them
 I                         the computed lamps (keys and flux scales), its grid,
@@ -115,11 +118,12 @@ def aerial_signatures(lamps: Lamps) -> dict[str, str]:
     return _per_lamp(lamps, "aerial", with_flux=True)
 
 
-def trace_context(settings: dict, geometry: str, materials: dict) -> str:
+def trace_context(settings: dict, geometry: str, materials: dict, device: str) -> str:
     """The part of every lamp's photon-map key that the scene sets: the trace settings the scene uses
     (:meth:`TraceSettings.relevant`), the geometry, the materials the tracer reads
-    (:meth:`TraceSettings.materials_read`)."""
-    return digest({"trace": settings, "geometry": geometry, "materials": materials})
+    (:meth:`TraceSettings.materials_read`), and the OpenCL device the kernels run on
+    (:func:`nightbake.device.runtime.identity`)."""
+    return digest({"trace": settings, "geometry": geometry, "materials": materials, "device": device})
 
 
 # ----------------------------------------------------------------------------- scene products

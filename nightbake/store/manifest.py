@@ -75,8 +75,8 @@ def versions() -> dict[str, str]:
     from importlib import metadata
 
     out = {"python": platform.python_version()}
-    for dist in ("nightbake", "numpy", "pyopencl", "pocl-binary-distribution", "OpenImageIO", "trimesh", "xatlas",
-                 "shapely"):
+    for dist in ("nightbake", "numpy", "pyopencl", "pocl-binary-distribution", "intel-opencl-rt", "OpenImageIO",
+                 "trimesh", "xatlas", "shapely"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
