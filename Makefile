@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test,cluster]"
 	# where PoCL builds no kernel on this CPU (newer than its LLVM), Intel's OpenCL CPU runtime stands in
-	$(BIN)/nightbake device >/dev/null 2>&1 || $(BIN)/python -m pip install --quiet -e ".[test,cluster,opencl-intel]"
+	$(BIN)/nightbake device --quiet 2>/dev/null || $(BIN)/python -m pip install --quiet -e ".[test,cluster,opencl-intel]"
 	$(BIN)/nightbake device
 	# the Khronos glTF-Validator for the export tests, where npm exists (they skip without it)
 	if command -v npm >/dev/null; then npm install --silent --prefix $(VENV)/node gltf-validator@2.0.0-dev.3.10 || true; fi

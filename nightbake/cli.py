@@ -336,14 +336,16 @@ def profile(file: Annotated[str, typer.Argument(help="An .ies or .ldt file (file
 
 
 @command()
-def device() -> None:
-    """The OpenCL device kernels run on here, and why any device tried before it was passed over."""
+def device(quiet: QuietOpt = False) -> None:
+    """The OpenCL device kernels run on here, and why any device tried before it was passed over
+    (exit code 2 when no device here builds a kernel)."""
     from nightbake.device.runtime import runtime
 
-    rt = runtime()  # a NightbakeError (exit 2) when no device here builds a kernel
-    for name, said in rt.passed_over.items():
-        print(f"passed over: {name}: {said}")
-    print(f"device: {rt.identity}")
+    rt = runtime()
+    if not quiet:
+        for name, said in rt.passed_over.items():
+            print(f"passed over: {name}: {said}")
+        print(f"device: {rt.identity}")
 
 
 @command()

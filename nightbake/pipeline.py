@@ -73,7 +73,8 @@ def run_preprocess(ws: Workspace) -> None:
     def lamp_grid() -> None:
         domain = preprocess.floor_domain(s, ws.lamps, ws.prepared.buildings)
         preprocess.check_floor(s, ws.lamps, ws.prepared.buildings, domain, ws.out)
-        ws.save_json("lamp_grid", "lamp_grid.json", preprocess.lamp_grid(ws.lamps, s.grid.cell_m, domain))
+        ws.save_json("lamp_grid", "lamp_grid.json", preprocess.lamp_grid(ws.lamps, s.grid.cell_m, domain),
+                     domain_local=list(domain))
         ws.invalidate("lamp_grid")
 
     made = {"prepared": ws.run_product("prepared", ws.geometry_key, ["prepared"], geometry)}

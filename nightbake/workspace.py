@@ -145,8 +145,11 @@ class Workspace:
 
     @property
     def domain(self) -> tuple[float, float, float, float]:
-        """The local floor rectangle every light map covers."""
-        return tuple(self.lamp_grid["domain_local"])
+        """The local floor rectangle every light map covers: in the manifest, so that a stage does not
+        read a city's lamp grid for it (a folder of an earlier version has it in the grid only)."""
+        self.need("lamp_grid")
+        domain = self.manifest.outputs["lamp_grid"].info.get("domain_local")
+        return tuple(domain if domain is not None else self.lamp_grid["domain_local"])
 
     @cached_property
     def device(self):
@@ -485,10 +488,10 @@ class Workspace:
             path.unlink(missing_ok=True)
         m.forget_output(name)
 
-    def save_json(self, name: str, rel: str, data: dict) -> None:
+    def save_json(self, name: str, rel: str, data: dict, **info) -> None:
         path = self.out / rel
         write_text(path, json.dumps(data, indent=1) + "\n")
-        self.manifest.record_output(name, path, kind="json")
+        self.manifest.record_output(name, path, kind="json", **info)
 
     def run_product(self, name: str, key: str, outputs: list[str], make) -> bool:
         """Make a product unless its key matches and its outputs are intact; returns whether it was made."""

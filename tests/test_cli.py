@@ -1,5 +1,6 @@
 """The command line as a user meets it: help, clean errors with exit code 2, no tracebacks."""
 
+import os
 import subprocess
 import sys
 
@@ -50,3 +51,15 @@ def test_set_overrides_a_scene_key_for_one_run(tmp_path):
     assert manifest["parameters"]["aerial"]["texel_m"] == 2.0
     r = nightbake("bake", scene, "--out", tmp_path / "out", "--set", "aerial.texel=2")
     assert r.returncode == 2 and "unknown key [aerial] texel" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_device_names_the_opencl_device_or_says_why_none_builds():
+    from nightbake.device.runtime import runtime
+
+    r = nightbake("device")
+    assert r.returncode == 0 and r.stdout.splitlines()[-1] == f"device: {runtime().identity}"
+    assert all(line.startswith("passed over: ") for line in r.stdout.splitlines()[:-1])
+    assert nightbake("device", "--quiet").stdout == ""
+    r = subprocess.run([sys.executable, "-m", "nightbake", "device"], capture_output=True, text=True,
+                       env={**os.environ, "NIGHTBAKE_CL_DEVICE": "no such device"})
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "matches no device" in r.stderr

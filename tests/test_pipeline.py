@@ -68,6 +68,19 @@ def test_run_writes_outputs_and_manifest(scene, tmp_path):
     assert L["transform"]["min_world"][0] == grid.x0 + 1000.0
 
 
+def test_the_floor_domain_is_read_from_the_manifest_not_the_lamp_grid(scene, tmp_path):
+    out = tmp_path / "out"
+    pipeline.run_preprocess(pipeline.Workspace(load_scene(scene), out))
+    grid = json.loads((out / "lamp_grid.json").read_text())
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["outputs"]["lamp_grid"]["domain_local"] == grid["domain_local"]
+    (out / "lamp_grid.json").write_text(json.dumps({**grid, "domain_local": [0, 0, 1, 1]}))
+    assert pipeline.Workspace(load_scene(scene), out).domain == tuple(grid["domain_local"])
+    del m["outputs"]["lamp_grid"]["domain_local"]  # a folder of an earlier version: the grid's
+    (out / "manifest.json").write_text(json.dumps(m))
+    assert pipeline.Workspace(load_scene(scene), out).domain == (0, 0, 1, 1)
+
+
 def test_unchanged_stages_are_skipped(scene, tmp_path):
     out = tmp_path / "out"
     pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
