@@ -407,8 +407,8 @@ def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float, keep: list 
 
 
 POOL_MIN_JOBS = 200    # meshes from which packing goes to worker processes (each starts in about a second)
-POOL_SECONDS = 2.0     # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
-POOL_FIRST = 10.0      # times that for a process's first atlas: its start-up, or the atlas a worker was killed on
+POOL_SECONDS = 0.25    # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
+POOL_FIRST = 40.0      # times that for a process's first atlas: its start-up, or the atlas a worker was killed on
 POOL_RESTARTS = 1000
 
 
@@ -427,9 +427,10 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
     wait forever in ``xatlas::Destroy`` (on this machine about once in 10⁴ atlases). A worker sends each
     atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
-    atlas, so a hang costs ``seconds`` and loses nothing. A box building packs in half a millisecond: 2 s
-    is thousands of times that, and the first atlas of a process, which may be one too slow for that, is
-    given ``POOL_FIRST`` times as long."""
+    atlas, so a hang costs ``seconds`` and loses nothing. A box building packs in half a millisecond and
+    the slowest of 1,800 timed in a city in 4 ms: 0.25 s is 60 times that, and the first atlas of a
+    process, which may be one too slow for that (or the start-up of the process), is given ``POOL_FIRST``
+    times as long; an atlas killed for being slow is packed again, as a first atlas."""
     import multiprocessing
     import time
     from multiprocessing.connection import wait
