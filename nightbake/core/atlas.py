@@ -425,7 +425,7 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
              seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS) -> list:
     """``pack`` of every (verts, faces) job, in order. From ``min_jobs`` on, worker processes share the
     jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
-    wait forever in ``xatlas::Destroy`` (on this machine about once in 10⁴ atlases). A worker sends each
+    wait forever in ``xatlas::Destroy`` (here 1 to 3 times in 10⁴ atlases). A worker sends each
     atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
     atlas, so a hang costs ``seconds`` and loses nothing. A box building packs in half a millisecond and
     the slowest of 1,800 timed in a city in 4 ms: 0.25 s is 60 times that, and the first atlas of a
