@@ -79,3 +79,18 @@ def test_an_interrupted_trace_resumes_from_the_lamps_it_completed(scene, in_proc
     detail = stage(out, "trace").detail
     assert detail["kept_from_before"] == 2 and detail["hits"] == 2 and detail["traced_lamps"] == ["L4", "L5", "L6"]
     assert {name: sha for name, (_, sha) in products(out).items()} == whole
+
+
+def test_a_worker_on_another_opencl_device_refuses_its_batch(scene, tmp_path, monkeypatch):
+    """Maps are bit-identical only on one device: a worker whose device is not the client's says so."""
+    from nightbake.device import runtime
+    from nightbake.light import cluster
+
+    out = tmp_path / "out"
+    nightbake("preprocess", scene, "--out", out)
+    monkeypatch.setattr(cluster, "_WORKSPACES", {})
+    client_device = runtime.runtime().identity
+    monkeypatch.setattr(runtime, "identity", lambda device: "Another Platform; another CPU; 1.0")
+    with pytest.raises(cluster.NightbakeError, match=r"this worker's OpenCL device is Another Platform; another CPU; "
+                                                     r"1\.0, the client's is " + re.escape(client_device)):
+        cluster.trace_batch(str(scene), {}, str(out), {"L0": "any key"}, client_device)

@@ -28,11 +28,11 @@ from nightbake.errors import NightbakeError
 _WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
 
 
-def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, str]) -> list:
+def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, str], device: str) -> list:
     """On a worker: trace the lamps ``expected`` names (id → the photon-map key the client computed)
     with this worker's workspace, each with its share of I, whose file it writes with the lamp's facade
-    map (the client's serial work shrinks); refuses a batch whose keys it does not compute the same (a
-    worker that sees other inputs than the client)."""
+    map (the client's serial work shrinks); refuses a batch whose keys it does not compute the same: a
+    worker on another OpenCL device than the client's ``device``, or one that sees other inputs."""
     from nightbake.config import load_scene
     from nightbake.workspace import Workspace
 
@@ -40,6 +40,10 @@ def trace_batch(scene_path: str, overrides: dict, out: str, expected: dict[str, 
     ws = _WORKSPACES.get(cache_key)
     if ws is None or any(ws.light.keys.get(i) != k for i, k in expected.items()):
         ws = _WORKSPACES[cache_key] = Workspace(load_scene(scene_path, overrides), Path(out))
+        if ws.kernel_device != device:  # a map's low bits are its device's: mixed devices, mixed bits
+            raise NightbakeError(f"this worker's OpenCL device is {ws.kernel_device}, the client's is {device}: "
+                                 "the client and every worker must run the kernels on the same device "
+                                 "(NIGHTBAKE_CL_DEVICE picks one)")
         if any(ws.light.keys.get(i) != k for i, k in expected.items()):
             raise NightbakeError("this worker sees other inputs than the client: the output folder and the "
                                  "scene must be on storage every worker sees, at the same path", out)
@@ -65,7 +69,8 @@ class Cluster:
         batches = [list(range(k, min(k + n, len(lamp_ids)))) for k in range(0, len(lamp_ids), n)]
         overrides = ws.scene.overrides
         futures = {self.client.submit(trace_batch, str(ws.scene.path), overrides, str(ws.out.resolve()),
-                                      {lamp_ids[k]: keys[lamp_ids[k]] for k in b}, pure=False): b for b in batches}
+                                      {lamp_ids[k]: keys[lamp_ids[k]] for k in b}, ws.kernel_device, pure=False): b
+                   for b in batches}
         try:
             for future in as_completed(futures):
                 for k, (result, share) in zip(futures[future], future.result()):

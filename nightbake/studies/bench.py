@@ -723,7 +723,8 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int,
     with connect(workers, None, cores) as ws.cluster:
         # every worker opens the workspace and builds its tracer (one lamp) before the clock starts
         first = ws.lamps.ids[0]
-        ws.cluster.client.run(trace_batch, scene, {}, str(work.resolve()), {first: ws.light.keys[first]})
+        ws.cluster.client.run(trace_batch, scene, {}, str(work.resolve()), {first: ws.light.keys[first]},
+                              ws.kernel_device)
         t0 = time.perf_counter()
         ws.light._trace(lamps)  # the lamps' maps and shares, without the update of I and L after it
         return time.perf_counter() - t0
