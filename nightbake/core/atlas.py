@@ -30,8 +30,9 @@ from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
 PADDING = 2  # xatlas keeps charts 2·PADDING texels apart: each owns a gutter of 2 (exports/lightmaps.py)
 TEXEL_ARRAYS = ("owner", "chart")  # the per-texel arrays of an atlas set
-CHUNK_TEXELS = 1 << 22  # texels a step of the atlas building holds temporaries for
+CHUNK_TEXELS = 1 << 20  # texels a step of the atlas building holds temporaries for (4 MB a map)
 PART_TEXELS = CHUNK_TEXELS // 16  # texels whose per-texel temporaries (60 to 160 bytes) a step makes at once
+PART_TRIANGLES = 1 << 16  # triangles whose temporaries (about 100 bytes each) a step makes at once
 
 
 class TexelArrays:
@@ -561,13 +562,17 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
 
 
 def _texel_area(triangles: np.ndarray, tri_uv: np.ndarray, texel_m: float) -> np.ndarray:
-    """(n,) float32 m² of surface per texel of each triangle (texel_m² where its UV triangle is degenerate)."""
-    world_area = 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0],
-                                               triangles[:, 2] - triangles[:, 0]), axis=1)
-    e1, e2 = tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
-                    texel_m**2).astype(np.float32)
+    """(n,) float32 m² of surface per texel of each triangle (texel_m² where its UV triangle is degenerate),
+    PART_TRIANGLES at a time: a city's million triangles made 100 MB of temporaries at once."""
+    out = np.empty(len(triangles), np.float32)
+    for s in range(0, len(triangles), PART_TRIANGLES):
+        t, uv = triangles[s:s + PART_TRIANGLES], tri_uv[s:s + PART_TRIANGLES]
+        world_area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+        e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        out[s:s + PART_TRIANGLES] = np.where(uv_area > UV_AREA_EPS, world_area / np.maximum(uv_area, UV_AREA_EPS),
+                                          texel_m**2)
+    return out
 
 
 class _ChartExtent:
