@@ -288,9 +288,9 @@ def _facade_sides(tri: np.ndarray, normals: np.ndarray, material: np.ndarray, bl
     vertical = (material == WALL) | (material == GLASS)
     of_block = index_groups(block, len(footprints))
     # a convex footprint (a box building's) closes without holes: only the others are closed
-    bent = np.concatenate([np.zeros(0, np.int64)] + [
-        s + np.flatnonzero(shapely.area(p) < shapely.area(shapely.convex_hull(p)))
-        for s in range(0, len(footprints), FOOTPRINTS_AT_ONCE) for p in [footprints[s:s + FOOTPRINTS_AT_ONCE]]])
+    hull_area = np.concatenate([np.zeros(0)] + [shapely.area(shapely.convex_hull(footprints[s:s + FOOTPRINTS_AT_ONCE]))
+                                                for s in range(0, len(footprints), FOOTPRINTS_AT_ONCE)])
+    bent = np.flatnonzero(shapely.area(footprints) < hull_area)
     for b, closed in zip(bent, shapely.buffer(shapely.buffer(footprints[bent], TOUCH_M), -TOUCH_M)):
         holes = [shapely.Polygon(r) for g in getattr(closed, "geoms", [closed])
                  if isinstance(g, shapely.Polygon) for r in g.interiors]
