@@ -38,8 +38,9 @@ def test_the_aerial_benchmark_times_every_size_against_numpy():
 
     lines = []
     rows = bench_bake(say=lines.append, quick=True)
-    assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024)]
+    assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024), (1000, 1024), (100, 1024)]
     assert rows[0]["seconds"] > 0 and rows[0]["numpy_seconds_scaled"] > 0
+    assert [r.get("profile") for r in rows] == [None, "no table", "map alone"]
     assert any("numpy (baseline)" in line for line in lines)
 
 

@@ -6,6 +6,7 @@ in the same process, so numbers from different machines compare.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import resource
 import tempfile
@@ -57,9 +58,14 @@ def random_lamps(n: int, extent: float, seed: int = 0) -> Lamps:
                  (street_profile(),), rng.choice([0.0, 90.0, 180.0, 270.0], n), np.zeros(n))
 
 
+FEW_LAMPS = 100  # the aerial benchmark's "map alone": writing the map, not evaluating lamps
+
+
 def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4096, 16384),
                counts=(10_000, 100_000), extent: float = 4096.0, r_max: float = 30.0) -> list[dict]:
-    """Aerial map L: lamps × map sizes over a fixed city; baseline = vectorised numpy on the smallest."""
+    """Aerial map L: lamps × map sizes over a fixed city; baseline = vectorised numpy on the smallest.
+    Then the largest case with an isotropic lamp (no table to read) and with only FEW_LAMPS of them (the
+    map's own cost): how much of its time the photometric lookup takes."""
     from nightbake.oracles.bakes import aerial_reference
     from nightbake.stages.bake import aerial_map
 
@@ -90,6 +96,17 @@ def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4
             _print(say, [n, size, f"{grid.texel:g}", f"{dt:.2f}", f"{evals / dt / 1e6:.0f}", f"{ratio:.1f}"],
                    widths)
             rows.append(dict(lamps=n, size=size, seconds=dt, numpy_seconds_scaled=ratio * dt))
+    # what the largest case costs without its photometric table: the floor under any per-texel lookup
+    from nightbake.photometry.profile import isotropic
+
+    flat = dataclasses.replace(lamps, profiles=(isotropic(),))
+    say(f"the last case without the table (an isotropic lamp), and the map alone ({FEW_LAMPS} such lamps):")
+    for label, subset in (("no table", flat), ("map alone", flat.subset(np.arange(FEW_LAMPS)))):
+        t0 = time.perf_counter()
+        aerial_map(subset, grid, r_max)
+        dt = time.perf_counter() - t0
+        _print(say, [len(subset), size, f"{grid.texel:g}", f"{dt:.2f}", "", label], widths)
+        rows.append(dict(lamps=len(subset), size=size, seconds=dt, profile=label))
     say(f"peak memory {peak_rss_mb():.0f} MB")
     return rows
 
