@@ -313,11 +313,12 @@ inline float2 nb_sincos(float x) {
 /* ----------------------------------------------------------------------------- photometry */
 
 /* interval i with a[i] <= x < a[i+1], clamped to [0, n-2]: a uniform-bin lookup table gives
- * i or i - 1 (its bins are no wider than the narrowest interval), one compare settles it */
-inline int lut_interval(__global const float *a, int n, __global const float *lut, int n_lut, float inv_bin,
-                        float x) {
-    int i = (int)lut[clamp((int)(x * inv_bin), 0, n_lut - 1)];
-    return i + ((i < n - 2) && (x >= a[i + 1]));
+ * i or i - 1 (its bins are no wider than the narrowest interval), one compare settles it; a bin's
+ * row is (i, a[i + 1], a[i], a[i + 2]) */
+inline int lut_interval(int n, __global const float *lut, int n_lut, float inv_bin, float x) {
+    float4 row = vload4(clamp((int)(x * inv_bin), 0, n_lut - 1), lut);
+    int i = (int)row.x;
+    return i + ((i < n - 2) && (x >= row.y));
 }
 
 inline float intensity_cosine(float3 dl, float n) {
@@ -332,8 +333,8 @@ inline float table_at(ProfileHead h, float4 q, __global const float *data, float
     __global const float *th = data + h.theta;
     __global const float *ph = data + h.phi;
     __global const float *cd = data + h.cd;
-    int i = lut_interval(th, h.nt, data + h.lut_t, h.n_lut_t, q.y, theta);
-    int j = lut_interval(ph, h.np, data + h.lut_p, h.n_lut_p, q.z, phi);
+    int i = lut_interval(h.nt, data + h.lut_t, h.n_lut_t, q.y, theta);
+    int j = lut_interval(h.np, data + h.lut_p, h.n_lut_p, q.z, phi);
     float ft = clamp((theta - th[i]) / (th[i + 1] - th[i]), 0.0f, 1.0f);
     float fp = clamp((phi - ph[j]) / (ph[j + 1] - ph[j]), 0.0f, 1.0f);
     int np = h.np;
@@ -359,29 +360,38 @@ inline float intensity_table(ProfileHead h, float4 q, __global const float *data
 /* ---- eight lanes: AVX2's width, so that no float8 crosses a function boundary through memory
  * (a float16 does without AVX-512), and the table reads are eight loads each */
 
-inline float8 gather8(__global const float *a, int8 i) {
-    return (float8)(a[i.s0], a[i.s1], a[i.s2], a[i.s3], a[i.s4], a[i.s5], a[i.s6], a[i.s7]);
-}
-
-inline int8 lut_interval8(__global const float *a, int n, __global const float *lut, int n_lut, float inv_bin,
-                          float8 x) {
-    int8 i = convert_int8(gather8(lut, clamp(convert_int8(x * inv_bin), 0, n_lut - 1)));
-    return i - ((i < n - 2) & isgreaterequal(x, gather8(a, i + 1))); /* a true lane is -1 */
+/* the interval of eight angles x (as lut_interval) and its ends: one row of the LUT per lane */
+inline int8 interval8(int n, __global const float *lut, int n_lut, float inv_bin, float8 x, float8 *lo,
+                      float8 *hi) {
+    int8 k = clamp(convert_int8(x * inv_bin), 0, n_lut - 1);
+    float4 r0 = vload4(k.s0, lut), r1 = vload4(k.s1, lut), r2 = vload4(k.s2, lut), r3 = vload4(k.s3, lut),
+           r4 = vload4(k.s4, lut), r5 = vload4(k.s5, lut), r6 = vload4(k.s6, lut), r7 = vload4(k.s7, lut);
+    float8 i = (float8)(r0.x, r1.x, r2.x, r3.x, r4.x, r5.x, r6.x, r7.x);
+    float8 next = (float8)(r0.y, r1.y, r2.y, r3.y, r4.y, r5.y, r6.y, r7.y);
+    float8 at = (float8)(r0.z, r1.z, r2.z, r3.z, r4.z, r5.z, r6.z, r7.z);
+    float8 after = (float8)(r0.w, r1.w, r2.w, r3.w, r4.w, r5.w, r6.w, r7.w);
+    int8 up = (convert_int8(i) < n - 2) & isgreaterequal(x, next); /* a true lane is -1 */
+    *lo = select(at, next, up);
+    *hi = select(next, after, up);
+    return convert_int8(i) - up;
 }
 
 /* table_at for eight directions given by their angles */
 inline float8 table_at8(ProfileHead h, float4 q, __global const float *data, float8 theta, float8 phi) {
-    __global const float *th = data + h.theta;
-    __global const float *ph = data + h.phi;
-    __global const float *cd = data + h.cd;
-    int8 i = lut_interval8(th, h.nt, data + h.lut_t, h.n_lut_t, q.y, theta);
-    int8 j = lut_interval8(ph, h.np, data + h.lut_p, h.n_lut_p, q.z, phi);
-    float8 t0 = gather8(th, i), p0 = gather8(ph, j);
-    float8 ft = clamp((theta - t0) / (gather8(th, i + 1) - t0), 0.0f, 1.0f);
-    float8 fp = clamp((phi - p0) / (gather8(ph, j + 1) - p0), 0.0f, 1.0f);
+    float8 t0, t1, p0, p1;
+    int8 i = interval8(h.nt, data + h.lut_t, h.n_lut_t, q.y, theta, &t0, &t1);
+    int8 j = interval8(h.np, data + h.lut_p, h.n_lut_p, q.z, phi, &p0, &p1);
+    float8 ft = clamp((theta - t0) / (t1 - t0), 0.0f, 1.0f);
+    float8 fp = clamp((phi - p0) / (p1 - p0), 0.0f, 1.0f);
     int8 c = i * h.np + j;
-    float8 a = mix(gather8(cd, c), gather8(cd, c + 1), fp);
-    float8 b = mix(gather8(cd, c + h.np), gather8(cd, c + h.np + 1), fp);
+    __global const float *cd4 = data + h.cd4;
+    float4 c0 = vload4(c.s0, cd4), c1 = vload4(c.s1, cd4), c2 = vload4(c.s2, cd4), c3 = vload4(c.s3, cd4),
+           c4 = vload4(c.s4, cd4), c5 = vload4(c.s5, cd4), c6 = vload4(c.s6, cd4), c7 = vload4(c.s7, cd4);
+    float8 a = mix((float8)(c0.x, c1.x, c2.x, c3.x, c4.x, c5.x, c6.x, c7.x),
+                   (float8)(c0.y, c1.y, c2.y, c3.y, c4.y, c5.y, c6.y, c7.y), fp);
+    float8 b = mix((float8)(c0.z, c1.z, c2.z, c3.z, c4.z, c5.z, c6.z, c7.z),
+                   (float8)(c0.w, c1.w, c2.w, c3.w, c4.w, c5.w, c6.w, c7.w), fp);
+    __global const float *th = data + h.theta;
     int8 inside = isgreaterequal(theta, (float8)(th[0] - THETA_SLACK))
                   & islessequal(theta, (float8)(th[h.nt - 1] + THETA_SLACK));
     return select((float8)(0.0f), mix(a, b, ft), inside);

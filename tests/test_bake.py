@@ -8,7 +8,7 @@ import pytest
 from nightbake.oracles.bakes import aerial_reference
 from nightbake.stages.bake import aerial_map, facade_factor
 from nightbake.core.lamps import Lamps
-from nightbake.photometry.profile import cosine, isotropic
+from nightbake.photometry.profile import cosine, from_table, isotropic
 from nightbake.core.raster import Grid
 
 RTOL = 1e-4
@@ -53,6 +53,21 @@ def test_real_street_optic_is_rotated_by_azimuth(sample_profile):
     L0 = aerial_map(one_lamp(sample_profile, x=0.0, y=0.0), grid, 30.0)
     L90 = aerial_map(one_lamp(sample_profile, x=0.0, y=0.0, azimuth=90.0), grid, 30.0)
     np.testing.assert_allclose(np.rot90(L0, -1), L90, rtol=1e-4, atol=1e-6 * L0.max())
+
+
+def test_a_table_of_unequal_intervals_matches_closed_form():
+    # θ in steps of 1° to 10° and φ of 5° to 40°, as real files have: the kernel's interval search (a
+    # uniform-bin LUT and one comparison) must find the cell the closed form's searchsorted finds
+    theta = np.r_[0, 1, 2, 4, 7, 10, 15, 25, 35, 45, 55, 60, 62, 65, 70, 80, 90, 100, 120, 180]
+    phi = np.r_[0, 5, 15, 20, 60, 90, 130, 170, 180, 220, 260, 265, 300, 340, 360]
+    cd = np.random.default_rng(3).uniform(10, 1000, (len(theta), len(phi)))
+    cd[:, -1] = cd[:, 0]  # φ = 360° is φ = 0°
+    profile = from_table("UNEQUAL", theta, phi, cd)
+    grid = Grid(-32.0, -32.0, 0.125, 512, 512)
+    for azimuth in (0.0, 37.0):
+        L = aerial_map(one_lamp(profile, x=0.0, y=0.0, azimuth=azimuth), grid, 30.0)
+        e, inside = closed_form(profile, grid, 0.0, 0.0, 8.0, 10000.0, 30.0, azimuth)
+        np.testing.assert_allclose(L[inside], e[inside], rtol=RTOL, atol=1e-6 * e.max())
 
 
 def test_many_lamps_kernel_equals_numpy_reference(sample_profile):

@@ -82,3 +82,20 @@ def test_angles_too_close_for_the_kernel_tables_are_refused(second_deg):
     with pytest.raises(ValueError, match="too close for the kernel tables"):
         from_table("close.ies", theta, [0.0, 360.0], np.full((5, 2), 100.0))
     from_table("fine.ies", [0.0, 0.01, 90.0, 135.0, 180.0], [0.0, 360.0], np.full((5, 2), 100.0))
+
+
+def test_kernel_tables_hold_each_bins_interval_and_each_cells_corners():
+    from nightbake.photometry.profile import _cell_corners, _interval_lut
+
+    a = np.radians(np.r_[0.0, 1.0, 2.5, 3.0, 10.0, 45.0, 90.0])
+    rows, inv_bin = _interval_lut(a)
+    start = np.arange(len(rows)) / inv_bin
+    i = rows[:, 0].astype(int)
+    # a bin's start lies in its interval (the last interval takes what is beyond it)
+    assert np.all(a[i] <= start + 1e-12) and np.all((start < a[i + 1]) | (i == len(a) - 2))
+    np.testing.assert_array_equal(rows[:, 1:], np.stack([a[i + 1], a[i], a[np.minimum(i + 2, len(a) - 1)]],
+                                                        1).astype(np.float32))
+    cd = np.arange(12.0).reshape(3, 4)
+    corners = _cell_corners(cd)
+    assert corners.shape == (2, 4, 4)
+    np.testing.assert_array_equal(corners[1, 2], [cd[1, 2], cd[1, 3], cd[2, 2], cd[2, 3]])

@@ -42,10 +42,10 @@ LEDGER = LEDGER_ENERGIES + LEDGER_COUNTS  # a photon's row of the ledger (L_<NAM
 
 # ----------------------------------------------------------------------------- structs
 # a profile's kind, sizes and offsets into the profiles' data array (photometry/profile.py: pack); the
-# pads make it 64 bytes, one cache line
+# pad makes it 64 bytes, one cache line
 PROFILE_HEAD = np.dtype([(name, np.int32) for name in (
     "kind", "nt", "np", "theta", "phi", "cd", "lut_t", "n_lut_t", "lut_p", "n_lut_p", "alias_p", "alias_i",
-    "cos_theta", "cell_p", "pad0", "pad1")])
+    "cos_theta", "cell_p", "cd4", "pad")])
 # what a photon meets (photons.cl): reach, BVH size, albedo image placement, materials, path limits
 PHOTON_SCENE = np.dtype([
     ("seed", np.uint32), ("r_max", np.float32), ("n_nodes", np.int32),

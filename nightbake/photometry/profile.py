@@ -313,16 +313,24 @@ LUT_MAX = 1 << 16
 
 
 def _interval_lut(a: np.ndarray) -> tuple[np.ndarray, float]:
-    """Uniform bins over [0, a[-1]], none wider than the narrowest interval → the interval
-    holding each bin's start (the kernel then needs one comparison to finish the search)."""
+    """Uniform bins over [0, a[-1]], none wider than the narrowest interval → (bins, 4) rows of the
+    interval i holding each bin's start and the angles a[i + 1], a[i], a[i + 2] (the last clamped):
+    the kernel reads one row, and one comparison finishes the search and picks the interval's ends."""
     step = float(np.diff(a).min())
     with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         bins = a[-1] / step
     n = int(math.ceil(bins)) + 1 if bins < LUT_MAX else LUT_MAX + 1  # bins is inf for a denormal step
     if n > LUT_MAX:
         raise ValueError(f"angles {math.degrees(step):.2g}° apart are too close for the kernel tables")
-    starts = np.arange(n) * step
-    return np.clip(np.searchsorted(a, starts, side="right") - 1, 0, len(a) - 2).astype(np.float32), 1.0 / step
+    i = np.clip(np.searchsorted(a, np.arange(n) * step, side="right") - 1, 0, len(a) - 2)
+    return np.stack([i, a[i + 1], a[i], a[np.minimum(i + 2, len(a) - 1)]], 1).astype(np.float32), 1.0 / step
+
+
+def _cell_corners(cd: np.ndarray) -> np.ndarray:
+    """(nθ - 1, nφ, 4) candela at the corners (i, j), (i, j + 1), (i + 1, j), (i + 1, j + 1) of each cell
+    (the last column repeats its neighbour's, unused): one read per lookup instead of four."""
+    right = np.concatenate([cd[:, 1:], cd[:, -1:]], 1)
+    return np.stack([cd[:-1], right[:-1], cd[1:], right[1:]], -1)
 
 
 def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -350,7 +358,8 @@ def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.
         lut_t, inv_t = _interval_lut(prof.theta)
         lut_p, inv_p = _interval_lut(prof.phi)
         # each part of the data and the head's field that holds where it starts
-        parts = {"theta": prof.theta, "phi": prof.phi, "cd": prof.candela.ravel(), "lut_t": lut_t, "lut_p": lut_p,
+        parts = {"theta": prof.theta, "phi": prof.phi, "cd": prof.candela.ravel(), "lut_t": lut_t.ravel(),
+                 "lut_p": lut_p.ravel(), "cd4": _cell_corners(prof.candela).ravel(),
                  "alias_p": t.alias_prob, "alias_i": t.alias.astype(np.float64), "cos_theta": np.cos(prof.theta),
                  "cell_p": t.cell_prob.ravel()}
         offs = offset + np.concatenate([[0], np.cumsum([len(x) for x in parts.values()])])
