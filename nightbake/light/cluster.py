@@ -104,9 +104,13 @@ def connect(workers: int | None, scheduler: str | None, cores_per_worker: int | 
     if workers < 1:
         raise NightbakeError(f"--workers {workers}: give at least 1")
     # each worker's OpenCL device gets its share of the cores: N workers, not N × cores threads
-    share = str(cores_per_worker or max(1, budget.cores() // workers))
-    # PoCL 3, PoCL ≥ 4, Intel's CPU runtime
-    env = {"POCL_MAX_PTHREAD_COUNT": share, "POCL_CPU_MAX_CU_COUNT": share, "DPCPP_CPU_NUM_CUS": share}
+    env = cores_env(cores_per_worker or max(1, budget.cores() // workers))
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env, silence_logs=40) as cluster, distributed.Client(cluster) as client:
         yield Cluster(client, workers)
+
+
+def cores_env(cores: int) -> dict[str, str]:
+    """The environment that gives a process's OpenCL CPU device ``cores`` threads (set before its context
+    is made): PoCL 3, PoCL ≥ 4, Intel's CPU runtime."""
+    return {name: str(cores) for name in ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT", "DPCPP_CPU_NUM_CUS")}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import resource
 import tempfile
 import time
@@ -721,30 +722,67 @@ def _city_stages(n_lamps: int, folder: str) -> dict:
     return rows
 
 
-def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int, cores: int) -> float:
-    """Seconds to trace ``lamps`` on a LocalCluster of ``workers`` of ``cores`` OpenCL threads each
-    (started, and warmed with a first lamp, beforehand), from a prepared output folder copied fresh."""
+def _fresh_workspace(scene: str, out: str, name: str):
+    """A workspace on a fresh copy of the prepared output folder ``out`` (no cache, no shares), beside it."""
     import shutil
 
     from nightbake import pipeline
     from nightbake.config import load_scene
-    from nightbake.light.cluster import connect, trace_batch
     from nightbake.progress import Reporter
 
-    work = Path(out).with_name(f"out-{workers}w{cores}c")
+    work = Path(out).with_name(name)
     shutil.rmtree(work, ignore_errors=True)
     shutil.copytree(out, work, ignore=shutil.ignore_patterns("cache", "improved"))
     (work / "manifest.json").unlink()
     ws = pipeline.Workspace(load_scene(scene), work, Reporter(quiet=True))
     pipeline.run_preprocess(ws)
+    return ws
+
+
+def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int, cores: int) -> float:
+    """Seconds to trace ``lamps`` on a LocalCluster of ``workers`` of ``cores`` OpenCL threads each
+    (started, and warmed with a first lamp, beforehand), from a prepared output folder copied fresh."""
+    from nightbake.light.cluster import connect, trace_batch
+
+    ws = _fresh_workspace(scene, out, f"out-{workers}w{cores}c")
     with connect(workers, None, cores) as ws.cluster:
         # every worker opens the workspace and builds its tracer (one lamp) before the clock starts
         first = ws.lamps.ids[0]
-        ws.cluster.client.run(trace_batch, scene, {}, str(work.resolve()), {first: ws.light.keys[first]},
+        ws.cluster.client.run(trace_batch, scene, {}, str(ws.out.resolve()), {first: ws.light.keys[first]},
                               ws.kernel_device)
         t0 = time.perf_counter()
         ws.light._trace(lamps)  # the lamps' maps and shares, without the update of I and L after it
         return time.perf_counter() - t0
+
+
+def _worker_share(scene: str, out: str, lamps: list[str], tag: str, start) -> float:
+    """In a one-core process: what a worker does for ``lamps`` (trace, write each share and facade map),
+    timed from when every process of the run has warmed its tracer (``start``: a barrier)."""
+    from nightbake.light.cluster import cores_env
+
+    os.environ.update(cores_env(1))  # before the context is made
+    ws = _fresh_workspace(scene, out, f"out-work-{tag}")
+    light = ws.light
+    list(light.tracer.trace(ws.lamps.select(lamps[:1])))
+    start.wait()
+    t0 = time.perf_counter()
+    for r in light.tracer.trace(ws.lamps.select(lamps)):
+        light.write_traced(light.keys[r.lamp_id], r)
+    return time.perf_counter() - t0
+
+
+def work_scaling(scene: str, out: str, lamps: list[str]) -> tuple[float, float]:
+    """The tracing work's own speed-up, without Dask or a client: (seconds for one process to do a
+    worker's work for ``lamps``, seconds for two processes doing alternate halves at once)."""
+    import concurrent.futures
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Manager() as manager, concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
+        one = pool.submit(_worker_share, scene, out, lamps, "one", manager.Barrier(1)).result()
+        both = manager.Barrier(2)
+        halves = [pool.submit(_worker_share, scene, out, lamps[k::2], f"half{k}", both) for k in (0, 1)]
+        return one, max(f.result() for f in halves)
 
 
 PROBE_WORK = {"cpu": 20_000_000, "memory": 100}  # per probe run: loop iterations, passes over 64 MB (1–2 s)
@@ -846,12 +884,17 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         say(f"trace of {len(r['cluster_sample'])} lamps of the {r['lamps']}-lamp city on Dask workers, median of "
             f"{CLUSTER_RUNS} runs (range): {', '.join(parts)}; 2 one-core workers over 1: "
             f"{secs[1, 1] / secs[2, 1]:.2f}×, over 1 two-core worker: {secs[1, 2] / secs[2, 1]:.2f}×")
+        work = [work_scaling(r["scene"], r["out"], r["cluster_sample"]) for _ in range(CLUSTER_RUNS)]
+        alone, both = (float(np.median(v)) for v in zip(*work))
+        say(f"the workers' own work for those lamps (trace, write each share), without Dask or a client, medians of "
+            f"{CLUSTER_RUNS} runs: {alone:.2f} s in one process, {both:.2f} s in two at once (alternate halves): "
+            f"{alone / both:.2f}×")
         machine = machine_scaling(CLUSTER_RUNS, {k: max(1, n // 10) for k, n in PROBE_WORK.items()} if quick
                                   else PROBE_WORK)
         say("this machine's own speed-up of 2 processes over 1 on work that shares nothing, medians of "
             f"{CLUSTER_RUNS} runs: " + ", ".join(f"{kind} {2 * one / two:.2f}× ({one:.2f} s alone, {two:.2f} s for "
                                                   "two at once)" for kind, (one, two) in machine.items()))
-        rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}, machine=machine))
+        rows.append(dict(workers={f"{w}x{c}": v for (w, c), v in runs.items()}, machine=machine, work=work))
     return rows
 
 
