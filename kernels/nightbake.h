@@ -366,14 +366,14 @@ inline int8 interval8(int n, __global const float *lut, int n_lut, float inv_bin
     int8 k = clamp(convert_int8(x * inv_bin), 0, n_lut - 1);
     float4 r0 = vload4(k.s0, lut), r1 = vload4(k.s1, lut), r2 = vload4(k.s2, lut), r3 = vload4(k.s3, lut),
            r4 = vload4(k.s4, lut), r5 = vload4(k.s5, lut), r6 = vload4(k.s6, lut), r7 = vload4(k.s7, lut);
-    float8 i = (float8)(r0.x, r1.x, r2.x, r3.x, r4.x, r5.x, r6.x, r7.x);
+    int8 i = convert_int8((float8)(r0.x, r1.x, r2.x, r3.x, r4.x, r5.x, r6.x, r7.x));
     float8 next = (float8)(r0.y, r1.y, r2.y, r3.y, r4.y, r5.y, r6.y, r7.y);
     float8 at = (float8)(r0.z, r1.z, r2.z, r3.z, r4.z, r5.z, r6.z, r7.z);
     float8 after = (float8)(r0.w, r1.w, r2.w, r3.w, r4.w, r5.w, r6.w, r7.w);
-    int8 up = (convert_int8(i) < n - 2) & isgreaterequal(x, next); /* a true lane is -1 */
+    int8 up = (i < n - 2) & isgreaterequal(x, next); /* a true lane is -1 */
     *lo = select(at, next, up);
     *hi = select(next, after, up);
-    return convert_int8(i) - up;
+    return i - up;
 }
 
 /* table_at for eight directions given by their angles */

@@ -755,7 +755,7 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int,
         return time.perf_counter() - t0
 
 
-def _worker_share(scene: str, out: str, lamps: list[str], tag: str, start) -> float:
+def _worker_pass(scene: str, out: str, lamps: list[str], tag: str, start) -> float:
     """In a one-core process: what a worker does for ``lamps`` (trace, write each share and facade map),
     timed from when every process of the run has warmed its tracer (``start``: a barrier)."""
     from nightbake.light.cluster import cores_env
@@ -779,9 +779,9 @@ def work_scaling(scene: str, out: str, lamps: list[str]) -> tuple[float, float]:
 
     ctx = multiprocessing.get_context("spawn")
     with ctx.Manager() as manager, concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
-        one = pool.submit(_worker_share, scene, out, lamps, "one", manager.Barrier(1)).result()
+        one = pool.submit(_worker_pass, scene, out, lamps, "one", manager.Barrier(1)).result()
         both = manager.Barrier(2)
-        halves = [pool.submit(_worker_share, scene, out, lamps[k::2], f"half{k}", both) for k in (0, 1)]
+        halves = [pool.submit(_worker_pass, scene, out, lamps[k::2], f"half{k}", both) for k in (0, 1)]
         return one, max(f.result() for f in halves)
 
 
