@@ -56,3 +56,26 @@ def test_machine_scaling_times_one_process_then_two_at_once():
 def test_the_compose_growth_point_renders_a_view_of_the_untraced_sample_city():
     # a view of lamps no one traced shows L_remaining: the point bakes it before the clock starts
     assert 0 < _compose_growth(57_600) < 60
+
+
+def test_the_work_split_over_two_processes_writes_what_one_process_writes(tmp_path):
+    # work_scaling's halves must do the same work as its single pass, or its speed-up means nothing
+    from nightbake.studies.bench import _city_stage, work_scaling
+
+    big_city(tmp_path / "scene", 300)
+    for stage in ("preprocess", "bake L", "bake facades"):
+        _city_stage(stage, str(tmp_path))
+    scene, out = str(tmp_path / "scene" / "scene.toml"), str(tmp_path / "out")
+    s = load_scene(scene)
+    lamps = load_lamps(s.lamps.file, s.origin, s.lamps.default_profile).ids[100:106]
+    one, two = work_scaling(scene, out, list(lamps))
+    assert 0 < one < 60 and 0 < two < 60, (one, two)
+
+    def written(folder: str) -> dict:
+        root = tmp_path / folder
+        return {p.relative_to(root).as_posix(): p.read_bytes() for sub in ("improved", "cache")
+                for p in (root / sub).rglob("*") if p.is_file()}
+
+    alone = written("out-work-one")
+    assert sum(name.startswith("improved/lamps/") for name in alone) == len(lamps)
+    assert {**written("out-work-half0"), **written("out-work-half1")} == alone
