@@ -159,10 +159,20 @@ class Workspace:
 
     @cached_property
     def floor_masks(self):
+        """The under-building masks, their tiles stored in ``masks/<key>/`` and read back by every later
+        process; a folder of another key (other geometry, texel, splat radius or device) is stale."""
+        import shutil
+
         from nightbake.device.floor import FloorMasks
 
         p = self.scene.photons
-        return FloorMasks(self.prepared.near, p.floor_texel_m, p.splat_radius_m)
+        key = K.digest({"geometry": self.geometry_key, "texel": p.floor_texel_m, "splat_radius": p.splat_radius_m,
+                        "tile": FloorMasks.TILE, "device": self.kernel_device})[:K.KEY_CHARS]
+        root = self.out / "masks"
+        for old in root.glob("*") if root.is_dir() else ():
+            if old.name != key:
+                shutil.rmtree(old, ignore_errors=True)
+        return FloorMasks(self.prepared.near, p.floor_texel_m, p.splat_radius_m, store=root / key)
 
     @cached_property
     def has_glass(self) -> bool:

@@ -289,6 +289,32 @@ def test_floor_masks_are_the_vertical_ray_rule(tmp_path):
     assert not mask[under_bridge].any() and not mask[courtyard].any()
 
 
+def test_stored_mask_tiles_are_made_once_and_read_back_as_made(tmp_path, monkeypatch):
+    from nightbake.device.floor import FloorMasks
+
+    ws = workspace(tmp_path, [LAMP], boxes=[(4.0, -6.0, 12.0, 6.0, 5.0), (-9.0, 2.0, -3.0, 9.0, 7.0)],
+                   names=["b/0", "b/1"])
+    masks, p = ws.floor_masks, ws.scene.photons
+    made, _ = masks.slot(-128, -128, 256, normaliser=False)
+    stored = sorted(masks.store.glob("*.npz"))
+    assert made.sum() > 1000 and len(stored) == 4  # 256 texels from -128: 2 × 2 tiles of 128
+    unstored = FloorMasks(ws.prepared.near, p.floor_texel_m, p.splat_radius_m)
+    np.testing.assert_array_equal(unstored.slot(-128, -128, 256, normaliser=False)[0], made)
+    # another process's masks on the same store read every tile and make none
+    again = FloorMasks(ws.prepared.near, p.floor_texel_m, p.splat_radius_m, store=masks.store)
+    with monkeypatch.context() as m:
+        m.setattr(FloorMasks, "_masks", lambda *a, **k: pytest.fail("a stored tile was made again"))
+        np.testing.assert_array_equal(again.slot(-128, -128, 256, normaliser=False)[0], made)
+    # damaged tiles (not a tile, empty, cut short) are made again, and stored whole
+    stored[1].write_bytes(stored[1].read_bytes()[:40])
+    stored[2].write_bytes(b"not a tile")
+    stored[3].write_bytes(b"")
+    mended = FloorMasks(ws.prepared.near, p.floor_texel_m, p.splat_radius_m, store=masks.store)
+    np.testing.assert_array_equal(mended.slot(-128, -128, 256, normaliser=False)[0], made)
+    for f in stored:
+        assert np.load(f)["mask"].shape == (masks.TILE + 2 * masks.R,) * 2
+
+
 def test_the_triangle_grid_finds_every_triangle_a_scan_of_their_boxes_finds():
     """Triangles spanning several cells, negative coordinates, points far outside, radii below and above
     the cell: the grid gives exactly the boxes within reach (in double) that reach below z."""

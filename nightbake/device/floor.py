@@ -9,11 +9,16 @@ and measure leaves the texels under buildings out — all from these masks.
 Masks of the global floor-texel lattice (texel (a, b) centred at ((a + ½) t,
 (b + ½) t)) are kept in tiles with a least-recently-used policy, so memory stays
 bounded on any city; a grid off that lattice is evaluated at its own centres.
+With a ``store`` folder (keyed by all a mask depends on) each tile is made once,
+written there and read back by every later process: a cluster's workers and the
+runs after them do not remake the masks near their lamps.
 """
 
 from __future__ import annotations
 
+import zipfile
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 
@@ -35,8 +40,9 @@ class FloorMasks:
 
     TILE = 128
 
-    def __init__(self, near: NearTriangles, texel: float, splat_radius: float, capacity: int = 1024):
-        self.near, self.capacity = near, capacity
+    def __init__(self, near: NearTriangles, texel: float, splat_radius: float, capacity: int = 1024,
+                 store: Path | None = None):
+        self.near, self.capacity, self.store = near, capacity, store
         self.texel = texel
         self.R = int(np.ceil(splat_radius / texel))
         budget.require(capacity * (self.TILE + 2 * self.R) ** 2, "mask texels held", f"[photons] splat_radius_m = "
@@ -76,11 +82,37 @@ class FloorMasks:
     # ------------------------------------------------------------------ lattice tiles
     def _compute(self, keys: list[tuple[int, int]]) -> None:
         T, R = self.TILE, self.R
+        if self.store is not None:
+            keys = [key for key in keys if not self._read(key)]
         for a in range(0, len(keys), 64):
             part = keys[a:a + 64]
             m = self._masks(np.array([(i * T - R, j * T - R) for i, j in part]), T + 2 * R, self.texel)
             for k, key in enumerate(part):
                 self.tiles[key] = m[k]
+                if self.store is not None:
+                    self._write(key, m[k])
+
+    def _file(self, key: tuple[int, int]) -> Path:
+        return self.store / f"{key[0]}_{key[1]}.npz"
+
+    def _read(self, key: tuple[int, int]) -> bool:
+        """Take tile ``key`` from the store; False when it is not there (or not a whole tile)."""
+        side = self.TILE + 2 * self.R
+        try:
+            with np.load(self._file(key)) as f:
+                m = f["mask"]
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):  # absent, or not a tile
+            return False
+        if m.shape != (side, side) or m.dtype != np.uint8:
+            return False
+        self.tiles[key] = m
+        return True
+
+    def _write(self, key: tuple[int, int], mask: np.ndarray) -> None:
+        from nightbake.core.imageio import atomic_path
+
+        with atomic_path(self._file(key)) as tmp:  # workers may write the same tile: each renames whole bytes
+            np.savez_compressed(tmp, mask=mask)  # mostly zeros: the sample city's 17 kB tiles take 250–330 bytes
 
     def _normalise(self, keys: list[tuple[int, int]]) -> None:
         rt, T, R = runtime(), self.TILE, self.R

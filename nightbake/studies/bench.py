@@ -723,7 +723,7 @@ def _city_stages(n_lamps: int, folder: str) -> dict:
 
 
 def _fresh_workspace(scene: str, out: str, name: str):
-    """A workspace on a fresh copy of the prepared output folder ``out`` (no cache, no shares), beside it."""
+    """A workspace on a fresh copy of the prepared output folder ``out`` (no cache, shares or masks), beside it."""
     import shutil
 
     from nightbake import pipeline
@@ -732,7 +732,7 @@ def _fresh_workspace(scene: str, out: str, name: str):
 
     work = Path(out).with_name(name)
     shutil.rmtree(work, ignore_errors=True)
-    shutil.copytree(out, work, ignore=shutil.ignore_patterns("cache", "improved"))
+    shutil.copytree(out, work, ignore=shutil.ignore_patterns("cache", "improved", "masks"))
     (work / "manifest.json").unlink()
     ws = pipeline.Workspace(load_scene(scene), work, Reporter(quiet=True))
     pipeline.run_preprocess(ws)
