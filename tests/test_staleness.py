@@ -294,21 +294,17 @@ def test_another_opencl_device_remakes_every_kernel_made_map(tmp_path, monkeypat
 
 
 def test_the_stored_floor_masks_follow_the_floor_texel_and_the_geometry(tmp_path):
-    folder = tmp_path / "scene"
-    scene = make_scene(folder, lamps())
-    out = tmp_path / "out"
-    nightbake("run", scene, "--out", out)
-    first = [p.name for p in (out / "masks").iterdir()]
-    assert len(first) == 1 and any((out / "masks" / first[0]).glob("*.npz"))
-    # a finer floor texel: other masks, the old ones gone, and the outputs of a fresh run
-    scene.write_text(scene.read_text().replace("per_lamp = 20000", "per_lamp = 20000\nfloor_texel_m = 0.125"))
-    nightbake("run", scene, "--out", out)
-    second = [p.name for p in (out / "masks").iterdir()]
-    assert len(second) == 1 and second != first
-    assert_same_outputs(out, fresh_run(scene, tmp_path, "texel"))
-    # a building removed: its masks are not read again
-    make_scene(folder, lamps(), boxes=BOXES[::2], names=NAMES[::2])
-    scene.write_text(scene.read_text().replace("per_lamp = 20000", "per_lamp = 20000\nfloor_texel_m = 0.125"))
-    nightbake("run", scene, "--out", out)
-    assert [p.name for p in (out / "masks").iterdir()] not in (first, second)
-    assert_same_outputs(out, fresh_run(scene, tmp_path, "building"))
+    folder, out = tmp_path / "scene", tmp_path / "out"
+    finer = "per_lamp = 20000\nfloor_texel_m = 0.125"
+    seen = []
+    for tag, edit in (("first", None), ("texel", {}), ("building", dict(boxes=BOXES[::2], names=NAMES[::2]))):
+        scene = make_scene(folder, lamps(), **(edit or {}))
+        if edit is not None:  # a finer floor texel, then also a building removed
+            scene.write_text(scene.read_text().replace("per_lamp = 20000", finer))
+        nightbake("run", scene, "--out", out)
+        folders = list((out / "masks").iterdir())
+        # one folder of masks, of a key not seen before (the old ones removed), and a fresh run's outputs
+        assert len(folders) == 1 and any(folders[0].glob("*.npz")) and folders[0].name not in seen
+        seen.append(folders[0].name)
+        if edit is not None:
+            assert_same_outputs(out, fresh_run(scene, tmp_path, tag))
