@@ -169,7 +169,7 @@ class Workspace:
         key = K.digest({"geometry": self.geometry_key, "texel": p.floor_texel_m, "splat_radius": p.splat_radius_m,
                         "tile": FloorMasks.TILE, "device": self.kernel_device})[:K.KEY_CHARS]
         root = self.out / "masks"
-        for old in root.glob("*") if root.is_dir() else ():
+        for old in root.glob("*"):  # nothing where the folder is not yet
             if old.name != key:
                 shutil.rmtree(old, ignore_errors=True)
         return FloorMasks(self.prepared.near, p.floor_texel_m, p.splat_radius_m, store=root / key)

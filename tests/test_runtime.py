@@ -83,9 +83,9 @@ def test_the_runtime_runs_on_the_first_device_here_that_builds_a_kernel():
 
     r = rt.runtime()
     devices = sorted((d for p in cl.get_platforms() for d in p.get_devices()), key=rt.preference)
-    names = [f"{d.name} ({d.platform.name.strip()})" for d in devices]
+    names = [rt.label(d) for d in devices]
     if not os.environ.get("NIGHTBAKE_CL_DEVICE"):
-        assert list(r.passed_over) == names[:names.index(f"{r.device.name} ({r.device.platform.name.strip()})")]
+        assert list(r.passed_over) == names[:names.index(rt.label(r.device))]
         assert all(r.passed_over.values())
     out = r.zeros((1,), np.int32)
     r.launch(cl.Kernel(r.build("probe", rt.PROBE), "nightbake_probe"), (1,), out)

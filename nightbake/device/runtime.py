@@ -211,6 +211,11 @@ class Deferred:
         return self.array
 
 
+def label(device) -> str:
+    """A device as :attr:`CLRuntime.passed_over` names it: its name and its platform's."""
+    return f"{device.name} ({device.platform.name.strip()})"
+
+
 def identity(device) -> str:
     """What a kernel's bits depend on besides its inputs: the platform, the device and its driver."""
     return f"{device.platform.name} {device.platform.version}; {device.name}; {device.driver_version}"
@@ -268,7 +273,7 @@ def choose(devices: list, wanted: str, try_build=probe) -> tuple[object, object,
         context, said = try_build(device)
         if context is not None:
             return device, context, passed
-        passed[f"{device.name} ({device.platform.name.strip()})"] = said
+        passed[label(device)] = said
     why = "; ".join(f"{name}: {said}" for name, said in passed.items())
     hint = (" PoCL from PyPI (3.0, LLVM 14) does not know this CPU: install Intel's OpenCL CPU runtime, "
             "pip install 'nightbake[opencl-intel]'" if "unknown target CPU" in why else "")
