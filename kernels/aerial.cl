@@ -11,6 +11,10 @@
 #ifndef KIND
 #define KIND KIND_TABLE
 #endif
+/* OCTA > 0: tables are read resampled on an OCTA × OCTA octahedral map ([aerial] lookup = "resampled") */
+#ifndef OCTA
+#define OCTA 0
+#endif
 
 #if AERIAL_STRIP != 8
 #error "a work-item of the aerial kernel sums its strip as one float8: contract.py must have AERIAL_STRIP = 8"
@@ -52,6 +56,8 @@ void aerial(int width, int height, float x0, float y0, int col0, int row0, float
         float8 i = (float8)(0.25f / NB_PI);
 #elif KIND == KIND_COSINE
         float8 i = intensity_cosine8(dlx, dly, dlz, prof_param[lamp_prof[l]].x);
+#elif OCTA
+        float8 i = octahedral8(prof_data + prof_head[lamp_prof[l]].octa, OCTA, dlx, dly, dlz);
 #else
         int p = lamp_prof[l];
         float8 i = intensity_table8(prof_head[p], prof_param[p], prof_data, dlx, dly, dlz);

@@ -9,7 +9,8 @@
  * Profiles (see nightbake/photometry/profile.py, pack): a ProfileHead per profile gives offsets
  *   into one float array: theta[nt], phi[np] (radians), candela[nt * np] (cd per lm, row-major),
  *   interval lookup tables for theta and phi, the cells' alias table (keep-probabilities,
- *   aliases), cos(theta)[nt] and the cells' probabilities[(nt-1) * (np-1)];
+ *   aliases), cos(theta)[nt], the cells' probabilities[(nt-1) * (np-1)] and, for the aerial kernel's
+ *   resampled lookup (OCTA = n), the candela at the (n+1)² nodes of an octahedral map (head field octa);
  *   param[p] = (cosine exponent, theta LUT bins per radian,
  *   phi LUT bins per radian, 0).
  * Constants (PRIM_*, MAT_*, KIND_*, tolerances, sizes) and structs (ProfileHead, PhotonScene,
@@ -403,6 +404,30 @@ inline float8 intensity_table8(ProfileHead h, float4 q, __global const float *da
     float8 theta = nb_atan2(sqrt(dlx * dlx + dly * dly), -dlz);
     float8 phi = nb_atan2(dly, dlx);
     return table_at8(h, q, data, theta, select(phi, phi + 2.0f * NB_PI, isless(phi, (float8)(0.0f))));
+}
+
+/* a[k] for eight indices k */
+inline float8 gather8(__global const float *a, int8 k) {
+    return (float8)(a[k.s0], a[k.s1], a[k.s2], a[k.s3], a[k.s4], a[k.s5], a[k.s6], a[k.s7]);
+}
+
+/* cd/lm of a table profile resampled on an n × n octahedral map of the luminaire-frame sphere (nadir at
+ * its centre; photometry/profile.py: octahedral_coords), bilinear between its (n + 1)² nodes (row-major,
+ * the profile's ``octa`` part of the data), toward eight directions: no angle, no search */
+inline float8 octahedral8(__global const float *nodes, int n, float8 dlx, float8 dly, float8 dlz) {
+    float8 w = -dlz;
+    float8 a = 1.0f / (fabs(dlx) + fabs(dly) + fabs(w));
+    float8 u = dlx * a, v = dly * a;
+    int8 up = isless(w, (float8)(0.0f)); /* the upper hemisphere, folded into the map's corners */
+    float8 s = select(u, (1.0f - fabs(v)) * copysign((float8)(1.0f), u), up);
+    float8 t = select(v, (1.0f - fabs(u)) * copysign((float8)(1.0f), v), up);
+    float8 fu = (s + 1.0f) * (0.5f * n), fv = (t + 1.0f) * (0.5f * n);
+    int8 i = clamp(convert_int8(fu), 0, n - 1), j = clamp(convert_int8(fv), 0, n - 1); /* fu, fv >= 0 */
+    float8 tu = fu - convert_float8(i), tv = fv - convert_float8(j);
+    int8 c = j * (n + 1) + i;
+    float8 lo = mix(gather8(nodes, c), gather8(nodes + 1, c), tu);
+    float8 hi = mix(gather8(nodes + n + 1, c), gather8(nodes + n + 2, c), tu);
+    return mix(lo, hi, tv);
 }
 
 inline float8 intensity_cosine8(float8 dlx, float8 dly, float8 dlz, float n) {

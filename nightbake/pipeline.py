@@ -235,7 +235,8 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
         raise NightbakeError(f"--lamps: no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     if source == "aerial":
         sub = ws.lamps.select(lamp_ids)
-        lux = bake.aerial_map(sub, grid, ws.scene.aerial.r_max_m).astype(np.float64)
+        lux = bake.aerial_map(sub, grid, ws.scene.aerial.r_max_m, octahedral=ws.scene.aerial.octahedral
+                              ).astype(np.float64)
     elif source == "photons":
         lux = np.zeros(grid.shape)
         cap = ws.scene.cache.capacity_lamps

@@ -306,8 +306,10 @@ class Workspace:
                              f"a {grid.width * grid.texel:.4g} × {grid.height * grid.texel:.4g} m floor",
                              "raise [aerial] texel_m", self.out, s.path, s.line_of("aerial", "texel_m"))
         tiling = self.tiling(grid)
+        # the exact lookup keeps the key it had before there was a choice
+        lookup = {"octahedral": s.aerial.octahedral} if s.aerial.octahedral else {}
         base = K.digest({"grid": grid.transform(), "r_max": s.aerial.r_max_m, "tile": tiling.side,
-                         "device": self.kernel_device})
+                         "device": self.kernel_device, **lookup})
         members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
         sig = K.aerial_signatures(lamps)
         keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
@@ -317,7 +319,8 @@ class Workspace:
                              "tiles", len(tiling)) as up:
             def produce(t: TileId) -> np.ndarray:
                 rows, cols = tiling.window(t)
-                return bake.aerial_map(lamps.subset(members.get(t, [])), grid, s.aerial.r_max_m, rows=rows, cols=cols)
+                return bake.aerial_map(lamps.subset(members.get(t, [])), grid, s.aerial.r_max_m, rows=rows, cols=cols,
+                                       octahedral=s.aerial.octahedral)
             self.save_tiles(name, stem, tiling, keys, produce, "lux", donors=(donor,) if donor else (), progress=up,
                             lamps=len(lamps))
         m.aerial[name] = AerialRecord(base, {})

@@ -88,6 +88,28 @@ def test_many_lamps_kernel_equals_numpy_reference(sample_profile):
     np.testing.assert_allclose(got[~edge], ref[~edge], rtol=RTOL, atol=1e-6 * ref.max())
 
 
+@pytest.mark.parametrize("n", [16, 33])
+def test_the_resampled_lookup_is_its_numpy_reference(sample_profile, n):
+    rng = np.random.default_rng(6)
+    m = 40
+    # tilts to ±100°: some of the floor is in a lamp's upper hemisphere, the map's folded corners
+    lamps = Lamps(tuple(map(str, range(m))), np.c_[rng.uniform(0, 60, m), rng.uniform(0, 40, m),
+                                                   rng.uniform(4, 12, m)],
+                  rng.uniform(0, 20000, m), (np.arange(m) % 3).astype(np.int32),
+                  (isotropic(), cosine(2), sample_profile), rng.uniform(0, 360, m), rng.uniform(-100, 100, m))
+    grid = Grid(0.0, 0.0, 0.25, 240, 160)
+    got = aerial_map(lamps, grid, 25.0, octahedral=n)
+    ref = aerial_reference(lamps, grid, 25.0, octahedral=n)
+    edge = aerial_reference(lamps, grid, 25.0 * (1 - 1e-7)) != aerial_reference(lamps, grid, 25.0 * (1 + 1e-7))
+    np.testing.assert_allclose(got[~edge], ref[~edge], rtol=RTOL, atol=1e-6 * ref.max())
+    exact = aerial_reference(lamps, grid, 25.0)
+    assert np.abs(ref - exact).max() > 1e-3 * exact.max()  # the coarse map is not the exact lookup
+    # the analytic profiles are read as they were
+    closed = np.arange(m) % 3 < 2
+    np.testing.assert_array_equal(aerial_map(lamps.subset(np.flatnonzero(closed)), grid, 25.0, octahedral=n),
+                                  aerial_map(lamps.subset(np.flatnonzero(closed)), grid, 25.0))
+
+
 def test_zero_flux_and_no_lamps():
     grid = Grid(0, 0, 1.0, 16, 16)
     assert not aerial_map(one_lamp(isotropic(), flux=0.0), grid, 30.0).any()

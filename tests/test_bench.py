@@ -38,9 +38,11 @@ def test_the_aerial_benchmark_times_every_size_against_numpy():
 
     lines = []
     rows = bench_bake(say=lines.append, quick=True)
-    assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024), (1000, 1024), (100, 1024)]
+    assert [(r["lamps"], r["size"]) for r in rows] == [(1000, 1024)] * 4 + [(100, 1024)]
     assert rows[0]["seconds"] > 0 and rows[0]["numpy_seconds_scaled"] > 0
-    assert [r.get("profile") for r in rows] == [None, "no table", "map alone"]
+    assert [r.get("profile") for r in rows] == [None, "resampled 64", "resampled 256", "no table", "map alone"]
+    coarse, fine = rows[1]["error"], rows[2]["error"]
+    assert 0 < fine["p99"] < coarse["p99"] < 0.05 and 0 < fine["of_peak"] < coarse["of_peak"]
     assert any("numpy (baseline)" in line for line in lines)
 
 

@@ -99,3 +99,44 @@ def test_kernel_tables_hold_each_bins_interval_and_each_cells_corners():
     corners = _cell_corners(cd)
     assert corners.shape == (2, 4, 4)
     np.testing.assert_array_equal(corners[1, 2], [cd[1, 2], cd[1, 3], cd[2, 2], cd[2, 3]])
+
+
+@pytest.mark.parametrize("n", [8, 9, 64])
+def test_the_octahedral_map_puts_the_nadir_at_its_centre_and_reads_its_nodes_back(n):
+    from nightbake.photometry.profile import octahedral_coords, octahedral_directions, octahedral_intensity
+
+    d = octahedral_directions(n)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, rtol=1e-12)
+    s = np.linspace(-1, 1, n + 1)
+    u, v = np.meshgrid(s, s)
+    lower = np.abs(u) + np.abs(v) < 1 - 1e-12
+    assert np.all(d[..., 2][lower] < 0) and np.all(d[..., 2][~lower] >= -1e-12)  # the floor's half is whole
+    for corner in (d[0, 0], d[0, -1], d[-1, 0], d[-1, -1]):
+        np.testing.assert_allclose(corner, [0, 0, 1], atol=1e-12)  # the zenith
+    if n % 2 == 0:
+        np.testing.assert_allclose(d[n // 2, n // 2], [0, 0, -1], atol=1e-12)
+    # the map of a node's direction is the node (up to the fold's seams, which name one direction twice)
+    cu, cv = octahedral_coords(d)
+    inner = (np.abs(u) + np.abs(v) < 1 - 1e-9) | ((np.abs(u) < 1 - 1e-9) & (np.abs(v) < 1 - 1e-9))
+    np.testing.assert_allclose(cu[inner], u[inner], atol=1e-12)
+    np.testing.assert_allclose(cv[inner], v[inner], atol=1e-12)
+    values = np.random.default_rng(n).uniform(0, 1, (n + 1, n + 1))
+    seams = octahedral_intensity(values, d)  # the bilinear lookup gives every node its value back
+    np.testing.assert_allclose(seams[inner], values[inner], rtol=1e-12, atol=1e-12)
+
+
+def test_the_resampled_lookup_converges_on_the_exact_one(sample_profile):
+    from nightbake.photometry.profile import octahedral_intensity
+
+    d = np.random.default_rng(1).normal(size=(100_000, 3))
+    exact = sample_profile.intensity_dir(d)
+    lower = d[:, 2] < 0
+    worst, mean = [], []
+    for n in (32, 64, 128, 256):
+        err = np.abs(octahedral_intensity(sample_profile.octahedral_nodes(n), d) - exact)
+        worst.append(err.max() / exact.max())
+        mean.append(err[lower].mean() / exact[lower].mean())
+    # first order at the table's kinks and the cut-off, second order between them
+    assert all(a / b > 1.8 for a, b in zip(worst, worst[1:])), worst
+    assert all(a / b > 3.0 for a, b in zip(mean, mean[1:])), mean
+    assert worst[-1] < 0.01 and mean[-1] < 1e-3, (worst, mean)  # 256, the default: under 1 % anywhere

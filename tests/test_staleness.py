@@ -308,3 +308,22 @@ def test_the_stored_floor_masks_follow_the_floor_texel_and_the_geometry(tmp_path
         seen.append(folders[0].name)
         if edit is not None:
             assert_same_outputs(out, fresh_run(scene, tmp_path, tag))
+
+
+def test_the_aerial_lookup_rebakes_the_aerial_maps_alone(tmp_path):
+    folder = tmp_path / "scene"
+    scene = make_scene(folder, lamps())
+    out = tmp_path / "out"
+    nightbake("run", scene, "--out", out)
+    exact = {name: sha for name, (_, sha) in products(out).items()}
+    text = scene.read_text()
+    for cells in (32, 64):
+        scene.write_text(text.replace("r_max_m = 20.0", f'r_max_m = 20.0\nlookup = "resampled"\nlookup_cells = {cells}'))
+        nightbake("run", scene, "--out", out)
+        assert stage(out, "preprocess").status == "skipped"
+        assert stage(out, "trace").detail["traced_lamps"] == []
+        assert products(out)["L"][1] != exact["L"]
+        assert_same_outputs(out, fresh_run(scene, tmp_path, f"cells{cells}"))
+    scene.write_text(text)  # back to the exact lookup: the very outputs of the first run
+    nightbake("run", scene, "--out", out)
+    assert {name: sha for name, (_, sha) in products(out).items()} == exact

@@ -10,6 +10,10 @@ from nightbake.studies.trade import GATHER, PHOTONS, cells, pareto, run_trade
 
 def test_quick_trade_study(tmp_path):
     scene = generate(tmp_path / "city")
+    # the studied lamp (the heart of the city's best-lit street) gets a measured profile, which the
+    # resampled lookup of L reads
+    lamps = scene.parent / "lamps.csv"
+    lamps.write_text(lamps.read_text().replace("6.0,3500,isotropic", "6.0,3500,profiles/street-8m.ies"))
     lines = []
     rows = run_trade(scene, tmp_path / "bench", quick=True, say=lines.append)
     for name in ("trade.csv", "trade.md", "trade.png", "aerial_error.png"):
@@ -29,12 +33,15 @@ def test_quick_trade_study(tmp_path):
     # the facade twin of L is closer to the gathered facades than the paper's dimming of L
     twin, paper = by[("aerial only", "L, facades unoccluded")], by[("aerial only", "L, facades paper")]
     assert twin.facade_nrmse < paper.facade_nrmse
+    # L read through the coarse resampled table: the exact L's error and the lookup's, about 1 % of E
+    resampled = by[("aerial only", "L resampled 64²")]
+    assert twin.nrmse < resampled.nrmse < 0.05
     front = pareto(rows)
     others = [r for r in rows if r.knob != "reference"]
     assert front and all(not (o.seconds < f.seconds and o.rmse_lux < f.rmse_lux) for f in front for o in others)
     assert rows[0].knob == "reference" and rows[0].rmse_lux == 0.0
     md = (tmp_path / "bench" / "trade.md").read_text()
-    assert "Recommended" in md and "preview" in md and "facades" in md
+    assert "Recommended" in md and "preview" in md and "facades" in md and "resampled table" in md
     assert any(line.startswith("reference (direct)") for line in lines)
 
 

@@ -27,6 +27,7 @@ from nightbake.core.files import read_text
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
+from nightbake.photometry.profile import octahedral_intensity
 from nightbake.photometry.spectra import NEUTRAL, check_spectrum
 
 REQUIRED = ("id", "x", "y", "z", "flux_lm")
@@ -76,10 +77,14 @@ class Lamps:
         except KeyError:
             raise NightbakeError(f"no lamp with id {lamp_id!r}") from None
 
-    def intensity(self, i: int, d_world: np.ndarray) -> np.ndarray:
-        """Candela of lamp ``i`` toward (..., 3) world directions."""
+    def intensity(self, i: int, d_world: np.ndarray, octahedral: int = 0) -> np.ndarray:
+        """Candela of lamp ``i`` toward (..., 3) world directions; ``octahedral`` = n > 0: a table profile
+        read resampled on an n × n octahedral map, as L's ``resampled`` lookup reads it."""
         d_local = np.einsum("ij,...j->...i", self.rotation[i], d_world)
-        return self.flux[i] * self.profiles[self.profile_index[i]].intensity_dir(d_local)
+        profile = self.profiles[self.profile_index[i]]
+        if octahedral and profile.kind == TABLE:
+            return self.flux[i] * octahedral_intensity(profile.octahedral_nodes(octahedral), d_local)
+        return self.flux[i] * profile.intensity_dir(d_local)
 
     def subset(self, idx: np.ndarray) -> Lamps:
         idx = np.asarray(idx, dtype=np.int64)

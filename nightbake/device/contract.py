@@ -41,11 +41,11 @@ LEDGER_COUNTS = ("n_floor", "n_facade")  # photons stored on the floor, on facad
 LEDGER = LEDGER_ENERGIES + LEDGER_COUNTS  # a photon's row of the ledger (L_<NAME> in the kernels)
 
 # ----------------------------------------------------------------------------- structs
-# a profile's kind, sizes and offsets into the profiles' data array (photometry/profile.py: pack); the
-# pad makes it 64 bytes, one cache line
+# a profile's kind, sizes and offsets into the profiles' data array (photometry/profile.py: pack): 64
+# bytes, one cache line
 PROFILE_HEAD = np.dtype([(name, np.int32) for name in (
     "kind", "nt", "np", "theta", "phi", "cd", "lut_t", "n_lut_t", "lut_p", "n_lut_p", "alias_p", "alias_i",
-    "cos_theta", "cell_p", "cd4", "pad")])
+    "cos_theta", "cell_p", "cd4", "octa")])
 # what a photon meets (photons.cl): reach, BVH size, albedo image placement, materials, path limits
 PHOTON_SCENE = np.dtype([
     ("seed", np.uint32), ("r_max", np.float32), ("n_nodes", np.int32),

@@ -65,6 +65,14 @@ class Profile:
         theta, phi = direction_angles(d_local)
         return self.intensity(theta, phi)
 
+    def octahedral_nodes(self, n: int) -> np.ndarray:
+        """(n + 1, n + 1) float64 cd/lm at the nodes of an n × n octahedral map (:func:`octahedral_directions`),
+        made once per n: every tile of L reads them."""
+        made = self.__dict__.setdefault("_octahedral", {})  # a cache beside the frozen fields
+        if n not in made:
+            made[n] = self.intensity_dir(octahedral_directions(n))
+        return made[n]
+
     @cached_property
     def theta_reach(self) -> float:
         """The largest angle from the nadir at which the profile emits (radians): π/2 or less for a
@@ -333,7 +341,46 @@ def _cell_corners(cd: np.ndarray) -> np.ndarray:
     return np.stack([cd[:-1], right[:-1], cd[1:], right[1:]], -1)
 
 
-def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def octahedral_directions(n: int) -> np.ndarray:
+    """(n + 1, n + 1, 3) unit luminaire-frame directions of the nodes of an n × n octahedral map of the
+    sphere, [row v, column u] for u, v from -1 to 1: the nadir at the centre, the lower hemisphere the
+    diamond |u| + |v| ≤ 1, the upper one folded into the corners (so the floor's directions are whole)."""
+    s = np.linspace(-1.0, 1.0, n + 1)
+    u, v = np.meshgrid(s, s)
+    w = 1.0 - np.abs(u) - np.abs(v)  # toward the nadir
+    d = np.stack([*_fold(u, v, w < 0), -w], -1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _fold(u: np.ndarray, v: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The octahedral map's fold of the upper hemisphere into the corners, where ``up``: its own inverse."""
+    return (np.where(up, (1.0 - np.abs(v)) * np.copysign(1.0, u), u),
+            np.where(up, (1.0 - np.abs(u)) * np.copysign(1.0, v), v))
+
+
+def octahedral_coords(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) in [-1, 1]² of (..., 3) luminaire-frame directions (any length > 0) on the octahedral map
+    of :func:`octahedral_directions`."""
+    d = np.asarray(d, np.float64)
+    x, y, w = d[..., 0], d[..., 1], -d[..., 2]
+    a = np.abs(x) + np.abs(y) + np.abs(w)
+    return _fold(x / a, y / a, w < 0)
+
+
+def octahedral_intensity(nodes: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """I (cd/lm) toward (..., 3) luminaire-frame directions, bilinear between the (n + 1, n + 1) values
+    ``nodes`` of a profile at :func:`octahedral_directions` (n): the resampled lookup's reference."""
+    n = nodes.shape[0] - 1
+    u, v = octahedral_coords(d)
+    fu, fv = (u + 1.0) * (0.5 * n), (v + 1.0) * (0.5 * n)
+    i, j = np.clip(fu.astype(np.int64), 0, n - 1), np.clip(fv.astype(np.int64), 0, n - 1)
+    tu, tv = fu - i, fv - j
+    return ((1 - tv) * ((1 - tu) * nodes[j, i] + tu * nodes[j, i + 1])
+            + tv * ((1 - tu) * nodes[j + 1, i] + tu * nodes[j + 1, i + 1]))
+
+
+def pack(profiles: tuple[Profile, ...] | list[Profile], octahedral: int = 0
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Kernel layout of a list of profiles.
 
     Returns ``head`` (P,) ``PROFILE_HEAD`` (nightbake/device/contract.py): kind, counts and offsets
@@ -342,7 +389,8 @@ def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.
     ``data`` float32 holding, per table profile: θ, φ (radians), candela
     (cd/lm, nθ×nφ row-major), the θ and φ interval LUTs, the alias table
     (keep-probabilities, aliases as floats) of the cells, cos θ (nθ) and the
-    cells' probabilities ((nθ-1)×(nφ-1)).
+    cells' probabilities ((nθ-1)×(nφ-1)); with ``octahedral`` = n > 0 also the profile resampled on an
+    n × n octahedral map: its (n + 1)² nodes, row-major (head field ``octa``).
     """
     n = max(len(profiles), 1)
     head = np.zeros(n, PROFILE_HEAD)
@@ -362,6 +410,8 @@ def pack(profiles: tuple[Profile, ...] | list[Profile]) -> tuple[np.ndarray, np.
                  "lut_p": lut_p.ravel(), "cd4": _cell_corners(prof.candela).ravel(),
                  "alias_p": t.alias_prob, "alias_i": t.alias.astype(np.float64), "cos_theta": np.cos(prof.theta),
                  "cell_p": t.cell_prob.ravel()}
+        if octahedral:
+            parts["octa"] = prof.octahedral_nodes(octahedral).ravel()
         offs = offset + np.concatenate([[0], np.cumsum([len(x) for x in parts.values()])])
         sizes = {"nt": len(prof.theta), "np": len(prof.phi), "n_lut_t": len(lut_t), "n_lut_p": len(lut_p)}
         for name, value in {**dict(zip(parts, offs)), **sizes}.items():

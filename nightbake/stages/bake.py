@@ -32,26 +32,29 @@ from nightbake.tolerances import MIN_LAMP_HEIGHT
 BAND_ROWS = 1024   # rows per kernel launch (bounded launches); a multiple of TILE
 
 
-def lamp_illuminance(lamps: Lamps, i: int, x: np.ndarray, y: np.ndarray, r_max: float) -> np.ndarray:
-    """Closed-form unoccluded floor illuminance (lux) of lamp ``i`` at local floor points, float64."""
+def lamp_illuminance(lamps: Lamps, i: int, x: np.ndarray, y: np.ndarray, r_max: float,
+                     octahedral: int = 0) -> np.ndarray:
+    """Closed-form unoccluded floor illuminance (lux) of lamp ``i`` at local floor points, float64
+    (``octahedral``: the profile read as :func:`aerial_map` reads it with that argument)."""
     q = lamps.position[i]
     dx, dy = np.asarray(x, np.float64) - q[0], np.asarray(y, np.float64) - q[1]
     r2 = dx * dx + dy * dy
     d2 = r2 + q[2] ** 2
     d = np.stack(np.broadcast_arrays(dx, dy, np.full_like(dx, -q[2])), axis=-1)
-    e = lamps.intensity(i, d) * q[2] / (d2 * np.sqrt(d2))
+    e = lamps.intensity(i, d, octahedral) * q[2] / (d2 * np.sqrt(d2))
     return np.where(r2 <= r_max * r_max, e, 0.0)
 
 
 def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None,
-               cols: slice | None = None) -> np.ndarray:
+               cols: slice | None = None, octahedral: int = 0) -> np.ndarray:
     """(H, W) float32 aerial light map L in lux, computed in OpenCL.
 
     ``rows``/``cols`` (starting on multiples of TILE) bake only that window of the
     grid, bit-identical to the same texels of a whole bake: texel centres are computed
     from the grid's origin and each texel sums the same lamps in the same order (its
     tile's, in lamp order). Lamps are launched in groups of one profile kind (the kernel
-    is specialised per kind), each group adding onto the map in a fixed order.
+    is specialised per kind), each group adding onto the map in a fixed order. ``octahedral`` = n > 0
+    reads table profiles resampled on an n × n octahedral map (``[aerial] lookup = "resampled"``).
     """
     import pyopencl as cl
 
@@ -68,7 +71,7 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None
         return out
     rt = runtime()
     kinds = np.array([p.kind for p in lamps.profiles], np.int32)[lamps.profile_index]
-    prof_bufs = [rt.to_device(a) for a in pack(lamps.profiles)]
+    prof_bufs = [rt.to_device(a) for a in pack(lamps.profiles, octahedral)]
     lamp_bufs = [rt.to_device(a) for a in (np.concatenate([lamps.position, lamps.flux[:, None]], 1).astype(np.float32),
                                            lamps.rotation.astype(np.float32).ravel(),
                                            lamps.profile_index.astype(np.int32))]
@@ -84,7 +87,7 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None
                                         tiles_x, tiles_y, r_max)
             if not len(members):
                 continue
-            kernel = rt.kernel("aerial", "aerial", {"KIND": int(kind)})
+            kernel = rt.kernel("aerial", "aerial", {"KIND": int(kind), "OCTA": octahedral})
             kernel(rt.queue, (tiles_x * TILE // STRIP, tiles_y * TILE), (TILE // STRIP, TILE),
                    np.int32(width), np.int32(band), np.float32(grid.x0), np.float32(grid.y0), np.int32(col0),
                    np.int32(row0), np.float32(grid.texel), np.float32(r_max), np.int32(tiles_x),

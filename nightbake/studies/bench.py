@@ -60,13 +60,27 @@ def random_lamps(n: int, extent: float, seed: int = 0) -> Lamps:
 
 
 FEW_LAMPS = 100  # the aerial benchmark's "map alone": writing the map, not evaluating lamps
+RESAMPLED = (64, 256)  # the octahedral maps the aerial benchmark times against the exact lookup
+LIT_LUX = 1.0  # where a street is lit: the errors of a lookup are relative to E at texels of at least this
+
+
+def lookup_error(got: np.ndarray, exact: np.ndarray) -> dict[str, float]:
+    """How far a map ``got`` is from the ``exact`` one (same shape, lux): the median, 99th percentile and
+    largest relative error over texels the exact map lights with at least LIT_LUX, and the largest
+    difference over the largest value."""
+    lit = exact >= LIT_LUX
+    ref = exact[lit]
+    rel = np.abs(got[lit] - ref) / ref if len(ref) else np.zeros(1, np.float32)  # float32: a city map's worth
+    return dict(median=float(np.median(rel)), p99=float(np.quantile(rel, 0.99)), max=float(rel.max()),
+                of_peak=float(np.abs(got - exact).max() / max(float(exact.max()), 1e-30)))
 
 
 def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4096, 16384),
                counts=(10_000, 100_000), extent: float = 4096.0, r_max: float = 30.0) -> list[dict]:
     """Aerial map L: lamps × map sizes over a fixed city; baseline = vectorised numpy on the smallest.
-    Then the largest case with an isotropic lamp (no table to read) and with only FEW_LAMPS of them (the
-    map's own cost): how much of its time the photometric lookup takes."""
+    Then the largest case with the resampled lookup (``[aerial] lookup``) of each of RESAMPLED cells, and
+    its error against the exact map; with an isotropic lamp (no table to read) and with only FEW_LAMPS of
+    them (the map's own cost): how much of its time the photometric lookup takes."""
     from nightbake.oracles.bakes import aerial_reference
     from nightbake.stages.bake import aerial_map
 
@@ -90,13 +104,28 @@ def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4
         for size in sizes:
             grid = Grid(0.0, 0.0, extent / size, size, size)
             t0 = time.perf_counter()
-            aerial_map(lamps, grid, r_max)
+            exact = aerial_map(lamps, grid, r_max)
             dt = time.perf_counter() - t0
             evals = n * math.pi * r_max**2 / grid.texel**2
             ratio = t_np * (evals / (counts[0] * math.pi * r_max**2 / grid0.texel**2)) / dt
             _print(say, [n, size, f"{grid.texel:g}", f"{dt:.2f}", f"{evals / dt / 1e6:.0f}", f"{ratio:.1f}"],
                    widths)
             rows.append(dict(lamps=n, size=size, seconds=dt, numpy_seconds_scaled=ratio * dt))
+            if (n, size) != (counts[-1], sizes[-1]):
+                del exact
+    say(f"the last case with the resampled lookup, its error against the exact map where E ≥ {LIT_LUX:g} lx "
+        "(median, 99th percentile and largest), and the largest difference over the peak:")
+    for cells in RESAMPLED:
+        t0 = time.perf_counter()
+        got = aerial_map(lamps, grid, r_max, octahedral=cells)
+        dt = time.perf_counter() - t0
+        err = lookup_error(got, exact)
+        del got
+        _print(say, [n, size, f"{grid.texel:g}", f"{dt:.2f}", f"{evals / dt / 1e6:.0f}",
+                     f"resampled {cells}²: {100 * err['median']:.2g} / {100 * err['p99']:.2g} / "
+                     f"{100 * err['max']:.2g} %, {100 * err['of_peak']:.2g} % of the peak"], widths)
+        rows.append(dict(lamps=n, size=size, seconds=dt, profile=f"resampled {cells}", error=err))
+    del exact
     # what the largest case costs without its photometric table: the floor under any per-texel lookup
     from nightbake.photometry.profile import isotropic
 

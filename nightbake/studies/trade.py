@@ -26,7 +26,9 @@ import numpy as np
 from nightbake import pipeline
 from nightbake.config import Scene, load_scene, scene_toml
 from nightbake.core.imageio import atomic_path, pyplot, save_figure, write_text
+from nightbake.photometry.profile import TABLE
 from nightbake.progress import Reporter
+from nightbake.studies.bench import LIT_LUX, RESAMPLED, lookup_error, rss_mb
 
 Knob = tuple[str, object, dict]  # (knob, value, overrides)
 
@@ -228,8 +230,6 @@ class Study:
 
 def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> list[Row]:
     """Measure every knob on the scene; write the CSV, Markdown table and plots to ``out``."""
-    from nightbake.studies.bench import rss_mb
-
     out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(out / "work", ignore_errors=True)  # scratch: every setting starts from nothing
     st = Study(scene_path, out, quick, say)
@@ -304,7 +304,22 @@ def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> li
         r = rows[-1]
         say(f"  {'aerial only':<30} {value:>17}  {seconds:7.2f} s  floor {r.nrmse:7.2%} per texel, "
             f"{r.nrmse_cell:7.2%} on 1 m cells, facades {r.facade_nrmse:7.2%}")
+    # L with the resampled lookup: its time, and how far it is from the exact L above
+    lookups = {}
+    measured = any(st.first.lamps.profiles[k].kind == TABLE for k in st.first.lamps.profile_index)
+    for cells in (RESAMPLED[:1] if quick else RESAMPLED) if measured else ():  # else it reads nothing
+        ws = st.workspace(f"lookup-{cells}", {"aerial": {"lookup": "resampled", "lookup_cells": cells}})
+        t_cells = math.inf
+        for _ in range(1 if quick else 3):
+            t0 = time.perf_counter()
+            resampled = pipeline.run_measure(ws, st.window, st.texel, "aerial")
+            t_cells = min(t_cells, time.perf_counter() - t0)
+        rows.append(row("aerial only", f"L resampled {cells}²", t_cells, "direct", resampled.lux, None))
+        lookups[cells] = (t_cells, lookup_error(np.nan_to_num(resampled.lux), np.nan_to_num(m.lux)))
+        say(f"  {'aerial only':<30} {rows[-1].value:>17}  {t_cells:7.2f} s  {lookups[cells][1]['p99']:.2%} from "
+            "the exact L (99th percentile where lit)")
     why = aerial_error_map(m, refs["direct"][0], out / "aerial_error.png", say)
+    why["lookup"] = (seconds, lookups)
     why.update(facade_ratios(twin, paper, refs["direct"][1], visible))
     if "gather 4" in maps and "gather 16" in maps:  # the default against a 16-point gather
         (f4, c4), (f16, c16) = maps["gather 4"], maps["gather 16"]
@@ -371,7 +386,13 @@ def write_outputs(rows: list[Row], out: Path, refs: dict, ids: list[str], why: d
               f"illuminance on average, mean relative error {why['twin_rel_error']:.0%}; the paper's approximation "
               f"(L below the point, dimmed with height) {why['paper_ratio']:.2f}× and {why['paper_rel_error']:.0%}, "
               f"over {why['facade_texels']:,} lit facade texels.",
-              "", "Recommended (from the measured front):", ""]
+              "", f"L read through the resampled table (`[aerial] lookup = \"resampled\"`), against the exact L "
+              f"where it is at least {LIT_LUX:g} lux:", ""]
+    exact_s, lookups = why["lookup"]
+    lines += [f"- {cells}² cells: L in {t:.2f} s against {exact_s:.2f} s, off by {e['median']:.2%} (median), "
+              f"{e['p99']:.2%} (99th percentile) and {e['max']:.2%} (largest)."
+              for cells, (t, e) in lookups.items()] or ["- no studied lamp has a measured profile: nothing to resample."]
+    lines += ["", "Recommended (from the measured front):", ""]
     lines += [f"- **{use}**: {desc}" for use, desc in recommend(rows).items()]
     write_text(out / "trade.md", "\n".join(lines) + "\n")
     plot(rows, front, out / "trade.png")
