@@ -2,10 +2,13 @@
 
 import math
 
+import numpy as np
+import pytest
+
 from nightbake.config import load_scene
 from nightbake.core.geometry import load_buildings
 from nightbake.core.lamps import load_lamps
-from nightbake.studies.bench import _compose_growth, big_city, machine_scaling
+from nightbake.studies.bench import _compose_growth, big_city, lookup_error, machine_scaling
 
 
 def test_big_city_has_n_lamps_and_about_n_over_1_2_buildings(tmp_path):
@@ -44,6 +47,16 @@ def test_the_aerial_benchmark_times_every_size_against_numpy():
     coarse, fine = rows[1]["error"], rows[2]["error"]
     assert 0 < fine["p99"] < coarse["p99"] < 0.05 and 0 < fine["of_peak"] < coarse["of_peak"]
     assert any("numpy (baseline)" in line for line in lines)
+
+
+def test_a_lookups_error_is_relative_where_the_street_is_lit():
+    exact = np.array([[0.5, 2.0], [4.0, 10.0]], np.float32)  # 0.5 lux is below LIT_LUX: not counted
+    got = np.array([[0.9, 2.2], [4.0, 9.0]], np.float32)
+    err = lookup_error(got, exact)
+    assert err["median"] == pytest.approx(0.1, rel=1e-6) and err["max"] == pytest.approx(0.1, rel=1e-6)
+    assert err["of_peak"] == pytest.approx(0.1, rel=1e-6)
+    assert exact[0, 0] == 0.5 and got[0, 0] == np.float32(0.9)  # its inputs are left as they were
+    assert lookup_error(exact * 0, exact * 0)["of_peak"] == 0.0
 
 
 def test_machine_scaling_times_one_process_then_two_at_once():

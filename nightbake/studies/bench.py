@@ -69,10 +69,17 @@ def lookup_error(got: np.ndarray, exact: np.ndarray) -> dict[str, float]:
     largest relative error over texels the exact map lights with at least LIT_LUX, and the largest
     difference over the largest value."""
     lit = exact >= LIT_LUX
-    ref = exact[lit]
-    rel = np.abs(got[lit] - ref) / ref if len(ref) else np.zeros(1, np.float32)  # float32: a city map's worth
-    return dict(median=float(np.median(rel)), p99=float(np.quantile(rel, 0.99)), max=float(rel.max()),
-                of_peak=float(np.abs(got - exact).max() / max(float(exact.max()), 1e-30)))
+    ref, rel = exact[lit], got[lit]
+    rel -= ref  # in place: a city map is a gigabyte
+    np.abs(rel, out=rel)
+    rel /= ref
+    del ref
+    median, p99 = np.quantile(rel, [0.5, 0.99]) if len(rel) else (0.0, 0.0)
+    worst = max((float(np.abs(got[r:r + 1024] - exact[r:r + 1024]).max()) for r in range(0, len(got), 1024)),
+                default=0.0)
+    peak = float(exact.max(initial=0.0))
+    return dict(median=float(median), p99=float(p99), max=float(rel.max(initial=0.0)),
+                of_peak=worst / peak if peak > 0 else 0.0 if worst == 0 else math.inf)
 
 
 def bench_bake(say: Callable[[str], None] = print, quick: bool = False, sizes=(4096, 16384),
