@@ -14,7 +14,8 @@ Three kinds share one interface and one kernel layout (:func:`pack`):
 - ``table``: measured candela on a (θ, φ) grid (IES / EULUMDAT), bilinear
   between the measured angles, 0 outside the measured θ range.
 
-Profiles are normalised to emit 1 lm; a lamp multiplies by its flux.
+Profiles are normalised to emit 1 lm; a lamp multiplies by its flux. The aerial bake can read
+a table resampled once on an octahedral map of the sphere instead (:func:`octahedral_intensity`).
 """
 
 from __future__ import annotations
