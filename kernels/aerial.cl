@@ -4,16 +4,17 @@
  * with i in cd/lm (profile_intensity) and h the lamp height, gathered per texel from the
  * lamps whose reach meets its tile (a list per tile the host builds).
  */
+/* OCTA > 0: tables are read resampled on an OCTA × OCTA octahedral map ([aerial] lookup = "resampled"),
+ * here and in nightbake.h's profile_intensity16 (the facade twin) */
+#ifndef OCTA
+#define OCTA 0
+#endif
 #include "nightbake.h"
 
 /* KIND (compile time) is the profile kind of every lamp in a launch: with it fixed, the
  * lamp loop has no branches the compiler cannot flatten */
 #ifndef KIND
 #define KIND KIND_TABLE
-#endif
-/* OCTA > 0: tables are read resampled on an OCTA × OCTA octahedral map ([aerial] lookup = "resampled") */
-#ifndef OCTA
-#define OCTA 0
 #endif
 
 #if AERIAL_STRIP != 8

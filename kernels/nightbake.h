@@ -452,6 +452,11 @@ inline float16 profile_intensity16(int p, float16 dlx, float16 dly, float16 dlz,
                                    __global const float *data) {
     ProfileHead h = head[p];
     if (h.kind == KIND_ISOTROPIC) return (float16)(0.25f / NB_PI);
+#if defined(OCTA) && OCTA /* the aerial program's resampled lookup */
+    if (h.kind == KIND_TABLE)
+        return (float16)(octahedral8(data + h.octa, OCTA, dlx.lo, dly.lo, dlz.lo),
+                         octahedral8(data + h.octa, OCTA, dlx.hi, dly.hi, dlz.hi));
+#endif
     float4 q = param[p];
     if (h.kind == KIND_COSINE)
         return (float16)(intensity_cosine8(dlx.lo, dly.lo, dlz.lo, q.x),

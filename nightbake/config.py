@@ -106,7 +106,7 @@ class AerialTable:
                                             "E = I cos θ / d² on every facade texel within reach, no shadows) or "
                                             "`paper` (L below the point, dimmed with height)",
                               choices=("unoccluded", "paper"))
-    lookup: str = param("exact", "How L reads a measured (table) profile: `exact` (bilinear in the file's (θ, φ) "
+    lookup: str = param("exact", "How L and its facade twin read a measured (table) profile: `exact` (bilinear in the file's (θ, φ) "
                                  "grid at every texel) or `resampled` (bilinear on the profile resampled once on "
                                  "an octahedral map of `lookup_cells`² cells: no angles, faster; `nightbake bench "
                                  "bake` prints its error)", choices=("exact", "resampled"))
@@ -117,6 +117,11 @@ class AerialTable:
     def octahedral(self) -> int:
         """The resampled lookup's cells on a side, 0 for the exact one (what the aerial kernel takes)."""
         return self.lookup_cells if self.lookup == "resampled" else 0
+
+    @property
+    def lookup_key(self) -> dict:
+        """What the lookup adds to the aerial maps' keys: nothing for the exact one, whose keys predate it."""
+        return {"octahedral": self.octahedral} if self.octahedral else {}
 
 
 @dataclass(frozen=True)

@@ -306,10 +306,8 @@ class Workspace:
                              f"a {grid.width * grid.texel:.4g} × {grid.height * grid.texel:.4g} m floor",
                              "raise [aerial] texel_m", self.out, s.path, s.line_of("aerial", "texel_m"))
         tiling = self.tiling(grid)
-        # the exact lookup keeps the key it had before there was a choice
-        lookup = {"octahedral": s.aerial.octahedral} if s.aerial.octahedral else {}
         base = K.digest({"grid": grid.transform(), "r_max": s.aerial.r_max_m, "tile": tiling.side,
-                         "device": self.kernel_device, **lookup})
+                         "device": self.kernel_device, **s.aerial.lookup_key})
         members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
         sig = K.aerial_signatures(lamps)
         keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
@@ -337,7 +335,8 @@ class Workspace:
         from it, the others are baked."""
         s, m, a = self.scene, self.manifest, self.prepared.atlases
         r_max = s.aerial.r_max_m
-        base = K.digest({"geometry": self.geometry_key, "r_max": r_max, "device": self.kernel_device})
+        base = K.digest({"geometry": self.geometry_key, "r_max": r_max, "device": self.kernel_device,
+                         **s.aerial.lookup_key})
         sig = K.aerial_signatures(lamps)
         starts = self.facade_pages()
         near, keys = {}, {}
@@ -350,7 +349,7 @@ class Workspace:
         def produce(a0: int, a1: int) -> list[np.ndarray]:
             page = a.page(a0, a1)
             flat = bake.facade_map(lamps.subset(near[a0, a1]), FacadeTexels(
-                self.prepared.buildings.subset(page.triangles), page.atlases), r_max)
+                self.prepared.buildings.subset(page.triangles), page.atlases), r_max, s.aerial.octahedral)
             return [page.atlases.image(flat, k) for k in range(a1 - a0)]
         old = m.outputs.get(name)
         with self.report.bar(f"facade map {name}, {len(lamps)} lamps, {a.n_atlases} atlases in {len(keys)} pages",

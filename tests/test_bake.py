@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nightbake.oracles.bakes import aerial_reference
-from nightbake.stages.bake import aerial_map, facade_factor
+from nightbake.stages.bake import aerial_map, facade_factor, facade_map
 from nightbake.core.lamps import Lamps
 from nightbake.photometry.profile import cosine, from_table, isotropic
 from nightbake.core.raster import Grid
@@ -161,9 +161,29 @@ def test_facade_map_is_the_unoccluded_closed_form(tmp_path):
     np.testing.assert_allclose(flat, lit, rtol=1e-5, atol=1e-6 * flat.max())
 
 
+def test_the_facade_twin_reads_the_resampled_table_as_l_does(tmp_path):
+    from nightbake.photometry.write import street_luminaire_ies
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "street.ies").write_text(street_luminaire_ies("T", 8000.0, 0.85))
+    lamps = [dict(id="S", x=0.0, y=0.0, z=8.0, flux_lm=8000.0, profile="street.ies", azimuth_deg=20.0)]
+    ws = facade_workspace(tmp_path, lamps, extra='[aerial]\nlookup = "resampled"\nlookup_cells = 16\n')
+    got = ws.load_facades("L_facade")
+    exact = facade_map(ws.lamps, whole_texels(ws), ws.scene.aerial.r_max_m)
+    a, b = ws.prepared.atlases, ws.prepared.buildings
+    idx = np.flatnonzero((exact > 0) | (got > 0))
+    assert len(idx) > 100
+    # E = I cos θ_s / d² at each texel centre, with I read from the same 16² octahedral map
+    o, _, p = a.texel_points(idx, b.triangles)
+    w = ws.lamps.position[0] - p  # surface → lamp
+    d2 = (w * w).sum(1)
+    ref = ws.lamps.intensity(0, -w, 16) * (b.normals[o] * w).sum(1) / (d2 * np.sqrt(d2))
+    np.testing.assert_allclose(got[idx], ref, rtol=1e-3, atol=1e-6 * ref.max())
+    assert np.abs(got - exact).max() > 1e-3 * exact.max()  # not the exact table
+
+
 def test_facade_twin_is_pushed_and_pulled(tmp_path):
     """A traced lamp leaves the facade twin of L exactly: the remaining map is the bake of the others."""
-    from nightbake.stages.bake import facade_map
 
     ws = facade_workspace(tmp_path, LAMPS)
     ws.light.ensure_traced(["A"])
@@ -243,7 +263,6 @@ def test_the_facade_twin_baked_page_by_page_is_the_whole_bake(tmp_path):
     lamp reaches from L_facade."""
     from nightbake import pipeline
     from nightbake.config import load_scene
-    from nightbake.stages.bake import facade_map
 
     from conftest import write_scene
 

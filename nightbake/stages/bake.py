@@ -126,11 +126,12 @@ def tile_lamps(lamps: Lamps, idx: np.ndarray, grid: Grid, row0: int, col0: int, 
     return start.astype(np.int32), idx[lamp[order]].astype(np.int32)
 
 
-def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float) -> np.ndarray:
+def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float, octahedral: int = 0) -> np.ndarray:
     """(T,) float32 lux over the flat array of ``texels``' atlases (a scene's, or a page's): the facade twin
     of L, every lamp's exact unoccluded illuminance E = Φ i(θ, φ) cos θ / d² at each facade texel centre
-    within its reach. Each block sums its lamps in lamp order, so a page gives the very bits of the same
-    texels of a whole bake, with any superset of the lamps that reach it."""
+    within its reach (``octahedral``: the profiles read as :func:`aerial_map` reads them). Each block sums
+    its lamps in lamp order, so a page gives the very bits of the same texels of a whole bake, with any
+    superset of the lamps that reach it."""
     blk = texels.blocks[0]
     out = np.zeros(texels.atlases.n_texels, np.float32)
     if not len(blk) or not len(lamps):
@@ -144,11 +145,11 @@ def facade_map(lamps: Lamps, texels: FacadeTexels, r_max: float) -> np.ndarray:
     rt = runtime()
     buf = rt.to_device(out, writable=True)
     pos = np.concatenate([lamps.position, lamps.flux[:, None]], axis=1).astype(np.float32)
-    rt.launch(rt.kernel("aerial", "aerial_facades"), (len(used),), np.int32(len(used)),
+    rt.launch(rt.kernel("aerial", "aerial_facades", {"OCTA": octahedral}), (len(used),), np.int32(len(used)),
               rt.to_device(np.concatenate([np.zeros((len(used), 1), np.int64), blk[used]], 1).astype(np.int32)),
               rt.to_device(start), rt.to_device(pairs[:, 1].astype(np.int32)), np.float32(r_max), rt.to_device(pos),
               rt.to_device(lamps.rotation.astype(np.float32).ravel()), rt.to_device(lamps.profile_index.astype(np.int32)),
-              *(rt.to_device(a) for a in pack(lamps.profiles)), texels.tri_normal, *texels.bufs, buf)
+              *(rt.to_device(a) for a in pack(lamps.profiles, octahedral)), texels.tri_normal, *texels.bufs, buf)
     return rt.from_device(buf, out.shape, np.float32)
 
 
