@@ -14,12 +14,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.markup import escape
 
 from nightbake.config import Camera, load_camera
 from nightbake.core.imageio import atomic_path, write_png
 from nightbake.core.raster import Grid
 from nightbake.errors import NightbakeError
 from nightbake.light.lighting import tinted, view_colour, view_lighting
+from nightbake.photometry.profile import TABLE
 from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
 from nightbake.store.manifest import StageRecord, ViewRecord
@@ -90,7 +92,22 @@ def run_bake(ws: Workspace) -> None:
     t0 = time.perf_counter()
     # and every lamp's unoccluded light on every facade texel in its reach
     made = {"L": ws.update_aerial("L", ws.lamps), "L_facade": ws.update_aerial("L_facade", ws.lamps, facade=True)}
-    _record(ws, "bake", any(made.values()), t0, made=made)
+    _record(ws, "bake", any(made.values()), t0, made=made, **lookup_error(ws))
+
+
+def lookup_error(ws: Workspace) -> dict:
+    """With ``[aerial] lookup = "resampled"``: each measured profile's resampling error (the largest
+    |I_map - I| over its peak), said, and a hint where it passes 1 %."""
+    cells = ws.scene.aerial.octahedral
+    used = [ws.lamps.profiles[k] for k in np.unique(ws.lamps.profile_index)] if cells else []
+    errors = {p.name: p.resampling_error(cells) for p in used if p.kind == TABLE}
+    if errors:
+        name = max(errors, key=errors.get)
+        hint = ", raise [aerial] lookup_cells for less" if errors[name] > 0.01 else ""
+        said = (f"L reads {len(errors)} measured profile{'s' * (len(errors) > 1)} resampled on {cells}² cells: at "
+                f"most {errors[name]:.2%} of a peak off the table ({name}){hint}")
+        ws.report.info(f"[dim]{'':<10} {escape(said)}[/dim]")
+    return {"lookup_error": errors} if errors else {}
 
 
 def run_trace(ws: Workspace, lamp_ids: list[str]) -> dict:

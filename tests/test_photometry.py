@@ -136,7 +136,11 @@ def test_the_resampled_lookup_converges_on_the_exact_one(sample_profile):
         err = np.abs(octahedral_intensity(sample_profile.octahedral_nodes(n), d) - exact)
         worst.append(err.max() / exact.max())
         mean.append(err[lower].mean() / exact[lower].mean())
+        # the error the bake says, from the cells' centres, is the largest one 10⁵ directions find
+        assert 0.5 * worst[-1] < sample_profile.resampling_error(n) < 2 * worst[-1]
     # first order at the table's kinks and the cut-off, second order between them
     assert all(a / b > 1.8 for a, b in zip(worst, worst[1:])), worst
     assert all(a / b > 3.0 for a, b in zip(mean, mean[1:])), mean
     assert worst[-1] < 0.01 and mean[-1] < 1e-3, (worst, mean)  # 256, the default: under 1 % anywhere
+    flat = from_table("FLAT", [0, 45, 90, 180], [0, 90, 360], np.full((4, 3), 100.0))
+    assert flat.resampling_error(16) < 1e-12  # a constant is any blend of itself

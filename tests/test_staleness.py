@@ -323,6 +323,8 @@ def test_the_aerial_lookup_rebakes_the_aerial_maps_alone(tmp_path):
         assert stage(out, "preprocess").status == "skipped"
         assert stage(out, "trace").detail["traced_lamps"] == []
         assert products(out)["L"][1] != exact["L"]
+        errors = stage(out, "bake").detail["lookup_error"]  # said, and recorded, per measured profile
+        assert sorted(errors) == ["a.ies", "shared.ies"] and all(0 < e < 0.2 for e in errors.values()), errors
         assert_same_outputs(out, fresh_run(scene, tmp_path, f"cells{cells}"))
     scene.write_text(text)  # back to the exact lookup: the very outputs of the first run
     nightbake("run", scene, "--out", out)

@@ -74,6 +74,15 @@ class Profile:
             made[n] = self.intensity_dir(octahedral_directions(n))
         return made[n]
 
+    def resampling_error(self, n: int) -> float:
+        """How far the n × n octahedral map strays from the profile: the largest |I_map - I| over the peak I,
+        at the centres of its cells, where a bilinear blend strays most."""
+        c = (np.arange(n) + 0.5) / n * 2.0 - 1.0
+        d = octahedral_point(*np.meshgrid(c, c))
+        nodes, exact = self.octahedral_nodes(n), self.intensity_dir(d)
+        peak = max(float(nodes.max()), float(exact.max()))
+        return float(np.abs(octahedral_intensity(nodes, d) - exact).max()) / peak if peak > 0 else 0.0
+
     @cached_property
     def theta_reach(self) -> float:
         """The largest angle from the nadir at which the profile emits (radians): π/2 or less for a
@@ -347,7 +356,11 @@ def octahedral_directions(n: int) -> np.ndarray:
     sphere, [row v, column u] for u, v from -1 to 1: the nadir at the centre, the lower hemisphere the
     diamond |u| + |v| ≤ 1, the upper one folded into the corners (so the floor's directions are whole)."""
     s = np.linspace(-1.0, 1.0, n + 1)
-    u, v = np.meshgrid(s, s)
+    return octahedral_point(*np.meshgrid(s, s))
+
+
+def octahedral_point(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(..., 3) unit luminaire-frame directions of points (u, v) in [-1, 1]² of the octahedral map."""
     w = 1.0 - np.abs(u) - np.abs(v)  # toward the nadir
     d = np.stack([*_fold(u, v, w < 0), -w], -1)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
