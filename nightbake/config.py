@@ -106,10 +106,10 @@ class AerialTable:
                                             "E = I cos θ / d² on every facade texel within reach, no shadows) or "
                                             "`paper` (L below the point, dimmed with height)",
                               choices=("unoccluded", "paper"))
-    lookup: str = param("exact", "How L and its facade twin read a measured (table) profile: `exact` (bilinear in the file's (θ, φ) "
-                                 "grid at every texel) or `resampled` (bilinear on the profile resampled once on "
-                                 "an octahedral map of `lookup_cells`² cells: no angles, faster; `nightbake bench "
-                                 "bake` prints its error)", choices=("exact", "resampled"))
+    lookup: str = param("exact", "How L and its facade twin read a measured (table) profile: `exact` (bilinear "
+                                 "in the file's (θ, φ) grid at every texel) or `resampled` (bilinear on the profile "
+                                 "resampled once on an octahedral map of `lookup_cells`² cells: no angles, faster; "
+                                 "the bake says how far it strays)", choices=("exact", "resampled"))
     lookup_cells: int = param(256, "Cells on a side of the octahedral map of `lookup = \"resampled\"` (256: "
                                    "about 0.7° at the nadir)", ge=8, le=1024)
 

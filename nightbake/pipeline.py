@@ -21,7 +21,6 @@ from nightbake.core.imageio import atomic_path, write_png
 from nightbake.core.raster import Grid
 from nightbake.errors import NightbakeError
 from nightbake.light.lighting import tinted, view_colour, view_lighting
-from nightbake.photometry.profile import TABLE
 from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
 from nightbake.store.manifest import StageRecord, ViewRecord
@@ -96,11 +95,10 @@ def run_bake(ws: Workspace) -> None:
 
 
 def lookup_error(ws: Workspace) -> dict:
-    """With ``[aerial] lookup = "resampled"``: each measured profile's resampling error (the largest
-    |I_map - I| over its peak), said, and a hint where it passes 1 %."""
+    """With ``[aerial] lookup = "resampled"``: each measured profile's resampling error, said (with a hint
+    where it passes 1 %), for the bake's record."""
     cells = ws.scene.aerial.octahedral
-    used = [ws.lamps.profiles[k] for k in np.unique(ws.lamps.profile_index)] if cells else []
-    errors = {p.name: p.resampling_error(cells) for p in used if p.kind == TABLE}
+    errors = bake.resampling_errors(ws.lamps, cells) if cells else {}
     if errors:
         name = max(errors, key=errors.get)
         hint = ", raise [aerial] lookup_cells for less" if errors[name] > 0.01 else ""

@@ -25,7 +25,7 @@ from nightbake.device.contract import AERIAL_STRIP as STRIP, AERIAL_TILE as TILE
 from nightbake.device.runtime import runtime
 from nightbake.device.facades import FacadeTexels
 from nightbake.core.lamps import Lamps
-from nightbake.photometry.profile import pack
+from nightbake.photometry.profile import TABLE, pack
 from nightbake.core.raster import Grid
 from nightbake.tolerances import MIN_LAMP_HEIGHT
 
@@ -97,6 +97,13 @@ def aerial_map(lamps: Lamps, grid: Grid, r_max: float, rows: slice | None = None
         if launched:
             cl.enqueue_copy(rt.queue, out[r0:r0 + band], dev_out)
     return out
+
+
+def resampling_errors(lamps: Lamps, cells: int) -> dict[str, float]:
+    """The largest |I_map - I| over the peak of each measured profile the lamps use, read from a cells²
+    octahedral map as :func:`aerial_map` reads it with ``octahedral=cells``, by profile name."""
+    used = [lamps.profiles[k] for k in np.unique(lamps.profile_index)]
+    return {p.name: p.resampling_error(cells) for p in used if p.kind == TABLE}
 
 
 def tile_lamps(lamps: Lamps, idx: np.ndarray, grid: Grid, row0: int, col0: int, tiles_x: int, tiles_y: int,
