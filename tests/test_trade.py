@@ -42,6 +42,7 @@ def test_quick_trade_study(tmp_path):
     assert rows[0].knob == "reference" and rows[0].rmse_lux == 0.0
     md = (tmp_path / "bench" / "trade.md").read_text()
     assert "Recommended" in md and "preview" in md and "facades" in md and "resampled table" in md
+    assert "the None reference" not in md  # the scene's own reference, presets swept or not
     assert any(line.startswith("reference (direct)") for line in lines)
 
 

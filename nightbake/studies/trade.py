@@ -283,8 +283,7 @@ def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> li
         if knob == "improved texel (m)":  # every lamp from I alone
             ws.light.evict(st.ids)
         m = pipeline.run_measure(ws, st.window, st.texel, "total")  # the study scene holds its lamps alone
-        p = ws.scene.photons
-        against = "glass + 2 bounces" if p.diffuse_bounces else "glass" if p.specular_depth else "direct"
+        against = physics(ws)
         facades = st.facades(ws)
         rows.append(row(knob, v, seconds, against, m.lux, facades))
         if knob == GATHER:
@@ -320,12 +319,19 @@ def run_trade(scene_path: Path, out: Path, quick: bool = False, say=print) -> li
             "the exact L (99th percentile where lit)")
     why = aerial_error_map(m, refs["direct"][0], out / "aerial_error.png", say)
     why["lookup"] = (seconds, lookups)
+    why["scene"] = physics(st.first)  # what the scene's own settings model: the views' reference
     why.update(facade_ratios(twin, paper, refs["direct"][1], visible))
     if "gather 4" in maps and "gather 16" in maps:  # the default against a 16-point gather
         (f4, c4), (f16, c16) = maps["gather 4"], maps["gather 16"]
         why["vs16"] = (floor_metrics(f4, f16)[1], facade_nrmse(c4, c16, visible))
     write_outputs(rows, out, refs, st.ids, why)
     return rows
+
+
+def physics(ws: pipeline.Workspace) -> str:
+    """The reference a workspace's settings are measured against: the light they model."""
+    p = ws.scene.photons
+    return "glass + 2 bounces" if p.diffuse_bounces else "glass" if p.specular_depth else "direct"
 
 
 def aerial_facades(ws: pipeline.Workspace, ref_ws: pipeline.Workspace) -> tuple[np.ndarray, np.ndarray]:
@@ -393,7 +399,7 @@ def write_outputs(rows: list[Row], out: Path, refs: dict, ids: list[str], why: d
               f"{e['p99']:.2%} (99th percentile) and {e['max']:.2%} (largest)."
               for cells, (t, e) in lookups.items()] or ["- no studied lamp has a measured profile: nothing to resample."]
     lines += ["", "Recommended (from the measured front):", ""]
-    lines += [f"- **{use}**: {desc}" for use, desc in recommend(rows).items()]
+    lines += [f"- **{use}**: {desc}" for use, desc in recommend(rows, why["scene"]).items()]
     write_text(out / "trade.md", "\n".join(lines) + "\n")
     plot(rows, front, out / "trade.png")
 
@@ -405,12 +411,11 @@ def pareto(rows: list[Row]) -> list[Row]:
                                        or o.seconds < r.seconds and o.rmse_lux <= r.rmse_lux for o in rows)]
 
 
-def recommend(rows: list[Row]) -> dict[str, str]:
-    """Per use, the cheapest measured setting that models the light the use needs (the scene's settings'
-    reference, or with bounces for lighting analysis) and whose floor error meets the use's bound (per
+def recommend(rows: list[Row], scene: str) -> dict[str, str]:
+    """Per use, the cheapest measured setting that models the light the use needs (``scene``: the reference
+    of the scene's own settings, or with bounces for lighting analysis) and whose floor error meets the use's bound (per
     texel; on 1 m cells for lighting analysis); far views read L and I, so theirs is the coarsest improved
     map within 5 % on 1 m cells."""
-    scene = next((r.against for r in rows if r.knob == "preset" and r.value == "close views"), None)
     measured = [r for r in rows if r.knob not in ("aerial only", "reference")]
     out = {}
     for use, (measure, bound, against) in USES.items():
