@@ -121,8 +121,8 @@ def test_the_octahedral_map_puts_the_nadir_at_its_centre_and_reads_its_nodes_bac
     np.testing.assert_allclose(cu[inner], u[inner], atol=1e-12)
     np.testing.assert_allclose(cv[inner], v[inner], atol=1e-12)
     values = np.random.default_rng(n).uniform(0, 1, (n + 1, n + 1))
-    seams = octahedral_intensity(values, d)  # the bilinear lookup gives every node its value back
-    np.testing.assert_allclose(seams[inner], values[inner], rtol=1e-12, atol=1e-12)
+    back = octahedral_intensity(values, d)  # the bilinear lookup gives every node its value back
+    np.testing.assert_allclose(back[inner], values[inner], rtol=1e-12, atol=1e-12)
 
 
 def test_the_resampled_lookup_converges_on_the_exact_one(sample_profile):

@@ -318,7 +318,8 @@ def test_the_aerial_lookup_rebakes_the_aerial_maps_alone(tmp_path):
     exact = {name: sha for name, (_, sha) in products(out).items()}
     text = scene.read_text()
     for cells in (32, 64):
-        scene.write_text(text.replace("r_max_m = 20.0", f'r_max_m = 20.0\nlookup = "resampled"\nlookup_cells = {cells}'))
+        resampled = f'r_max_m = 20.0\nlookup = "resampled"\nlookup_cells = {cells}'
+        scene.write_text(text.replace("r_max_m = 20.0", resampled))
         nightbake("run", scene, "--out", out)
         assert stage(out, "preprocess").status == "skipped"
         assert stage(out, "trace").detail["traced_lamps"] == []

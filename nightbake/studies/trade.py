@@ -395,9 +395,10 @@ def write_outputs(rows: list[Row], out: Path, refs: dict, ids: list[str], why: d
               "", f"L read through the resampled table (`[aerial] lookup = \"resampled\"`), against the exact L "
               f"where it is at least {LIT_LUX:g} lux:", ""]
     exact_s, lookups = why["lookup"]
-    lines += [f"- {cells}² cells: L in {t:.2f} s against {exact_s:.2f} s, off by {e['median']:.2%} (median), "
-              f"{e['p99']:.2%} (99th percentile) and {e['max']:.2%} (largest)."
-              for cells, (t, e) in lookups.items()] or ["- no studied lamp has a measured profile: nothing to resample."]
+    lines += [f"- {cells}² cells: L in {t:.3g} s against {exact_s:.3g} s, off by {100 * e['median']:.2g} % (median), "
+              f"{100 * e['p99']:.2g} % (99th percentile) and {100 * e['max']:.2g} % (largest)."
+              for cells, (t, e) in lookups.items()] or ["- no studied lamp has a measured profile: nothing to "
+                                                        "resample."]
     lines += ["", "Recommended (from the measured front):", ""]
     lines += [f"- **{use}**: {desc}" for use, desc in recommend(rows, why["scene"]).items()]
     write_text(out / "trade.md", "\n".join(lines) + "\n")
@@ -413,9 +414,9 @@ def pareto(rows: list[Row]) -> list[Row]:
 
 def recommend(rows: list[Row], scene: str) -> dict[str, str]:
     """Per use, the cheapest measured setting that models the light the use needs (``scene``: the reference
-    of the scene's own settings, or with bounces for lighting analysis) and whose floor error meets the use's bound (per
-    texel; on 1 m cells for lighting analysis); far views read L and I, so theirs is the coarsest improved
-    map within 5 % on 1 m cells."""
+    of the scene's own settings, or with bounces for lighting analysis) and whose floor error meets the
+    use's bound (per texel; on 1 m cells for lighting analysis); far views read L and I, so theirs is the
+    coarsest improved map within 5 % on 1 m cells."""
     measured = [r for r in rows if r.knob not in ("aerial only", "reference")]
     out = {}
     for use, (measure, bound, against) in USES.items():
