@@ -16,7 +16,7 @@ prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -413,25 +413,34 @@ POOL_FIRST = 40.0      # times that for a process's first atlas: its start-up, o
 POOL_RESTARTS = 1000
 
 
-def _pack_worker(jobs: list, first: int, texel_m: float, conn, pack) -> None:
-    """In a worker process: pack ``jobs`` (numbered from ``first``), sending each result before its
-    xatlas object is destroyed — the step that can hang."""
-    for k, (verts, faces) in enumerate(jobs, first):
-        keep: list = []
-        conn.send((k, pack(verts, faces, texel_m, keep)))
-        keep.clear()
+POOL_CHUNK = 32        # jobs a worker is given at once: it waits for the next chunk only once per chunk
+POOL_AHEAD = 64        # chunks packed ahead of the first result not yet taken: what is buffered stays bounded
 
 
-def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart, workers: int | None = None,
-             seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS) -> list:
-    """``pack`` of every (verts, faces) job, in order. From ``min_jobs`` on, worker processes share the
-    jobs, which uses the cores and survives xatlas: its task scheduler can miss its shutdown wake-up and
-    wait forever in ``xatlas::Destroy`` (here 1 to 3 times in 10⁴ atlases). A worker sends each
-    atlas before destroying it, and one silent for ``seconds`` is killed and restarted after its last
-    atlas, so a hang costs ``seconds`` and loses nothing. A box building packs in half a millisecond and
-    the slowest of 1,800 timed in a city in 4 ms: 0.25 s is 60 times that, and the first atlas of a
-    process, which may be one too slow for that (or the start-up of the process), is given ``POOL_FIRST``
-    times as long; an atlas killed for being slow is packed again, as a first atlas."""
+def _pack_worker(conn, texel_m: float, pack) -> None:
+    """In a worker process: pack the chunks of (k, verts, faces) it is sent until it is sent None, sending
+    each result before its xatlas object is destroyed — the step that can hang."""
+    while (chunk := conn.recv()) is not None:
+        for k, verts, faces in chunk:
+            keep: list = []
+            conn.send((k, pack(verts, faces, texel_m, keep)))
+            keep.clear()
+
+
+def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], n: int, texel_m: float, pack=pack_chart,
+                workers: int | None = None, seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS
+                ) -> Iterator[tuple[object, tuple]]:
+    """(tag, ``pack`` of (verts, faces)) of each of the ``n`` (tag, verts, faces) ``jobs``, in order, each
+    job made only as a worker is about to need it, so that a city's meshes and atlases are never all held.
+
+    From ``min_jobs`` on, worker processes share the jobs a chunk at a time, which uses the cores and
+    survives xatlas: its task scheduler can miss its shutdown wake-up and wait forever in
+    ``xatlas::Destroy`` (here 1 to 3 times in 10⁴ atlases). A worker sends each atlas before destroying
+    it, and one silent for ``seconds`` is killed and restarted on the rest of its chunk, so a hang costs
+    ``seconds`` and loses nothing. A box building packs in half a millisecond and the slowest of 1,800
+    timed in a city in 4 ms: 0.25 s is 60 times that, and the first atlas of a process, which may be one
+    too slow for that (or the start-up of the process), is given ``POOL_FIRST`` times as long; an atlas
+    killed for being slow is packed again, as a first atlas."""
     import multiprocessing
     import time
     from multiprocessing.connection import wait
@@ -439,56 +448,71 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
     from nightbake.core.budget import cores
     from nightbake.errors import NightbakeError
 
-    if len(jobs) < min_jobs:
-        return [pack(v, f, texel_m) for v, f in jobs]
-    n = workers or cores()
+    jobs = iter(jobs)
+    if n < min_jobs:
+        yield from ((tag, pack(v, f, texel_m)) for tag, v, f in jobs)
+        return
     ctx = multiprocessing.get_context("spawn")
-    bounds = np.linspace(0, len(jobs), n + 1).astype(int)
-    todo = {w: [int(bounds[w]), int(bounds[w + 1])] for w in range(n) if bounds[w + 1] > bounds[w]}  # next, end
-    out: list = [None] * len(jobs)
-    running: dict = {}  # worker → (process, connection, time of its last news, its first atlas)
-    restarts = 0
+    tags: dict[int, object] = {}     # job → tag, from when it is sent until it is yielded
+    ready: dict[int, tuple] = {}     # results come in out of order, and leave in order
+    running: dict = {}  # worker → [process, connection, time of its last news, its unfinished jobs, fresh]
+    sent = done = restarts = 0
 
-    def start(w: int) -> None:
-        here, there = ctx.Pipe(duplex=False)
-        lo, hi = todo[w]
-        proc = ctx.Process(target=_pack_worker, args=(jobs[lo:hi], lo, texel_m, there, pack), daemon=True)
+    def start(w: int, chunk: list) -> None:
+        here, there = ctx.Pipe()
+        proc = ctx.Process(target=_pack_worker, args=(there, texel_m, pack), daemon=True)
         proc.start()
         there.close()
-        running[w] = (proc, here, time.monotonic(), lo)
+        running[w] = [proc, here, time.monotonic(), chunk, True]
+        here.send(chunk)
+
+    def next_chunk() -> list:  # only an idle worker is sent one: it is reading, so no send can block
+        nonlocal sent
+        chunk = []
+        while len(chunk) < POOL_CHUNK and sent < n and sent - done < POOL_AHEAD * POOL_CHUNK:
+            tags[sent], verts, faces = next(jobs)
+            chunk.append((sent, verts, faces))
+            sent += 1
+        return chunk
+
     try:
-        for w in todo:
-            start(w)
-        done = 0
-        while done < len(jobs):
-            by_conn = {c: w for w, (_, c, *_) in running.items()}
+        for w in range(min(workers or cores(), -(-n // POOL_CHUNK))):
+            if chunk := next_chunk():
+                start(w, chunk)
+        while done < n:
+            while done in ready:
+                yield tags.pop(done), ready.pop(done)
+                done += 1
+            if done == n:
+                break
+            by_conn = {r[1]: w for w, r in running.items()}
             for conn in wait(list(by_conn), timeout=1.0):
                 w = by_conn[conn]
+                r = running[w]
                 try:
                     k, result = conn.recv()
                 except (EOFError, OSError):
-                    proc = running[w][0]
-                    proc.join(5.0)
-                    if proc.exitcode:  # an error, not a hang: its traceback is on stderr
+                    r[0].join(5.0)
+                    if r[0].exitcode:  # an error, not a hang: its traceback is on stderr
                         raise NightbakeError(f"packing the facade atlases failed in a worker process (exit code "
-                                             f"{proc.exitcode})") from None
+                                             f"{r[0].exitcode})") from None
+                    r[2] = -np.inf  # gone without a word: restarted below
                     continue
-                out[k], todo[w][0] = result, k + 1
-                done += 1
-                proc, _, _, first = running[w]
-                running[w] = (proc, conn, time.monotonic(), first)
+                ready[k] = result
+                r[2], r[3], r[4] = time.monotonic(), r[3][1:], False
             now = time.monotonic()
-            for w, (proc, conn, last, first) in list(running.items()):
-                lo, hi = todo[w]
-                if lo >= hi:
-                    continue
-                if now - last > (seconds + 1e-3 * len(jobs[lo][1])) * (POOL_FIRST if lo == first else 1.0):
+            for w, (proc, conn, last, chunk, fresh) in list(running.items()):
+                patience = (seconds + 1e-3 * len(chunk[0][2])) * (POOL_FIRST if fresh else 1.0) if chunk else np.inf
+                if last == -np.inf or now - last > patience:  # gone without a word, or silent too long on a job
                     proc.kill()
                     conn.close()
                     restarts += 1
                     if restarts > POOL_RESTARTS:
                         raise NightbakeError(f"xatlas hung {restarts} times packing the facade atlases")
-                    start(w)
+                    start(w, chunk or next_chunk())
+                elif not chunk and (c := next_chunk()):
+                    running[w][2:4] = [now, c]
+                    conn.send(c)
     finally:
         for proc, conn, *_ in running.values():
             proc.kill()  # a worker whose last atlas hangs in xatlas::Destroy
@@ -498,9 +522,13 @@ def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, pack=pac
 
         from nightbake.errors import NightbakeWarning
 
-        warnings.warn(f"xatlas hung {restarts} time{'s' if restarts > 1 else ''} in {len(jobs)} facade atlases; "
+        warnings.warn(f"xatlas hung {restarts} time{'s' if restarts > 1 else ''} in {n} facade atlases; "
                       f"each cost {seconds:g} s before its worker was restarted", NightbakeWarning, stacklevel=2)
-    return out
+
+
+def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, **options) -> list:
+    """``pack`` of every (verts, faces) job, in order (:func:`pack_stream`)."""
+    return [r for _, r in pack_stream(((None, v, f) for v, f in jobs), len(jobs), texel_m, **options)]
 
 
 def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> AtlasSet:
@@ -513,20 +541,21 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
     tri_chart = np.full(n, -1, np.int32)
     blocks, sides, widths, heights = [], [], [], []
     chart_base = 0
-    meshes, jobs = [], []
     groups = index_groups(b.block, len(b.block_names))
-    for blk in block_order(b, groups):  # pages of consecutive atlases are compact patches
-        members = groups[blk]
-        for side in (EXTERIOR, INTERIOR):
-            sel = members[(b.side[members] == side) & (b.material[members] != UNDERSIDE)]
-            if len(sel) == 0:
-                continue
-            verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)
-            # weld shared corners so xatlas sees connected charts, not a triangle soup
-            uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
-            meshes.append((blk, side, sel))
-            jobs.append((uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)))
-    for (blk, side, sel), (width, height, uv, charts) in zip(meshes, pack_all(jobs, texel_m)):
+    lit = b.material != UNDERSIDE
+
+    def meshes() -> Iterator[tuple[tuple, np.ndarray, np.ndarray]]:  # made as the packers ask for them
+        for blk in block_order(b, groups):  # pages of consecutive atlases are compact patches
+            members = groups[blk]
+            for side in (EXTERIOR, INTERIOR):
+                sel = members[(b.side[members] == side) & lit[members]]
+                if len(sel):
+                    verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)
+                    # weld shared corners so xatlas sees connected charts, not a triangle soup
+                    uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
+                    yield (blk, side, sel), uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)
+    n_meshes = len(np.unique(2 * b.block[lit].astype(np.int64) + b.side[lit]))  # the (block, side) pairs lit
+    for (blk, side, sel), (width, height, uv, charts) in pack_stream(meshes(), n_meshes, texel_m):
         # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
         # like undersides, they get no texels
         charted = charts <= np.iinfo(np.int32).max
@@ -542,7 +571,6 @@ def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> 
         sides.append(side)
         widths.append(width)
         heights.append(height)
-    del meshes, jobs  # every block's welded mesh: not needed while the texels are rasterised
     widths_a = np.array(widths, np.int32)
     heights_a = np.array(heights, np.int32)
     offset = np.concatenate([[0], np.cumsum(widths_a.astype(np.int64) * heights_a)]).astype(np.int64)
