@@ -67,6 +67,10 @@ class BuildingsTable:
     roof_albedo: float = param(-1.0, "Diffuse reflectance of roofs; -1 takes it from the floor reflectance "
                                      "(the orthophoto sees the roofs)", ge=-1.0, le=1.0)
     glass_ior: float = param(1.5, "Refractive index of window glass (Fresnel reflection)", gt=1.0, le=4.0)
+    tile_m: float = param(500.0, "Side of the square tiles preprocess prepares the buildings in, from their "
+                                 "south-west corner: it holds one tile's work at a time. Blocks and courtyards are "
+                                 "found within a tile, so a block crossing a tile edge is cut there", unit="m",
+                          ge=50.0, le=MAX_COORD_M)
 
 
 @dataclass(frozen=True)

@@ -110,7 +110,8 @@ class Workspace:
     def geometry_key(self) -> str:
         s = self.scene
         mesh = self.files.sha256(s.buildings.mesh, "mesh") if s.buildings is not None else None
-        return K.geometry_key(mesh, s.photons.facade_texel_m, s.scene.origin, preprocess.PREPARED_VERSION)
+        return K.geometry_key(mesh, s.photons.facade_texel_m, s.scene.origin, preprocess.PREPARED_VERSION,
+                              s.buildings.tile_m if s.buildings is not None else None)
 
     @cached_property
     def albedo_key(self) -> str:

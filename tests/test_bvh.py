@@ -25,9 +25,41 @@ def random_rays(n, seed=1, extent=100.0):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def test_structure_invariants():
-    tri = random_soup(3000)
-    tree = bvh.build(tri)
+def whole(tri):
+    return tri, bvh.build(tri)
+
+
+def tiled(tri):
+    """build_tiled over the soup sorted by x and cut into uneven ranges, one a lone leaf of 3 triangles."""
+    tri = tri[np.argsort(tri[:, :, 0].mean(axis=1), kind="stable")]
+    n = len(tri)
+    return tri, bvh.build_tiled(tri, np.array([0, 3, n // 5, n // 2, 7 * n // 10, n]))
+
+
+BUILDS = pytest.mark.parametrize("make", [whole, tiled], ids=["whole", "tiled"])
+
+
+def test_one_tile_is_the_whole_build():
+    tri = random_soup(2000, seed=4).astype(np.float32)
+    a, b = bvh.build(tri), bvh.build_tiled(tri, np.array([0, len(tri)]))
+    for name in ("lo", "hi", "child", "count", "order"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_tiles_join_under_a_top_tree_one_node_per_tile_root():
+    tri, tree = tiled(random_soup(3000).astype(np.float32))
+    n = len(tri)
+    starts = np.array([0, 3, n // 5, n // 2, 7 * n // 10, n])
+    subs = [bvh.build(tri[a:b]) for a, b in zip(starts[:-1], starts[1:])]
+    assert tree.n_nodes == sum(t.n_nodes for t in subs) + len(subs) - 1  # the top's inner nodes added
+    assert tree.depth <= max(t.depth for t in subs) + len(subs) - 1
+    for k, t in enumerate(subs):  # a tile's triangles are its own slots
+        assert sorted(tree.order[starts[k]:starts[k + 1]].tolist()) == list(range(starts[k], starts[k + 1]))
+
+
+@BUILDS
+def test_structure_invariants(make):
+    tri, tree = make(random_soup(3000))
     assert sorted(tree.order.tolist()) == list(range(len(tri)))  # each triangle in exactly one leaf
     leaves = tree.count > 0
     assert tree.count[leaves].sum() == len(tri) and tree.count.max() <= bvh.LEAF_SIZE
@@ -51,9 +83,9 @@ def test_the_split_weighed_a_few_nodes_at_a_time_gives_the_same_tree(monkeypatch
     assert whole.depth == parts.depth > 8
 
 
-def test_reference_traversal_equals_brute_force():
-    tri = random_soup(1500)
-    tree = bvh.build(tri)
+@BUILDS
+def test_reference_traversal_equals_brute_force(make):
+    tri, tree = make(random_soup(1500))
     o, d = random_rays(300)
     t_bf, i_bf = oracle.brute_force_hits(tri, o, d)
     for k in range(len(o)):
@@ -63,9 +95,10 @@ def test_reference_traversal_equals_brute_force():
             assert abs(t - t_bf[k]) < 1e-9 * max(1.0, t)
 
 
-def test_kernel_equals_brute_force_with_floor():
-    tri = random_soup(4000, seed=2)
-    dev = DeviceScene(bvh.build(tri), tri)
+@BUILDS
+def test_kernel_equals_brute_force_with_floor(make):
+    tri, tree = make(random_soup(4000, seed=2))
+    dev = DeviceScene(tree, tri)
     o, d = random_rays(4000, seed=3)
     t, prim, u, v = dev.closest_hits(o, d)
     t_bf, i_bf = oracle.brute_force_hits(tri, o, d)

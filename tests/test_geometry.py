@@ -198,3 +198,60 @@ def test_a_process_first_atlas_may_take_longer_than_the_patience_for_the_others(
         warnings.simplefilter("error", NightbakeWarning)  # a worker killed as hung would warn
         pooled = pack_all(jobs, 0.5, pack=slow_start, workers=1, seconds=1.0, min_jobs=1)
     assert_same_atlases([pack_chart(v, f, 0.5) for v, f in jobs], pooled)
+
+
+# ----------------------------------------------------------------------------- tiles
+
+def blocks_as_sets(b) -> set:
+    """Each block as the set of its triangles' rounded corner rows, with their sides and materials."""
+    rows = np.round(b.triangles.reshape(len(b), 9), 4)
+    return {frozenset((tuple(r), int(s), int(m)) for r, s, m in zip(rows[b.block == k], b.side[b.block == k],
+                                                                     b.material[b.block == k]))
+            for k in range(len(b.block_names))}
+
+
+def spread_city() -> list[tuple]:
+    """The courtyard ring and the tower, repeated on a 3 × 2 grid of 100 m: in 50 m tiles, none
+    crossing a tile edge."""
+    return [(x0 + dx, y0 + dy, x1 + dx, y1 + dy, h) for dx in (0, 100, 200) for dy in (0, 100)
+            for x0, y0, x1, y1, h in RING + [TOWER]]
+
+
+@pytest.mark.parametrize("named", [False, True], ids=["one part", "named blocks"])
+def test_tiles_find_the_blocks_and_courtyards_of_the_whole_city(tmp_path, named):
+    from nightbake.core.geometry import load_building_tiles
+
+    boxes = spread_city()
+    names = [f"c{k // 5}/{'tower' if k % 5 == 4 else 'ring'}{k % 5}" for k in range(len(boxes))] if named else None
+    if named:  # the ring and the tower of a cell are apart: one block by name, two by geometry
+        names = [f"{n.split('/')[0]}{'t' * ('tower' in n)}/{n.split('/')[1]}" for n in names]
+    path = write_boxes(tmp_path / ("city.glb" if named else "city.ply"), boxes, names)
+    whole = load_buildings(path, np.zeros(2))
+    tiles = list(load_building_tiles(path, np.zeros(2), 50.0))
+    assert len(tiles) == 12  # six cells, two 50 m tiles each: the ring's and the tower's
+    tiled = load_buildings(path, np.zeros(2), 50.0)
+    assert len(whole.block_names) == len(tiled.block_names) == 12
+    assert len(set(tiled.block_names)) == 12
+    assert blocks_as_sets(tiled) == blocks_as_sets(whole)
+    assert (tiled.side == INTERIOR).sum() == (whole.side == INTERIOR).sum() >= 6 * 8
+    assert sorted(p.area for p in tiled.footprints) == pytest.approx(sorted(p.area for p in whole.footprints))
+
+
+def test_a_block_crossing_a_tile_edge_is_cut_there(tmp_path):
+    from nightbake.core.geometry import load_building_tiles
+
+    # two touching boxes, one each side of x = 50 from the south-west corner at x = 0
+    boxes = [(0, 0, 10, 10, 5), (30, 0, 49, 10, 8), (49, 0, 70, 10, 8)]
+    path = write_boxes(tmp_path / "edge.ply", boxes)
+    assert len(load_buildings(path, np.zeros(2)).block_names) == 2
+    cut = load_buildings(path, np.zeros(2), 50.0)
+    assert len(cut.block_names) == 3 and len(list(load_building_tiles(path, np.zeros(2), 50.0))) == 2
+    assert cut.block_names == ("block_0000", "block_0001", "block_0002")
+
+
+def test_a_city_within_one_tile_is_loaded_as_it_was_whole(tmp_path):
+    path = write_boxes(tmp_path / "city.ply", RING + [TOWER])
+    a, b = load_buildings(path, np.zeros(2)), load_buildings(path, np.zeros(2), 61.0)
+    for name in ("triangles", "normals", "material", "block", "side"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.block_names == b.block_names

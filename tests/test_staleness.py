@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nightbake.core.geometry import load_building_tiles
 from nightbake.core.imageio import read_exr, read_image
 from nightbake.photometry.write import street_luminaire_ies
 from nightbake.store.manifest import Manifest
@@ -330,3 +331,24 @@ def test_the_aerial_lookup_rebakes_the_aerial_maps_alone(tmp_path):
     scene.write_text(text)  # back to the exact lookup: the very outputs of the first run
     nightbake("run", scene, "--out", out)
     assert {name: sha for name, (_, sha) in products(out).items()} == exact
+
+
+def test_the_geometry_tile_remakes_the_geometry_and_its_light(tmp_path):
+    # a fourth block 60 m east, by lamp D: 50 m tiles put it in a tile of its own
+    boxes, names = BOXES + [(56.0, 4.0, 62.0, 10.0, 10.0)], NAMES + ["far/0"]
+    folder, out = tmp_path / "scene", tmp_path / "out"
+    scene = make_scene(folder, lamps(), boxes=boxes, names=names)
+    assert len(list(load_building_tiles(folder / "buildings.glb", np.zeros(2), 50.0))) == 2
+    nightbake("run", scene, "--out", out)
+    whole = products(out)
+    views = {name: read_exr(whole[name][0]) for name in ("view:street:exr", "view:high:exr")}
+    text = scene.read_text()
+    scene.write_text(text.replace('mesh = "buildings.glb"', 'mesh = "buildings.glb"\ntile_m = 50.0'))
+    nightbake("run", scene, "--out", out)
+    assert stage(out, "preprocess").detail["made"]["prepared"] is True
+    assert sorted(stage(out, "trace").detail["traced_lamps"]) == ["A", "B", "C"]
+    assert products(out)["prepared"][1] != whole["prepared"][1]
+    assert_same_outputs(out, fresh_run(scene, tmp_path, "tiles"))
+    # no block crosses the tile edge: the same light as the city prepared whole
+    for name, view in views.items():
+        np.testing.assert_allclose(read_exr(products(out)[name][0]), view, rtol=1e-5, atol=1e-6, err_msg=name)

@@ -197,6 +197,36 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     return BVH(lo, hi, child_all, count_all, order, depth=len(levels))
 
 
+def build_tiled(triangles: np.ndarray, starts: np.ndarray, leaf_size: int = LEAF_SIZE) -> BVH:
+    """A BVH over (n, 3, 3) triangles made of one per range ``starts[k]:starts[k + 1]`` (a tile each, non-empty),
+    under a top tree over their boxes, so that no build holds more than a tile's temporaries. Each tile's
+    root takes the place of its leaf in the top tree; one range is :func:`build` itself."""
+    if len(starts) == 2:
+        return build(triangles, leaf_size)
+    subs = [build(triangles[a:b], leaf_size) for a, b in zip(starts[:-1], starts[1:])]
+    boxes = np.stack([np.stack([t.lo[0], t.hi[0], (t.lo[0] + t.hi[0]) / 2]) for t in subs])  # (k, 3, 3): box corners
+    top = build(boxes, leaf_size=1)
+    m_top = top.n_nodes
+    base = m_top + np.cumsum([0] + [t.n_nodes - 1 for t in subs])  # where each tile's nodes 1… go
+    lo, hi = [top.lo], [top.hi]
+    child, count = [top.child.copy()], [top.count.copy()]
+    leaves = np.flatnonzero(top.count > 0)
+    leaf_of = np.empty(len(subs), np.int64)
+    leaf_of[top.order[top.child[leaves]]] = leaves  # each tile's leaf in the top tree
+    for k, (t, at) in enumerate(zip(subs, leaf_of)):
+        c = np.where(t.count > 0, t.child + starts[k], t.child - 1 + base[k]).astype(np.int32)
+        lo[0][at], hi[0][at], child[0][at], count[0][at] = t.lo[0], t.hi[0], c[0], t.count[0]
+        lo.append(t.lo[1:])
+        hi.append(t.hi[1:])
+        child.append(c[1:])
+        count.append(t.count[1:])
+    order = np.concatenate([t.order + np.int32(a) for t, a in zip(subs, starts)])
+    depth = top.depth - 1 + max(t.depth for t in subs)
+    if depth > BVH_DEPTH:
+        raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
+    return BVH(np.concatenate(lo), np.concatenate(hi), np.concatenate(child), np.concatenate(count), order, depth)
+
+
 def _split(rec: np.ndarray, key: np.ndarray, heads: np.ndarray, m: np.ndarray, bins: int) -> np.ndarray:
     """Where k nodes split by the surface area heuristic: their triangles' records (t, 9) sorted by node
     and slab, the (node, slab) key and first record of each occupied slab, the nodes' sizes (k,).

@@ -9,7 +9,7 @@ the block's footprint). Roofs go with the exterior facades; undersides
 from __future__ import annotations
 
 import gc
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -26,6 +26,39 @@ EXTERIOR, INTERIOR = 0, 1
 MAX_HEIGHT_M = 1e5
 
 
+class Footprints(Sequence):
+    """The blocks' footprints as WKB, each made a shapely geometry when read: a city's are 300,000 Python
+    objects, and no stage but preprocess looks at more than a few."""
+
+    def __init__(self, wkb: np.ndarray, offset: np.ndarray):
+        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)  # (bytes,) uint8, (B + 1,)
+
+    @classmethod
+    def of(cls, *groups: Sequence) -> Footprints:
+        """The footprints of the groups (shapely geometries, or Footprints) one after the other."""
+        import shapely
+
+        wkb, offset = [], [np.zeros(1, np.int64)]
+        for g in groups:
+            if not isinstance(g, Footprints):
+                g = [shapely.to_wkb(f) for f in g]
+                g = Footprints(np.frombuffer(b"".join(g), np.uint8).copy(), np.cumsum([0] + [len(x) for x in g]))
+            wkb.append(g.wkb)
+            offset.append(g.offset[1:] + offset[-1][-1])
+        return cls(np.concatenate(wkb + [np.zeros(0, np.uint8)]), np.concatenate(offset))
+
+    def __len__(self) -> int:
+        return len(self.offset) - 1
+
+    def __getitem__(self, i: int):
+        import shapely
+
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i %= len(self)
+        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]].tobytes())
+
+
 @dataclass(frozen=True)
 class Buildings:
     """n triangles; arrays in the local frame (world - origin), metres."""
@@ -36,7 +69,7 @@ class Buildings:
     block: np.ndarray      # (n,) int32 index into block_names
     side: np.ndarray       # (n,) uint8: EXTERIOR or INTERIOR
     block_names: tuple[str, ...]
-    footprints: Sequence   # per block, a shapely (Multi)Polygon in local xy
+    footprints: Sequence   # per block, a shapely (Multi)Polygon in local xy (Footprints: each made when read)
     dropped: int = 0       # degenerate (zero-area) and repeated triangles removed at load
 
     def __len__(self) -> int:
@@ -66,6 +99,24 @@ class Buildings:
         """The triangles ``tri`` (k,) alone (blocks and footprints as they are)."""
         return replace(self, triangles=self.triangles[tri], normals=self.normals[tri], material=self.material[tri],
                        block=self.block[tri], side=self.side[tri])
+
+    @staticmethod
+    def join(tiles: list[Buildings]) -> Buildings:
+        """The tiles' buildings one after the other, their blocks numbered on (the list is emptied: each
+        array is freed once joined)."""
+        if len(tiles) == 1:
+            return tiles.pop()
+        first = np.cumsum([0] + [len(t.block_names) for t in tiles])
+        names = tuple(n for t in tiles for n in t.block_names)
+        prints = Footprints.of(*(t.footprints for t in tiles))
+        dropped = sum(t.dropped for t in tiles)
+        columns = {k: [getattr(t, k) for t in tiles] for k in ("triangles", "normals", "material", "block", "side")}
+        columns["block"] = [b + np.int32(f) for b, f in zip(columns["block"], first)]
+        tiles.clear()
+        joined = {}
+        for k in list(columns):
+            joined[k] = np.concatenate(columns.pop(k)) if columns[k] else getattr(Buildings.empty(), k)
+        return Buildings(**joined, block_names=names, footprints=prints, dropped=dropped)
 
     @staticmethod
     def empty() -> Buildings:
@@ -122,12 +173,31 @@ def _union(geoms):
     return shapely.union_all(list(geoms))
 
 
-def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, list[bool]]:
-    """Read any trimesh-readable file as world triangles.
+@dataclass(frozen=True)
+class MeshParts:
+    """A mesh file as read: each part's vertices and faces, as the file shares them (a city's triangles
+    made three corners each in float64 would be 72 bytes a triangle, of all of them at once)."""
 
-    Returns ``tri`` (n, 3, 3) float64, the node name of every part, ``part``
-    (n,) int32 (each triangle's part) and whether each part is glass.
-    """
+    verts: list[np.ndarray]  # per part (v, 3) float64, world
+    faces: list[np.ndarray]  # per part (m, 3) int64 into its verts
+    names: list[str]         # each part's node name
+    glass: list[bool]        # whether each part is glass
+
+    def triangles(self, part: int, faces: np.ndarray | None = None) -> np.ndarray:
+        """(m, 3, 3) float64 world corners of a part's faces (all, or the indices ``faces``)."""
+        f = self.faces[part] if faces is None else self.faces[part][faces]
+        return self.verts[part][f]
+
+    def bounds_xy(self) -> np.ndarray:
+        """(4,) world xmin, ymin, xmax, ymax of the faces' corners."""
+        lo = np.min([self.verts[p][np.unique(f)][:, :2].min(axis=0) for p, f in enumerate(self.faces)], axis=0)
+        hi = np.max([self.verts[p][np.unique(f)][:, :2].max(axis=0) for p, f in enumerate(self.faces)], axis=0)
+        return np.r_[lo, hi]
+
+
+def read_mesh(path: Path) -> MeshParts:
+    """Read any trimesh-readable file, checking that every vertex is finite, in metres and referred to
+    correctly."""
     import trimesh
 
     kwargs = {"split_objects": True, "group_material": False} if path.suffix.lower() == ".obj" else {}
@@ -135,7 +205,7 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
         scene = trimesh.load(str(path), force="scene", process=False, **kwargs)
     except Exception as e:  # trimesh raises many types for bad files
         raise NightbakeError(f"cannot read mesh: {e}", path) from None
-    tris, names, glass, part = [], [], [], []
+    parts = MeshParts([], [], [], [])
     for node in scene.graph.nodes_geometry:
         transform, gname = scene.graph[node]
         geom = scene.geometry[gname]
@@ -154,21 +224,100 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
         if f.min() < 0 or f.max() >= len(v):
             raise NightbakeError(f"object {node!r}: a face refers to a missing vertex", path)
         material = getattr(getattr(geom.visual, "material", None), "name", None) or ""
-        names.append(str(node))
-        glass.append("glass" in f"{node} {gname} {material}".lower())
-        part.append(np.full(len(f), len(names) - 1, np.int32))
-        tris.append(v[f])
-    if not tris:  # trimesh reads many files it does not understand as nothing at all
+        parts.names.append(str(node))
+        parts.glass.append("glass" in f"{node} {gname} {material}".lower())
+        parts.verts.append(v)
+        parts.faces.append(f)
+    if not parts.faces:  # trimesh reads many files it does not understand as nothing at all
         raise NightbakeError("no triangles in the file: not a mesh trimesh can read (leave out [buildings] "
                              "for an empty floor)", path)
     del scene, geom
     gc.collect()  # a trimesh scene is a web of cycles: its arrays (60 MB for a city's PLY) would outlive it
-    return (tris[0] if len(tris) == 1 else np.concatenate(tris)), names, np.concatenate(part), glass
+    return parts
 
 
-def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
-    """Load the buildings mesh, drop degenerate triangles, find blocks and facade sides."""
-    tri, names, part, glass = load_mesh_triangles(path)
+def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, list[bool]]:
+    """Read any trimesh-readable file as world triangles.
+
+    Returns ``tri`` (n, 3, 3) float64, the node name of every part, ``part``
+    (n,) int32 (each triangle's part) and whether each part is glass.
+    """
+    m = read_mesh(path)
+    tris = [m.triangles(p) for p in range(len(m.faces))]
+    part = np.concatenate([np.full(len(f), p, np.int32) for p, f in enumerate(m.faces)])
+    return (tris[0] if len(tris) == 1 else np.concatenate(tris)), m.names, part, m.glass
+
+
+def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray | None]]]:
+    """The mesh cut into square tiles of ``tile_m`` from its south-west corner, in rows: per tile its
+    pieces, (part, faces or None for all). A named block goes whole to the tile of its centre; a mesh of
+    one part is cut into its connected parts (faces sharing vertices), each going whole to the tile of
+    its centre. A city smaller than a tile is one tile, its parts in their order."""
+    whole = [[(p, None) for p in range(len(m.names))]]
+    lo, hi = np.split(m.bounds_xy(), 2)
+    if np.all(hi - lo < tile_m):
+        return whole
+    if len(m.names) > 1:  # named blocks: their parts' box centres, averaged
+        block_of_part = [nm.split("/")[0] for nm in m.names]
+        names = sorted(set(block_of_part))
+        of = np.array([names.index(b) for b in block_of_part])
+        centre = np.array([np.r_[v[:, :2].min(axis=0) + v[:, :2].max(axis=0)] / 2 for v in m.verts])
+        n = np.bincount(of)
+        centre = np.stack([np.bincount(of, centre[:, k]) / n for k in range(2)], axis=1)[of]
+        pieces = [(p, None) for p in range(len(m.names))]
+    else:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        f, xy = m.faces[0], m.verts[0][:, :2]
+        edges = np.concatenate([f[:, :2], f[:, 1:]]).astype(np.int32)
+        nv = len(xy)
+        _, label = connected_components(coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])),
+                                                   shape=(nv, nv)), directed=False)
+        comp = label[f[:, 0]]
+        count = np.bincount(comp)
+        centre = np.stack([np.bincount(comp, xy[f[:, 0], k]) for k in range(2)], axis=1) / np.maximum(count, 1)[:, None]
+        del edges, label
+        groups = index_groups(comp, len(count))
+        pieces = [(0, g) for g in groups]
+    cell = np.floor((centre - lo) / tile_m).astype(np.int64)
+    tile = cell[:, 1] * (int(cell[:, 0].max()) + 1) + cell[:, 0]
+    out = []
+    kept, of_tile = np.unique(tile, return_inverse=True)
+    if len(kept) == 1:
+        return whole
+    for members in index_groups(of_tile.ravel(), len(kept)):
+        if pieces[0][1] is None:
+            out.append([pieces[k] for k in members])
+        else:  # one part: its faces in their order
+            out.append([(0, np.sort(np.concatenate([pieces[k][1] for k in members])))])
+    return out
+
+
+def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf) -> Iterator[Buildings]:
+    """The buildings of each tile of ``tile_m`` (:func:`tile_pieces`), one at a time: a tile's blocks, facade
+    sides and repeated triangles are found within it, so a block crossing a tile edge is cut there."""
+    m = read_mesh(path)
+    blocks = dropped = 0
+    for pieces in tile_pieces(m, tile_m):
+        b = _tile_buildings(m, pieces, origin, blocks)
+        blocks, dropped = blocks + len(b.block_names), dropped + b.dropped
+        yield b
+    if blocks == 0:
+        raise NightbakeError(f"all {dropped} triangles are degenerate (zero area)", path)
+
+
+def load_buildings(path: Path, origin: np.ndarray, tile_m: float = np.inf) -> Buildings:
+    """Load the buildings mesh, drop degenerate triangles, find blocks and facade sides (by tile: see
+    :func:`load_building_tiles`)."""
+    return Buildings.join(list(load_building_tiles(path, origin, tile_m)))
+
+
+def _tile_buildings(m: MeshParts, pieces: list, origin: np.ndarray, first_block: int) -> Buildings:
+    """The buildings of one tile's pieces (part, faces), its computed blocks numbered from ``first_block``."""
+    tri = np.concatenate([m.triangles(p, f) for p, f in pieces]) if len(pieces) > 1 else m.triangles(*pieces[0])
+    part = np.concatenate([np.full(len(m.faces[p]) if f is None else len(f), p, np.int32) for p, f in pieces])
+    names, glass = m.names, m.glass
     tri -= np.array([origin[0], origin[1], 0.0])
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area2 = np.linalg.norm(n, axis=1)
@@ -190,7 +339,7 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
         dropped += int((~unique).sum())
         tri, n, area2, part = tri[unique], n[unique], area2[unique], part[unique]
     if len(tri) == 0:
-        raise NightbakeError(f"all {dropped} triangles are degenerate (zero area)", path)
+        return replace(Buildings.empty(), dropped=dropped)
     normals = n / area2[:, None]
     del n, area2
     is_glass = np.asarray(glass, bool)[part]
@@ -198,18 +347,22 @@ def load_buildings(path: Path, origin: np.ndarray) -> Buildings:
                         np.where(normals[:, 2] > 0.5, ROOF, np.where(normals[:, 2] < -0.5, UNDERSIDE, WALL)))
 
     if len(names) > 1:
-        block_of_part = [nm.split("/")[0] for nm in names]
-        block_names = sorted(set(block_of_part))
-        block = np.array([block_names.index(b) for b in block_of_part], np.int32)[part]
+        here = np.unique(part)
+        block_of_part = {p: names[p].split("/")[0] for p in here}
+        block_names = sorted(set(block_of_part.values()))
+        index = {b: i for i, b in enumerate(block_names)}
+        local = np.zeros(len(names), np.int32)
+        local[here] = [index[block_of_part[p]] for p in here]
+        block = local[part]
         footprints = _footprints(tri, material, block, len(block_names))
     else:
         block, footprints = _computed_blocks(tri, material)
-        block_names = [f"block_{i:04d}" for i in range(len(footprints))]
+        block_names = [f"block_{i:04d}" for i in range(first_block, first_block + len(footprints))]
     side = _facade_sides(tri, normals, material, block, footprints)
     tri = tri.astype(np.float32)  # one at a time: a float64 array is freed before the next is copied
     normals = normals.astype(np.float32)
     return Buildings(tri, normals, material.astype(np.uint8),
-                     block.astype(np.int32), side, tuple(block_names), tuple(footprints), dropped)
+                     block.astype(np.int32), side, tuple(block_names), Footprints.of(footprints), dropped)
 
 
 FOOTPRINTS_AT_ONCE = 8192  # groups per step of _footprints: a city's flat triangles as shapely objects are 100 MB

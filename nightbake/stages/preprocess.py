@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -23,7 +22,7 @@ from nightbake.core import budget, bvh as bvh_mod
 from nightbake.core.atlas import PADDING, TEXEL_ARRAYS, AtlasSet, TexelArrays, block_order, build_atlases
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError, NightbakeWarning
-from nightbake.core.geometry import UNDERSIDE, Buildings, load_buildings
+from nightbake.core.geometry import UNDERSIDE, Buildings, Footprints, load_building_tiles
 from nightbake.core.imageio import LUMA, npz_arrays, read_image, srgb_to_linear, write_npz
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
@@ -99,25 +98,6 @@ def floor_reflectance(scene: Scene) -> tuple[np.ndarray, Grid] | None:
 
 # ----------------------------------------------------------------------------- prepared scene
 
-class Footprints(Sequence):
-    """The blocks' footprints as WKB, each made a shapely geometry when read: no stage after preprocess
-    reads them, and a city's are 300,000 Python objects."""
-
-    def __init__(self, wkb: np.ndarray, offset: np.ndarray):
-        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)  # (bytes,) uint8, (B + 1,)
-
-    def __len__(self) -> int:
-        return len(self.offset) - 1
-
-    def __getitem__(self, i: int):
-        import shapely
-
-        if not -len(self) <= i < len(self):
-            raise IndexError(i)
-        i %= len(self)
-        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]].tobytes())
-
-
 @dataclass(frozen=True)
 class Prepared:
     """Everything later stages need about the scene's geometry."""
@@ -134,15 +114,12 @@ class Prepared:
 
     def save(self, path: Path) -> None:
         """Write to ``path`` (an open temporary .npz); no pickles."""
-        import shapely
-
         b, a = self.buildings, self.atlases
-        wkb = [shapely.to_wkb(f) for f in b.footprints]
+        prints = Footprints.of(b.footprints)
         arrays = dict(
             tri=b.triangles, normals=b.normals, material=b.material, block=b.block, side=b.side,
             block_names=np.array(b.block_names, dtype=str), dropped=np.array(b.dropped),
-            wkb=np.frombuffer(b"".join(wkb), np.uint8) if wkb else np.zeros(0, np.uint8),
-            wkb_offset=np.cumsum([0] + [len(x) for x in wkb]),
+            wkb=prints.wkb, wkb_offset=prints.offset,
             atlas_texel=np.array(a.texel_m), atlas_block=a.block, atlas_side=a.side, atlas_width=a.width,
             atlas_height=a.height, atlas_offset=a.offset, tri_atlas=a.tri_atlas, tri_uv=a.tri_uv,
             tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.texels.chunked("owner"),
@@ -201,14 +178,16 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
 
 
 def prepare_geometry(scene: Scene, scratch: Path | None = None) -> Prepared:
-    """Load the buildings (if any), check what their atlases would cost, build the BVH and the
-    facade atlases (the lamps play no part); their texel rasters are written into ``scratch``, if given,
+    """Load the buildings (if any) a tile at a time, check what their atlases would cost, build the BVH
+    (a tile's under a top tree) and the facade atlases (the lamps play no part); their texel rasters are written into ``scratch``, if given,
     until :meth:`Prepared.save` copies them."""
-    buildings = (load_buildings(scene.buildings.mesh, scene.origin) if scene.buildings is not None
-                 else Buildings.empty())
-    buildings = in_block_order(buildings, block_order(buildings))  # so a block's triangles are one range
+    tiles = ([] if scene.buildings is None else
+             [in_block_order(b, block_order(b)) if len(b) else b  # so a block's triangles are one range
+              for b in load_building_tiles(scene.buildings.mesh, scene.origin, scene.buildings.tile_m)])
+    starts = np.cumsum([0] + [len(b) for b in tiles if len(b)])
+    buildings = Buildings.join(tiles) if tiles else Buildings.empty()
     check_atlases(scene, buildings, scratch)
-    tree = bvh_mod.build(buildings.triangles) if len(buildings) else None
+    tree = bvh_mod.build_tiled(buildings.triangles, starts) if len(buildings) else None
     atlases = build_atlases(buildings, scene.photons.facade_texel_m, scratch)
     return Prepared(buildings, tree, atlases, BlockIndex.of(buildings))
 

@@ -128,8 +128,9 @@ def trace_context(settings: dict, geometry: str, materials: dict, device: str) -
 
 # ----------------------------------------------------------------------------- scene products
 
-def geometry_key(mesh_sha: str | None, facade_texel_m: float, origin, version: int) -> str:
-    return digest({"mesh": mesh_sha, "facade_texel_m": facade_texel_m, "origin": list(origin), "format": version})
+def geometry_key(mesh_sha: str | None, facade_texel_m: float, origin, version: int, tile_m: float | None) -> str:
+    return digest({"mesh": mesh_sha, "facade_texel_m": facade_texel_m, "origin": list(origin), "format": version,
+                   "tile_m": tile_m})
 
 
 def albedo_key(ortho_sha: str | None, night_sha: str | None, bounds, dark_threshold: float | None,
