@@ -48,20 +48,12 @@ def run_preprocess(ws: Workspace) -> None:
     ws.record_inputs()
 
     def geometry() -> None:
-        prepared = preprocess.prepare_geometry(s, ws.out)  # the texel rasters go to disk, not memory
-        try:
-            if prepared.buildings.dropped:
-                ws.report.warn(f"{prepared.buildings.dropped} degenerate (zero-area) or repeated triangles "
-                               f"dropped from {s.buildings.mesh}")
-            path = ws.out / "prepared.npz"
-            with atomic_path(path) as tmp:
-                prepared.save(tmp)
-        finally:
-            prepared.atlases.texels.discard()
-        b = prepared.buildings
-        ws.manifest.record_output("prepared", path, kind="npz", triangles=len(b), blocks=len(b.block_names),
-                                  atlases=prepared.atlases.n_atlases, atlas_texels=prepared.atlases.n_texels,
-                                  bvh_nodes=0 if prepared.bvh is None else prepared.bvh.n_nodes)
+        path = ws.out / "prepared.npz"
+        with atomic_path(path) as tmp:  # made a tile at a time, through files beside it
+            made = preprocess.write_prepared(s, tmp, ws.out)
+        if dropped := made.pop("dropped"):
+            ws.report.warn(f"{dropped} degenerate (zero-area) or repeated triangles dropped from {s.buildings.mesh}")
+        ws.manifest.record_output("prepared", path, kind="npz", **made)
         ws.invalidate("prepared")
 
     def albedo() -> None:

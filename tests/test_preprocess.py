@@ -83,3 +83,62 @@ def test_facade_atlases_are_checked_against_what_packing_holds_and_what_the_disk
     monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9, 24 * 1_000_000))
     with pytest.raises(NightbakeError, match="facade atlas texels"):
         check_atlases(scene, b, tmp_path)
+
+
+def test_a_city_prepared_tile_by_tile_is_the_city_prepared_whole(tmp_path):
+    """Six courtyard rings with their towers, 100 m apart, in 50 m tiles (12 of them) and in one: the same
+    blocks, the same atlases, a BVH over the tiles' trees under a top tree that finds every ray's hit."""
+    from nightbake.config import load_scene
+    from nightbake.core import bvh
+    from nightbake.device.rays import DeviceScene
+    from nightbake.oracles import rays as oracle
+    from nightbake.stages.preprocess import Prepared, write_prepared
+
+    from conftest import write_scene
+    from test_bvh import random_rays
+    from test_geometry import blocks_as_sets, spread_city
+
+    lamps = [dict(id="A", x=0.0, y=-5.0, z=8.0, flux_lm=1000.0)]
+    made, prepared = {}, {}
+    for tile in (500.0, 50.0):
+        scene = load_scene(write_scene(tmp_path / f"s{tile:g}", lamps, boxes=spread_city(),
+                                       extra="[photons]\nfacade_texel_m = 0.5\n"))
+        scene = type(scene)(**{**scene.__dict__, "buildings": type(scene.buildings)(
+            **{**scene.buildings.__dict__, "tile_m": tile})})
+        made[tile] = write_prepared(scene, tmp_path / f"p{tile:g}.npz", tmp_path)
+        prepared[tile] = Prepared.load(tmp_path / f"p{tile:g}.npz")
+    assert not list(tmp_path.glob(".*partial*"))  # the scratch columns are gone
+    whole, tiled = prepared[500.0], prepared[50.0]
+    assert made[50.0]["blocks"] == made[500.0]["blocks"] == 12
+    assert made[50.0]["triangles"] == made[500.0]["triangles"]
+    assert made[50.0]["atlas_texels"] == made[500.0]["atlas_texels"]
+    assert made[50.0]["bvh_nodes"] == tiled.bvh.n_nodes
+
+    def loaded(p):
+        b = p.buildings
+        return type(b)(*(np.asarray(getattr(b, k)) for k in ("triangles", "normals", "material", "block", "side")),
+                       b.block_names, b.footprints)
+    b = loaded(tiled)
+    assert blocks_as_sets(b) == blocks_as_sets(loaded(whole))
+    for k in range(len(b.block_names)):  # each block is one range, as the index says
+        first, count = tiled.index.first[k], tiled.index.count[k]
+        assert np.all(b.block[first:first + count] == k) and count == (b.block == k).sum()
+    a = tiled.atlases
+    assert sorted(zip(a.width, a.height)) == sorted(zip(whole.atlases.width, whole.atlases.height))
+    owner, chart = a.owner, a.chart
+    lit = owner >= 0  # each texel's triangle lies in the texel's atlas, and its chart is the texel's
+    atlas_of_texel = np.searchsorted(a.offset, np.arange(len(owner)), side="right") - 1
+    assert lit.sum() == (whole.atlases.owner >= 0).sum()
+    assert np.array_equal(np.asarray(a.tri_atlas)[owner[lit]], atlas_of_texel[lit])
+    assert np.array_equal(np.asarray(a.tri_chart)[owner[lit]], chart[lit])
+    assert np.all(a.block[np.asarray(a.tri_atlas)[owner[lit]]] == b.block[owner[lit]])
+    tree = bvh.BVH(*(np.asarray(getattr(tiled.bvh, k)) for k in ("lo", "hi", "child", "count", "order")),
+                   tiled.bvh.depth)
+    assert sorted(tree.order.tolist()) == list(range(len(b)))
+    o, d = random_rays(3000, extent=260.0)
+    t_bf, i_bf = oracle.brute_force_hits(b.triangles.astype(np.float64), o, d)
+    t, prim, _, _ = DeviceScene(tree, b.triangles).closest_hits(o, d)
+    hit = np.isfinite(t_bf) & (prim >= 0)
+    assert hit.sum() > 300
+    np.testing.assert_allclose(t[hit], t_bf[hit], rtol=1e-4, atol=1e-4)
+    assert (prim[np.isfinite(t_bf)] >= 0).mean() > 0.99

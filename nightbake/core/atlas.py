@@ -15,16 +15,17 @@ prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from nightbake.core.geometry import EXTERIOR, INTERIOR, UNDERSIDE, Buildings, index_groups
-from nightbake.core.imageio import PARTIAL, Chunked, FileArray, npy_member, npz_members
+from nightbake.core.imageio import PARTIAL, Chunked, FileArray, NpyAppender, npy_member, npz_members
 from nightbake.core.recent import Recent
 from nightbake.tolerances import DIV_EPS, UV_AREA_EPS, WEIGHT_EPS
 
@@ -84,30 +85,25 @@ class TexelArrays:
                                                               for t in range(0, n, CHUNK_TEXELS)))
 
 
-class _TexelWriter:
+class TexelWriter:
     """Owner and chart arrays made run by run of atlases: held, or appended to one .npy each in
     ``scratch`` (temporary names a killed run's successor removes)."""
 
-    def __init__(self, scratch: Path | None, n: int):
+    def __init__(self, scratch: Path | None):
         self.parts: dict[str, list] = {k: [] for k in TEXEL_ARRAYS}
-        self.paths = {} if scratch is None else {k: scratch / f".{k}{PARTIAL}{os.getpid()}.npy" for k in TEXEL_ARRAYS}
-        self.files = {k: open(p, "wb") for k, p in self.paths.items()}
-        for f in self.files.values():
-            np.lib.format.write_array_header_1_0(f, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.int32)),
-                                                     "fortran_order": False, "shape": (int(n),)})
+        self.files = {} if scratch is None else {k: NpyAppender(scratch / f".{k}{PARTIAL}{os.getpid()}.npy", np.int32)
+                                                 for k in TEXEL_ARRAYS}
 
     def write(self, **arrays: np.ndarray) -> None:
         for k, a in arrays.items():
             if k in self.files:
-                self.files[k].write(np.ascontiguousarray(a, np.int32).tobytes())
+                self.files[k].append(a)
             else:
                 self.parts[k].append(a.astype(np.int32))
 
     def arrays(self) -> TexelArrays:
-        for f in self.files.values():
-            f.close()
-        if self.paths:
-            return TexelArrays(files=self.paths)
+        if self.files:
+            return TexelArrays(files={k: f.close() for k, f in self.files.items()})
         return TexelArrays({k: np.concatenate(v + [np.zeros(0, np.int32)]) for k, v in self.parts.items()})
 
 
@@ -427,13 +423,13 @@ def _pack_worker(conn, texel_m: float, pack) -> None:
             keep.clear()
 
 
-def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], n: int, texel_m: float, pack=pack_chart,
+def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart,
                 workers: int | None = None, seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS
                 ) -> Iterator[tuple[object, tuple]]:
-    """(tag, ``pack`` of (verts, faces)) of each of the ``n`` (tag, verts, faces) ``jobs``, in order, each
-    job made only as a worker is about to need it, so that a city's meshes and atlases are never all held.
+    """(tag, ``pack`` of (verts, faces)) of each (tag, verts, faces) of ``jobs``, in order, each job made
+    only as a worker is about to need it, so that a city's meshes and atlases are never all held.
 
-    From ``min_jobs`` on, worker processes share the jobs a chunk at a time, which uses the cores and
+    From ``min_jobs`` jobs on, worker processes share the jobs a chunk at a time, which uses the cores and
     survives xatlas: its task scheduler can miss its shutdown wake-up and wait forever in
     ``xatlas::Destroy`` (here 1 to 3 times in 10⁴ atlases). A worker sends each atlas before destroying
     it, and one silent for ``seconds`` is killed and restarted on the rest of its chunk, so a hang costs
@@ -449,14 +445,18 @@ def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], n: int, t
     from nightbake.errors import NightbakeError
 
     jobs = iter(jobs)
-    if n < min_jobs:
-        yield from ((tag, pack(v, f, texel_m)) for tag, v, f in jobs)
+    head = list(itertools.islice(jobs, min_jobs))
+    if len(head) < min_jobs:
+        yield from ((tag, pack(v, f, texel_m)) for tag, v, f in head)
         return
+    jobs = itertools.chain(head, jobs)
+    del head
     ctx = multiprocessing.get_context("spawn")
     tags: dict[int, object] = {}     # job → tag, from when it is sent until it is yielded
     ready: dict[int, tuple] = {}     # results come in out of order, and leave in order
     running: dict = {}  # worker → [process, connection, time of its last news, its unfinished jobs, fresh]
     sent = done = restarts = 0
+    left = True  # jobs not yet made
 
     def start(w: int, chunk: list) -> None:
         here, there = ctx.Pipe()
@@ -467,23 +467,27 @@ def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], n: int, t
         here.send(chunk)
 
     def next_chunk() -> list:  # only an idle worker is sent one: it is reading, so no send can block
-        nonlocal sent
+        nonlocal sent, left
         chunk = []
-        while len(chunk) < POOL_CHUNK and sent < n and sent - done < POOL_AHEAD * POOL_CHUNK:
-            tags[sent], verts, faces = next(jobs)
+        while left and len(chunk) < POOL_CHUNK and sent - done < POOL_AHEAD * POOL_CHUNK:
+            try:
+                tags[sent], verts, faces = next(jobs)
+            except StopIteration:
+                left = False
+                break
             chunk.append((sent, verts, faces))
             sent += 1
         return chunk
 
     try:
-        for w in range(min(workers or cores(), -(-n // POOL_CHUNK))):
+        for w in range(workers or cores()):
             if chunk := next_chunk():
                 start(w, chunk)
-        while done < n:
+        while left or done < sent:
             while done in ready:
                 yield tags.pop(done), ready.pop(done)
                 done += 1
-            if done == n:
+            if not left and done == sent:
                 break
             by_conn = {r[1]: w for w, r in running.items()}
             for conn in wait(list(by_conn), timeout=1.0):
@@ -522,71 +526,99 @@ def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], n: int, t
 
         from nightbake.errors import NightbakeWarning
 
-        warnings.warn(f"xatlas hung {restarts} time{'s' if restarts > 1 else ''} in {n} facade atlases; "
+        warnings.warn(f"xatlas hung {restarts} time{'s' if restarts > 1 else ''} in {sent} facade atlases; "
                       f"each cost {seconds:g} s before its worker was restarted", NightbakeWarning, stacklevel=2)
 
 
 def pack_all(jobs: list[tuple[np.ndarray, np.ndarray]], texel_m: float, **options) -> list:
     """``pack`` of every (verts, faces) job, in order (:func:`pack_stream`)."""
-    return [r for _, r in pack_stream(((None, v, f) for v, f in jobs), len(jobs), texel_m, **options)]
+    return [r for _, r in pack_stream(((None, v, f) for v, f in jobs), texel_m, **options)]
+
+
+def atlas_meshes(b: Buildings) -> Iterator[tuple[tuple, np.ndarray, np.ndarray]]:
+    """((block, side, triangles), welded corners, faces) of each atlas to pack, made one at a time, in
+    the Morton order of the blocks: pages of consecutive atlases are compact patches."""
+    groups = index_groups(b.block, len(b.block_names))
+    lit = b.material != UNDERSIDE
+    for blk in block_order(b, groups):
+        members = groups[blk]
+        for side in (EXTERIOR, INTERIOR):
+            sel = members[(b.side[members] == side) & lit[members]]
+            if len(sel):
+                verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)
+                # weld shared corners so xatlas sees connected charts, not a triangle soup
+                uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
+                yield (blk, side, sel), uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)
+
+
+class AtlasParts:
+    """The packed atlases of n triangles, as they come (:meth:`add`), made an :class:`AtlasSet` once all
+    have (:meth:`finish`)."""
+
+    def __init__(self, n: int):
+        self.tri_atlas = np.full(n, -1, np.int32)
+        self.tri_uv = np.zeros((n, 3, 2), np.float32)
+        self.tri_chart = np.full(n, -1, np.int32)
+        self.blocks: list[int] = []
+        self.sides: list[int] = []
+        self.widths: list[int] = []
+        self.heights: list[int] = []
+        self.charts = 0
+
+    def add(self, tag: tuple, packed: tuple) -> None:
+        """One (block, side, triangles) mesh's atlas: ``pack_chart``'s width, height, corners and charts."""
+        blk, side, sel = tag
+        width, height, uv, charts = packed
+        # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
+        # like undersides, they get no texels
+        charted = charts <= np.iinfo(np.int32).max
+        if not charted.any():
+            return
+        sel, charts = sel[charted], charts[charted]
+        self.tri_atlas[sel] = len(self.blocks)
+        self.tri_uv[sel] = uv[charted]
+        self.tri_chart[sel] = self.charts + charts
+        self.charts += int(charts.max()) + 1
+        self.blocks.append(int(blk))
+        self.sides.append(side)
+        self.widths.append(width)
+        self.heights.append(height)
+
+    def finish(self, b: Buildings, texel_m: float, writer: TexelWriter, first_triangle: int = 0,
+               first_chart: int = 0) -> AtlasSet:
+        """The atlas set of ``b``, its owner and chart rasters made a run of atlases at a time into
+        ``writer``, there numbered from ``first_triangle`` and ``first_chart`` (the set's own ids count from 0;
+        its texels are the writer's)."""
+        widths_a = np.array(self.widths, np.int32)
+        heights_a = np.array(self.heights, np.int32)
+        offset = np.concatenate([[0], np.cumsum(widths_a.astype(np.int64) * heights_a)]).astype(np.int64)
+        texel_area = _texel_area(b.triangles, self.tri_uv, texel_m)
+        extent = _ChartExtent(self.charts)
+        by_atlas = triangles_by_atlas(self.tri_atlas, len(widths_a))
+        runs = atlas_runs(offset, CHUNK_TEXELS)
+        for a0, a1 in zip(runs[:-1], runs[1:]):  # a run of atlases at a time: a city has 10⁸ texels
+            tris = np.sort(by_atlas[1][by_atlas[0][a0]:by_atlas[0][a1]])
+            owner = _rasterise(self.tri_uv, self.tri_atlas, widths_a, heights_a, offset, tris, int(offset[a0]),
+                               int(offset[a1]))
+            chart = np.where(owner >= 0, self.tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
+            extent.add(chart, int(offset[a0]), offset, widths_a)
+            writer.write(owner=np.where(owner >= 0, owner + first_triangle, -1),
+                         chart=np.where(chart >= 0, chart + first_chart, -1))
+        rect, box = _chart_bounds(b, self.tri_chart, self.tri_atlas, self.tri_uv, extent, widths_a, heights_a)
+        return AtlasSet(texel_m, np.array(self.blocks, np.int32), np.array(self.sides, np.uint8), widths_a,
+                        heights_a, offset, self.tri_atlas, self.tri_uv, self.tri_chart, texel_area, rect, box,
+                        TexelArrays(), by_atlas)
 
 
 def build_atlases(b: Buildings, texel_m: float, scratch: Path | None = None) -> AtlasSet:
     """Pack the facades (and roofs) of each block into xatlas charts at ``texel_m``. Their owner and
     chart rasters are made a run of atlases at a time, and with ``scratch`` (a folder) written there, not
     held: the set reads them from the files."""
-    n = len(b)
-    tri_atlas = np.full(n, -1, np.int32)
-    tri_uv = np.zeros((n, 3, 2), np.float32)
-    tri_chart = np.full(n, -1, np.int32)
-    blocks, sides, widths, heights = [], [], [], []
-    chart_base = 0
-    groups = index_groups(b.block, len(b.block_names))
-    lit = b.material != UNDERSIDE
-
-    def meshes() -> Iterator[tuple[tuple, np.ndarray, np.ndarray]]:  # made as the packers ask for them
-        for blk in block_order(b, groups):  # pages of consecutive atlases are compact patches
-            members = groups[blk]
-            for side in (EXTERIOR, INTERIOR):
-                sel = members[(b.side[members] == side) & lit[members]]
-                if len(sel):
-                    verts = b.triangles[sel].reshape(-1, 3).astype(np.float64)
-                    # weld shared corners so xatlas sees connected charts, not a triangle soup
-                    uniq, inv = np.unique(np.round(verts, 4), axis=0, return_inverse=True)
-                    yield (blk, side, sel), uniq.astype(np.float32), inv.reshape(-1, 3).astype(np.uint32)
-    n_meshes = len(np.unique(2 * b.block[lit].astype(np.int64) + b.side[lit]))  # the (block, side) pairs lit
-    for (blk, side, sel), (width, height, uv, charts) in pack_stream(meshes(), n_meshes, texel_m):
-        # xatlas leaves the faces it cannot chart (degenerate in float32) at chart -1 (as uint32):
-        # like undersides, they get no texels
-        charted = charts <= np.iinfo(np.int32).max
-        if not charted.any():
-            continue
-        sel, charts = sel[charted], charts[charted]
-        a = len(blocks)
-        tri_atlas[sel] = a
-        tri_uv[sel] = uv[charted]
-        tri_chart[sel] = chart_base + charts
-        chart_base += int(charts.max()) + 1
-        blocks.append(int(blk))
-        sides.append(side)
-        widths.append(width)
-        heights.append(height)
-    widths_a = np.array(widths, np.int32)
-    heights_a = np.array(heights, np.int32)
-    offset = np.concatenate([[0], np.cumsum(widths_a.astype(np.int64) * heights_a)]).astype(np.int64)
-    texel_area = _texel_area(b.triangles, tri_uv, texel_m)
-    writer, extent = _TexelWriter(scratch, int(offset[-1])), _ChartExtent(chart_base)
-    t_start, tri_order = triangles_by_atlas(tri_atlas, len(widths_a))
-    runs = atlas_runs(offset, CHUNK_TEXELS)
-    for a0, a1 in zip(runs[:-1], runs[1:]):  # a run of atlases at a time: a city has 10⁸ texels
-        tris = np.sort(tri_order[t_start[a0]:t_start[a1]])
-        owner = _rasterise(tri_uv, tri_atlas, widths_a, heights_a, offset, tris, int(offset[a0]), int(offset[a1]))
-        chart = np.where(owner >= 0, tri_chart[np.maximum(owner, 0)], -1).astype(np.int32)
-        extent.add(chart, int(offset[a0]), offset, widths_a)
-        writer.write(owner=owner, chart=chart)
-    rect, box = _chart_bounds(b, tri_chart, tri_atlas, tri_uv, extent, widths_a, heights_a)
-    return AtlasSet(texel_m, np.array(blocks, np.int32), np.array(sides, np.uint8), widths_a, heights_a, offset,
-                    tri_atlas, tri_uv, tri_chart, texel_area, rect, box, writer.arrays())
+    parts = AtlasParts(len(b))
+    for tag, packed in pack_stream(atlas_meshes(b), texel_m):
+        parts.add(tag, packed)
+    writer = TexelWriter(scratch)
+    return replace(parts.finish(b, texel_m, writer), texels=writer.arrays())
 
 
 def _texel_area(triangles: np.ndarray, tri_uv: np.ndarray, texel_m: float) -> np.ndarray:

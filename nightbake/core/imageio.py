@@ -56,7 +56,7 @@ def stale_partials(folder: Path) -> list[Path]:
 
 @dataclass(frozen=True)
 class Chunked:
-    """A 1-d array :func:`write_npz` writes piece by piece, never whole: its dtype, shape and pieces."""
+    """An array :func:`write_npz` writes piece by piece (blocks of rows), never whole: its dtype, shape and pieces."""
 
     dtype: np.dtype
     shape: tuple[int]
@@ -80,6 +80,48 @@ def write_npz(path: Path, **arrays: np.ndarray | Chunked) -> None:
                         f.write(np.ascontiguousarray(piece, a.dtype).tobytes())
                 else:
                     np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+
+
+class NpyAppender:
+    """A .npy file written a block of rows at a time, its length known only when closed: its header takes a
+    fixed ``HEADER`` bytes and is written last. ``rows`` reads back what is written so far."""
+
+    HEADER = 128
+
+    def __init__(self, path: Path, dtype, row_shape: tuple[int, ...] = ()):
+        self.path, self.dtype, self.row_shape, self.n = Path(path), np.dtype(dtype), tuple(row_shape), 0
+        self.file = open(self.path, "w+b")
+        self.file.write(bytes(self.HEADER))
+
+    def append(self, rows: np.ndarray) -> None:
+        rows = np.ascontiguousarray(rows, self.dtype).reshape(-1, *self.row_shape)
+        self.file.write(rows.tobytes())
+        self.n += len(rows)
+
+    def close(self) -> Path:
+        """Write the header; the file is a .npy of (n, *row_shape)."""
+        if not self.file.closed:
+            text = repr({"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
+                         "shape": (self.n, *self.row_shape)})
+            head = np.lib.format.MAGIC_PREFIX + b"\x01\x00"
+            body = text.encode("latin1")
+            body += b" " * (self.HEADER - len(head) - 2 - len(body) - 1) + b"\n"
+            self.file.seek(0)
+            self.file.write(head + len(body).to_bytes(2, "little") + body)
+            self.file.close()
+        return self.path
+
+    def array(self) -> FileArray:
+        """What it holds, left in the file."""
+        self.close()
+        return FileArray(self.path, self.HEADER, self.dtype, (self.n, *self.row_shape))
+
+
+def chunked_rows(a: np.ndarray | FileArray, rows: int, fn: Callable[[slice], np.ndarray] | None = None) -> Chunked:
+    """``a`` for :func:`write_npz` as pieces of ``rows`` rows (each ``fn(rows)`` instead, if given)."""
+    n = len(a)
+    return Chunked(a.dtype, tuple(a.shape), lambda: ((a[s:s + rows] if fn is None else fn(slice(s, min(n, s + rows))))
+                                                     for s in range(0, n, rows)))
 
 
 def npy_member(path: Path) -> tuple[int, np.dtype, tuple[int, ...]]:

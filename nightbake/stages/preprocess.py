@@ -11,7 +11,10 @@
 from __future__ import annotations
 
 import math
+import os
 import warnings
+from collections import defaultdict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -19,11 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core import budget, bvh as bvh_mod
-from nightbake.core.atlas import PADDING, TEXEL_ARRAYS, AtlasSet, TexelArrays, block_order, build_atlases
+from nightbake.device.contract import BVH_DEPTH
+from nightbake.core.atlas import (PADDING, TEXEL_ARRAYS, AtlasParts, AtlasSet, TexelArrays, TexelWriter, atlas_meshes,
+                                  block_order, pack_stream)
 from nightbake.config import Scene
 from nightbake.errors import NightbakeError, NightbakeWarning
 from nightbake.core.geometry import UNDERSIDE, Buildings, Footprints, load_building_tiles
-from nightbake.core.imageio import LUMA, npz_arrays, read_image, srgb_to_linear, write_npz
+from nightbake.core.imageio import (LUMA, PARTIAL, Chunked, NpyAppender, npz_arrays, read_image, srgb_to_linear,
+                                    write_npz)
 from nightbake.core.lamps import Lamps
 from nightbake.core.raster import Grid
 from nightbake.core.region import BlockIndex, NearTriangles, in_block_order
@@ -112,27 +118,6 @@ class Prepared:
         """The triangles near a place, read by block."""
         return NearTriangles(self.buildings, self.index)
 
-    def save(self, path: Path) -> None:
-        """Write to ``path`` (an open temporary .npz); no pickles."""
-        b, a = self.buildings, self.atlases
-        prints = Footprints.of(b.footprints)
-        arrays = dict(
-            tri=b.triangles, normals=b.normals, material=b.material, block=b.block, side=b.side,
-            block_names=np.array(b.block_names, dtype=str), dropped=np.array(b.dropped),
-            wkb=prints.wkb, wkb_offset=prints.offset,
-            atlas_texel=np.array(a.texel_m), atlas_block=a.block, atlas_side=a.side, atlas_width=a.width,
-            atlas_height=a.height, atlas_offset=a.offset, tri_atlas=a.tri_atlas, tri_uv=a.tri_uv,
-            tri_chart=a.tri_chart, tri_texel_area=a.tri_texel_area, owner=a.texels.chunked("owner"),
-            chart=a.texels.chunked("chart"),
-            chart_rect=a.chart_rect, chart_box=a.chart_box, atlas_tri_start=a.atlas_triangles[0],
-            atlas_tri=a.atlas_triangles[1], block_first=self.index.first,
-            block_count=self.index.count, block_box=self.index.box, version=np.array(PREPARED_VERSION),
-        )
-        if self.bvh is not None:
-            arrays.update(bvh_lo=self.bvh.lo, bvh_hi=self.bvh.hi, bvh_child=self.bvh.child,
-                          bvh_count=self.bvh.count, bvh_order=self.bvh.order, bvh_depth=np.array(self.bvh.depth))
-        write_npz(path, **arrays)
-
     @classmethod
     def load(cls, path: Path) -> Prepared:
         z = {k: v if k in IN_FILE else np.asarray(v) for k, v in npz_arrays(path).items() if k not in TEXEL_ARRAYS}
@@ -177,19 +162,170 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
     return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 2].max()), float(a[:, 3].max())
 
 
-def prepare_geometry(scene: Scene, scratch: Path | None = None) -> Prepared:
-    """Load the buildings (if any) a tile at a time, check what their atlases would cost, build the BVH
-    (a tile's under a top tree) and the facade atlases (the lamps play no part); their texel rasters are written into ``scratch``, if given,
-    until :meth:`Prepared.save` copies them."""
-    tiles = ([] if scene.buildings is None else
-             [in_block_order(b, block_order(b)) if len(b) else b  # so a block's triangles are one range
-              for b in load_building_tiles(scene.buildings.mesh, scene.origin, scene.buildings.tile_m)])
-    starts = np.cumsum([0] + [len(b) for b in tiles if len(b)])
-    buildings = Buildings.join(tiles) if tiles else Buildings.empty()
-    check_atlases(scene, buildings, scratch)
-    tree = bvh_mod.build_tiled(buildings.triangles, starts) if len(buildings) else None
-    atlases = build_atlases(buildings, scene.photons.facade_texel_m, scratch)
-    return Prepared(buildings, tree, atlases, BlockIndex.of(buildings))
+# a prepared file's arrays made a tile at a time: dtype and the shape of a row
+COLUMNS = {"tri": (np.float32, (3, 3)), "normals": (np.float32, (3,)), "material": (np.uint8, ()),
+           "block": (np.int32, ()), "side": (np.uint8, ()), "tri_atlas": (np.int32, ()), "tri_uv": (np.float32, (3, 2)),
+           "tri_chart": (np.int32, ()), "tri_texel_area": (np.float32, ()), "atlas_tri": (np.int64, ()),
+           "bvh_lo": (np.float32, (3,)), "bvh_hi": (np.float32, (3,)), "bvh_child": (np.int32, ()),
+           "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ())}
+ROWS_AT_ONCE = 1 << 16  # rows of a column copied into the prepared file at a time
+
+
+class _Columns:
+    """The per-triangle and per-node arrays of a prepared file, appended tile by tile to a .npy each in
+    ``scratch`` (temporary names a killed run's successor removes)."""
+
+    def __init__(self, scratch: Path):
+        self.files = {k: NpyAppender(scratch / f".{k}{PARTIAL}{os.getpid()}.npy", dtype, shape)
+                      for k, (dtype, shape) in COLUMNS.items()}
+
+    def append(self, **arrays: np.ndarray) -> None:
+        for k, a in arrays.items():
+            self.files[k].append(a)
+
+    def chunked(self, name: str, head: np.ndarray | None = None, fn=None) -> Chunked:
+        """The column for :func:`write_npz`, after the rows ``head`` if given, each piece ``fn(rows, piece)``."""
+        a = self.files[name].array()
+        head = np.zeros((0, *a.shape[1:]), a.dtype) if head is None else head
+        n = len(a)
+
+        def pieces():
+            yield head
+            for s in range(0, n, ROWS_AT_ONCE):
+                rows = slice(s, min(n, s + ROWS_AT_ONCE))
+                yield a[rows] if fn is None else fn(rows, a[rows])
+        return Chunked(a.dtype, (len(head) + n, *a.shape[1:]), pieces)
+
+    def discard(self) -> None:
+        for f in self.files.values():
+            f.close()
+            f.path.unlink(missing_ok=True)
+
+
+def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
+    """Prepare the buildings (if any) a tile at a time into ``path`` (an open temporary .npz; no pickles):
+    each tile's triangles, blocks, BVH and facade atlases are made and written to ``scratch`` before the
+    next tiles are read, and the tiles' BVHs joined under a top tree over their boxes — preprocess holds
+    a few tiles' work, the mesh as read and some numbers per block, not a city's arrays. Returns what the
+    manifest records of it."""
+    texel_m = scene.photons.facade_texel_m
+    cols, texels = _Columns(scratch), TexelWriter(scratch)
+    small: dict[str, list] = defaultdict(list)  # per block, atlas and chart
+    roots: list[tuple] = []  # per tile: its BVH root's box, child and count, and the tree's depth
+    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "dropped"), 0)
+    queue: deque = deque()  # tiles read whose atlases are still being packed: (id, buildings, parts, bases)
+    atlas_texels = 0.0
+
+    def tiles() -> Iterator:
+        nonlocal atlas_texels
+        if scene.buildings is None:
+            return
+        for k, b in enumerate(load_building_tiles(scene.buildings.mesh, scene.origin, scene.buildings.tile_m)):
+            n["dropped"] += b.dropped
+            if not len(b):
+                continue
+            b = in_block_order(b, block_order(b))  # so a block's triangles are one range
+            atlas_texels = check_atlases(scene, b, scratch, atlas_texels)
+            first, index, tree = n["triangles"], BlockIndex.of(b), bvh_mod.build(b.triangles)
+            cols.append(tri=b.triangles, normals=b.normals, material=b.material, block=b.block + np.int32(n["blocks"]),
+                        side=b.side)
+            small["block_names"].extend(b.block_names)
+            small["footprints"].append(b.footprints)
+            small["block_first"].append(index.first + first)
+            small["block_count"].append(index.count)
+            small["block_box"].append(index.box)
+            # inner nodes point past the top tree, at the tile's nodes after its root; leaves at its triangles
+            child = np.where(tree.count > 0, tree.child + first, tree.child - 1 + n["nodes"]).astype(np.int32)
+            roots.append((tree.lo[0], tree.hi[0], child[0], tree.count[0], tree.depth))
+            cols.append(bvh_lo=tree.lo[1:], bvh_hi=tree.hi[1:], bvh_child=child[1:], bvh_count=tree.count[1:],
+                        bvh_order=tree.order + np.int32(first))
+            queue.append((k, b, AtlasParts(len(b)), first, n["blocks"]))
+            n["nodes"] += tree.n_nodes - 1
+            n["triangles"] += len(b)
+            n["blocks"] += len(b.block_names)
+            yield from (((k, tag), v, f) for tag, v, f in atlas_meshes(b))
+
+    def finish() -> None:  # the first tile of the queue, all its atlases packed
+        _, b, parts, first, first_block = queue.popleft()
+        a = parts.finish(b, texel_m, texels, first, n["charts"])
+        cols.append(tri_atlas=np.where(a.tri_atlas >= 0, a.tri_atlas + n["atlases"], -1), tri_uv=a.tri_uv,
+                    tri_chart=np.where(a.tri_chart >= 0, a.tri_chart + n["charts"], -1),
+                    tri_texel_area=a.tri_texel_area, atlas_tri=a.by_atlas[1] + first)
+        rect = a.chart_rect.copy()
+        rect[:, 0] += n["atlases"]
+        for k, v in (("atlas_block", a.block + first_block), ("atlas_side", a.side), ("atlas_width", a.width),
+                     ("atlas_height", a.height), ("atlas_offset", a.offset[1:] + n["texels"]), ("chart_rect", rect),
+                     ("chart_box", a.chart_box), ("atlas_tri_start", a.by_atlas[0][1:] + n["by_atlas"])):
+            small[k].append(v)
+        n["atlases"] += a.n_atlases
+        n["charts"] += a.n_charts
+        n["texels"] += a.n_texels
+        n["by_atlas"] += len(a.by_atlas[1])
+
+    try:
+        for (k, tag), packed in pack_stream(tiles(), texel_m):
+            while queue[0][0] != k:
+                finish()
+            queue[0][2].add(tag, packed)
+        while queue:
+            finish()
+
+        def cat(name: str, dtype, shape=(), first=None) -> np.ndarray:
+            parts = ([] if first is None else [np.array(first, dtype)]) + small[name]
+            return np.concatenate(parts + [np.zeros((0, *shape), dtype)]).astype(dtype)
+
+        prints = Footprints.of(*small["footprints"])
+        arrays = dict(
+            tri=cols.chunked("tri"), normals=cols.chunked("normals"), material=cols.chunked("material"),
+            block=cols.chunked("block"), side=cols.chunked("side"),
+            block_names=np.array(small["block_names"], dtype=str), dropped=np.array(n["dropped"]),
+            wkb=prints.wkb, wkb_offset=prints.offset,
+            atlas_texel=np.array(texel_m), atlas_block=cat("atlas_block", np.int32),
+            atlas_side=cat("atlas_side", np.uint8), atlas_width=cat("atlas_width", np.int32),
+            atlas_height=cat("atlas_height", np.int32), atlas_offset=cat("atlas_offset", np.int64, first=[0]),
+            tri_atlas=cols.chunked("tri_atlas"), tri_uv=cols.chunked("tri_uv"), tri_chart=cols.chunked("tri_chart"),
+            tri_texel_area=cols.chunked("tri_texel_area"))
+        stored = texels.arrays()
+        arrays.update(owner=stored.chunked("owner"), chart=stored.chunked("chart"),
+                      chart_rect=cat("chart_rect", np.int32, (5,)), chart_box=cat("chart_box", np.float32, (4,)),
+                      atlas_tri_start=cat("atlas_tri_start", np.int64, first=[0]), atlas_tri=cols.chunked("atlas_tri"),
+                      block_first=cat("block_first", np.int64), block_count=cat("block_count", np.int64),
+                      block_box=cat("block_box", np.float32, (6,)), version=np.array(PREPARED_VERSION))
+        if roots:
+            arrays.update(_joined_bvh(roots, cols))
+        write_npz(path, **arrays)
+    finally:
+        cols.discard()
+        texels.arrays().discard()
+    return dict(triangles=n["triangles"], blocks=n["blocks"], atlases=n["atlases"], atlas_texels=n["texels"],
+                bvh_nodes=len(roots) and n["nodes"] + 2 * len(roots) - 1, dropped=n["dropped"])
+
+
+def _joined_bvh(roots: list[tuple], cols: _Columns) -> dict:
+    """The BVH arrays of the tiles' trees (their nodes after their roots in ``cols``) under a top tree over
+    their roots' boxes, each root in the place of its tile's leaf: one tile's tree is itself."""
+    lo, hi, child, count, depth = (np.array(c) for c in zip(*roots))
+    if len(roots) == 1:
+        top_lo, top_hi, top_child, top_count, top_depth = lo, hi, child, count, 1
+    else:
+        top = bvh_mod.build(np.stack([lo, hi, (lo + hi) / 2], axis=1), leaf_size=1)
+        leaves = np.flatnonzero(top.count > 0)
+        at = np.empty(len(roots), np.int64)
+        at[top.order[top.child[leaves]]] = leaves  # each tile's leaf in the top tree
+        top_lo, top_hi, top_child, top_count = top.lo, top.hi, top.child.copy(), top.count.copy()
+        top_lo[at], top_hi[at], top_child[at], top_count[at] = lo, hi, child, count
+        top_depth = top.depth
+    m = len(top_child)
+    top_child[np.isin(np.arange(m), at if len(roots) > 1 else [0]) & (top_count == 0)] += m  # past the top tree
+    tile_depth = top_depth - 1 + int(depth.max())
+    if tile_depth > BVH_DEPTH:
+        raise RuntimeError(f"BVH depth {tile_depth} exceeds the kernel stack ({BVH_DEPTH})")
+    counts = cols.files["bvh_count"].array()
+    return dict(bvh_lo=cols.chunked("bvh_lo", top_lo), bvh_hi=cols.chunked("bvh_hi", top_hi),
+                bvh_child=cols.chunked("bvh_child", top_child.astype(np.int32),
+                                       lambda rows, c: np.where(counts[rows] == 0, c + np.int32(m), c)),
+                bvh_count=cols.chunked("bvh_count", top_count.astype(np.int32)), bvh_order=cols.chunked("bvh_order"),
+                bvh_depth=np.array(tile_depth))
 
 
 def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float],
@@ -232,12 +368,13 @@ def check_map(texels: float, side: float, what: str, cause: str, hint: str, out:
     budget.require_disk(texels, f"texels in {what}", cause, budget.DISK_PER_FLOOR_TEXEL, out, hint, where, line)
 
 
-def check_atlases(scene: Scene, b: Buildings, out: Path | None = None) -> None:
+def check_atlases(scene: Scene, b: Buildings, out: Path | None = None, before: float = 0.0) -> float:
     """Refuse facade atlases the kernels cannot index, blocks whose atlases xatlas cannot pack in memory
     (a worker per core packs one at a time), or (given the output folder ``out``) atlases whose rasters
-    and maps its disk cannot hold: the stages after packing hold a page of them at a time."""
+    and maps its disk cannot hold: the stages after packing hold a page of them at a time. ``b`` may be a
+    tile of the city, after tiles of ``before`` atlas texels; returns the texels with its own."""
     if not len(b):
-        return
+        return before
     t = scene.photons.facade_texel_m
     lit = b.material != UNDERSIDE
     area = 0.5 * np.linalg.norm(np.cross(b.triangles[lit, 1] - b.triangles[lit, 0],
@@ -246,12 +383,14 @@ def check_atlases(scene: Scene, b: Buildings, out: Path | None = None) -> None:
                          len(b.block_names))  # per block
     cause = f"[photons] facade_texel_m = {t:g} over {area.sum():.4g} m² of facades"
     hint, where = "raise [photons] facade_texel_m", (scene.path, scene.line_of("photons", "facade_texel_m"))
-    budget.require(texels.sum(), "facade atlas texels", cause, 0, hint, *where)
+    total = before + float(texels.sum())
+    budget.require(total, "facade atlas texels", cause, 0, hint, *where)
     budget.require(np.sort(texels)[-budget.cores():].sum(), "texels in the largest blocks' atlases", cause,
                    budget.BYTES_PER_ATLAS_TEXEL, hint, *where)
     if out is not None:
-        budget.require_disk(texels.sum(), "facade atlas texels", cause, budget.BYTES_PER_STORED_ATLAS_TEXEL, out,
+        budget.require_disk(total, "facade atlas texels", cause, budget.BYTES_PER_STORED_ATLAS_TEXEL, out,
                             hint, *where)
+    return total
 
 
 # ----------------------------------------------------------------------------- lamp grid
