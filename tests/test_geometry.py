@@ -255,3 +255,37 @@ def test_a_city_within_one_tile_is_loaded_as_it_was_whole(tmp_path):
     for name in ("triangles", "normals", "material", "block", "side"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.block_names == b.block_names
+
+
+def test_a_binary_ply_is_read_as_trimesh_reads_it_its_faces_left_in_the_file(tmp_path, monkeypatch):
+    from nightbake.core import geometry as g
+
+    path = write_boxes(tmp_path / "city.ply", spread_city())
+    fast = g.read_mesh(path)
+    assert isinstance(fast.faces[0].base, np.memmap) or isinstance(fast.faces[0], np.memmap)
+    monkeypatch.setattr(g, "_read_binary_ply", lambda p: None)
+    slow = g.read_mesh(path)
+    assert fast.names == slow.names and fast.glass == slow.glass
+    assert np.array_equal(fast.verts[0], slow.verts[0]) and np.array_equal(fast.faces[0], slow.faces[0])
+    monkeypatch.undo()
+    a, b = load_buildings(path, np.zeros(2), 50.0), None
+    monkeypatch.setattr(g, "_read_binary_ply", lambda p: None)
+    b = load_buildings(path, np.zeros(2), 50.0)
+    for name in ("triangles", "normals", "material", "block", "side"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_a_ply_of_polygons_or_text_is_left_to_trimesh(tmp_path):
+    from nightbake.core.geometry import _read_binary_ply
+
+    m = box_mesh(0, 0, 10, 10, 10)
+    m.export(str(tmp_path / "text.ply"), encoding="ascii")
+    assert _read_binary_ply(tmp_path / "text.ply") is None
+    quads = (b"ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+             b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+             + np.array([[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], "<f4").tobytes()
+             + bytes([4]) + np.array([0, 1, 2, 3], "<i4").tobytes())
+    (tmp_path / "quad.ply").write_bytes(quads)
+    assert _read_binary_ply(tmp_path / "quad.ply") is None
+    b = load_buildings(tmp_path / "quad.ply", np.zeros(2))  # trimesh makes two triangles of the quad
+    assert len(b) == 2 and np.all(b.material == ROOF)

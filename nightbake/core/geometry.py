@@ -190,14 +190,20 @@ class MeshParts:
 
     def bounds_xy(self) -> np.ndarray:
         """(4,) world xmin, ymin, xmax, ymax of the faces' corners."""
-        lo = np.min([self.verts[p][np.unique(f)][:, :2].min(axis=0) for p, f in enumerate(self.faces)], axis=0)
-        hi = np.max([self.verts[p][np.unique(f)][:, :2].max(axis=0) for p, f in enumerate(self.faces)], axis=0)
-        return np.r_[lo, hi]
+        boxes = []
+        for v, f in zip(self.verts, self.faces):
+            used = np.zeros(len(v), bool)
+            for s in range(0, len(f), 1 << 20):
+                used[np.asarray(f[s:s + (1 << 20)]).ravel()] = True
+            boxes.append(np.r_[v[used, :2].min(axis=0), v[used, :2].max(axis=0)])
+        return np.r_[np.min(boxes, axis=0)[:2], np.max(boxes, axis=0)[2:]]
 
 
 def read_mesh(path: Path) -> MeshParts:
-    """Read any trimesh-readable file, checking that every vertex is finite, in metres and referred to
-    correctly."""
+    """Read any trimesh-readable file (a binary PLY of triangles without trimesh: its faces are left in the
+    file), checking that every vertex is finite, in metres and referred to correctly."""
+    if path.suffix.lower() == ".ply" and (parts := _read_binary_ply(path)) is not None:
+        return parts
     import trimesh
 
     kwargs = {"split_objects": True, "group_material": False} if path.suffix.lower() == ".obj" else {}
@@ -212,27 +218,84 @@ def read_mesh(path: Path) -> MeshParts:
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
         v = np.asarray(geom.vertices, np.float64) @ transform[:3, :3].T + transform[:3, 3]
-        f = np.asarray(geom.faces, np.int64)
-        if not np.isfinite(v).all():
-            bad = int(np.argwhere(~np.isfinite(v).all(axis=1))[0, 0])
-            raise NightbakeError(f"object {node!r}: vertex {bad} is not finite ({v[bad].tolist()})", path)
-        far = np.abs(v) > np.array([MAX_COORD_M, MAX_COORD_M, MAX_HEIGHT_M])
-        if far.any():
-            bad = int(np.argwhere(far.any(axis=1))[0, 0])
-            raise NightbakeError(f"object {node!r}: vertex {bad} at {v[bad].tolist()} lies beyond ±{MAX_COORD_M:g} m "
-                                 f"(x, y) or ±{MAX_HEIGHT_M:g} m (z): not metres?", path)
-        if f.min() < 0 or f.max() >= len(v):
-            raise NightbakeError(f"object {node!r}: a face refers to a missing vertex", path)
         material = getattr(getattr(geom.visual, "material", None), "name", None) or ""
-        parts.names.append(str(node))
-        parts.glass.append("glass" in f"{node} {gname} {material}".lower())
-        parts.verts.append(v)
-        parts.faces.append(f)
+        _add_part(parts, str(node), f"{node} {gname} {material}", v, np.asarray(geom.faces, np.int64), path)
     if not parts.faces:  # trimesh reads many files it does not understand as nothing at all
         raise NightbakeError("no triangles in the file: not a mesh trimesh can read (leave out [buildings] "
                              "for an empty floor)", path)
     del scene, geom
     gc.collect()  # a trimesh scene is a web of cycles: its arrays (60 MB for a city's PLY) would outlive it
+    return parts
+
+
+def _add_part(parts: MeshParts, node: str, label: str, v: np.ndarray, f: np.ndarray, path: Path) -> None:
+    """Check a part's world vertices (v, 3) and faces (m, 3) and add it; ``label`` says whether it is glass."""
+    if not np.isfinite(v).all():
+        bad = int(np.argwhere(~np.isfinite(v).all(axis=1))[0, 0])
+        raise NightbakeError(f"object {node!r}: vertex {bad} is not finite ({v[bad].tolist()})", path)
+    far = np.abs(v) > np.array([MAX_COORD_M, MAX_COORD_M, MAX_HEIGHT_M])
+    if far.any():
+        bad = int(np.argwhere(far.any(axis=1))[0, 0])
+        raise NightbakeError(f"object {node!r}: vertex {bad} at {v[bad].tolist()} lies beyond ±{MAX_COORD_M:g} m "
+                             f"(x, y) or ±{MAX_HEIGHT_M:g} m (z): not metres?", path)
+    if f.min() < 0 or f.max() >= len(v):
+        raise NightbakeError(f"object {node!r}: a face refers to a missing vertex", path)
+    parts.names.append(node)
+    parts.glass.append("glass" in label.lower())
+    parts.verts.append(v)
+    parts.faces.append(f)
+
+
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+             "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+             "double": "f8", "float64": "f8"}
+
+
+def _read_binary_ply(path: Path) -> MeshParts | None:
+    """A little-endian binary PLY whose vertices (x, y, z first) come before faces of three corners each:
+    its vertices read, its faces left in the file (a memory map). None for any other PLY (trimesh reads it)."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return None
+    lines = [ln.split() for ln in head[:end].decode("latin1").splitlines()[1:]]
+    elements: list[list] = []  # [name, count, [(property, dtype)], list property's (count, index) types]
+    for w in lines:
+        if not w or w[0] in ("comment", "obj_info"):
+            continue
+        if w[0] == "format" and w[1:] != ["binary_little_endian", "1.0"]:
+            return None
+        if w[0] == "element":
+            elements.append([w[1], int(w[2]), [], None])
+        elif w[0] == "property" and elements:
+            if w[1] == "list":
+                if elements[-1][2] or elements[-1][3] or w[2] not in PLY_TYPES or w[3] not in PLY_TYPES:
+                    return None
+                elements[-1][3] = (PLY_TYPES[w[2]], PLY_TYPES[w[3]])
+            elif w[1] in PLY_TYPES and elements[-1][3] is None:
+                elements[-1][2].append((w[2], "<" + PLY_TYPES[w[1]]))
+            else:
+                return None
+    if len(elements) < 2 or [e[0] for e in elements[:2]] != ["vertex", "face"]:
+        return None
+    (_, nv, vprops, vlist), (_, nf, fprops, flist) = elements[:2]
+    if vlist is not None or fprops or flist is None or [p for p, _ in vprops[:3]] != ["x", "y", "z"]:
+        return None
+    if np.dtype(flist[1]).kind not in "iu":
+        return None
+    start = end + len(b"end_header\n")
+    vdt = np.dtype(vprops)
+    fdt = np.dtype([("n", "<" + flist[0]), ("v", "<" + flist[1], (3,))])
+    if path.stat().st_size < start + nv * vdt.itemsize + nf * fdt.itemsize or nv == 0 or nf == 0:
+        return None
+    vm = np.memmap(path, vdt, "r", start, (nv,))
+    fm = np.memmap(path, fdt, "r", start + nv * vdt.itemsize, (nf,))
+    if any((fm["n"][s:s + (1 << 20)] != 3).any() for s in range(0, nf, 1 << 20)):
+        return None  # polygons: trimesh triangulates them
+    v = np.stack([vm["x"], vm["y"], vm["z"]], axis=1).astype(np.float64)
+    parts = MeshParts([], [], [], [])
+    _add_part(parts, path.name, f"{path.name} {path.name}", v, fm["v"], path)
     return parts
 
 
