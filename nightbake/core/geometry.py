@@ -78,8 +78,10 @@ class Buildings:
     def bounds_xy(self) -> tuple[float, float, float, float] | None:
         if not len(self):
             return None
-        lo = self.triangles[..., :2].reshape(-1, 2).min(axis=0)
-        hi = self.triangles[..., :2].reshape(-1, 2).max(axis=0)
+        lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+        for s in range(0, len(self), ROWS_AT_ONCE):  # a file's triangles are read a part at a time
+            xy = np.asarray(self.triangles[s:s + ROWS_AT_ONCE])[..., :2]
+            lo, hi = np.minimum(lo, xy.min(axis=(0, 1))), np.maximum(hi, xy.max(axis=(0, 1)))
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
     def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
