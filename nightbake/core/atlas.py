@@ -106,6 +106,12 @@ class TexelWriter:
             return TexelArrays(files={k: f.close() for k, f in self.files.items()})
         return TexelArrays({k: np.concatenate(v + [np.zeros(0, np.int32)]) for k, v in self.parts.items()})
 
+    def discard(self) -> None:
+        """Remove its files."""
+        for f in self.files.values():
+            f.close()
+            f.path.unlink(missing_ok=True)
+
 
 @dataclass(frozen=True)
 class AtlasSet:
@@ -414,10 +420,10 @@ POOL_AHEAD = 64        # chunks packed ahead of the first result not yet taken: 
 
 
 def _pack_worker(conn, texel_m: float, pack) -> None:
-    """In a worker process: pack the chunks of (k, verts, faces) it is sent until it is sent None, sending
+    """In a worker process, until it is killed: pack the chunks of (k, verts, faces) it is sent, sending
     each result before its xatlas object is destroyed — the step that can hang."""
-    while (chunk := conn.recv()) is not None:
-        for k, verts, faces in chunk:
+    while True:
+        for k, verts, faces in conn.recv():
             keep: list = []
             conn.send((k, pack(verts, faces, texel_m, keep)))
             keep.clear()

@@ -197,34 +197,53 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     return BVH(lo, hi, child_all, count_all, order, depth=len(levels))
 
 
+def tile_nodes(tree: BVH, first_triangle: int, first_node: int) -> np.ndarray:
+    """(m,) int32 children of a tile's tree (over triangles from ``first_triangle``) as :func:`join_roots`
+    wants them: a leaf's first triangle slot in the city, an inner node's children among the tiles' nodes
+    after their roots, of which the tile's own (all but its root) come from ``first_node``."""
+    return np.where(tree.count > 0, tree.child + first_triangle, tree.child - 1 + first_node).astype(np.int32)
+
+
+def join_roots(lo: np.ndarray, hi: np.ndarray, child: np.ndarray, count: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """The first nodes of a BVH over tiles' trees: a top tree over the boxes (k, 3) of their roots, each
+    root (children as :func:`tile_nodes` gives them) in the place of its tile's leaf. Returns lo, hi,
+    child and count of the top's m nodes, an inner root's children moved past them, and the levels the
+    top adds above the roots; the tiles' other nodes follow, their inner children shifted by m. One
+    tile's root is the whole top."""
+    at = np.zeros(1, np.int64)
+    top_lo, top_hi, top_child, top_count, above = lo.copy(), hi.copy(), child.astype(np.int32), count.copy(), 0
+    if len(child) > 1:
+        top = build(np.stack([lo, hi, (lo + hi) / 2], axis=1), leaf_size=1)
+        leaves = np.flatnonzero(top.count > 0)
+        at = np.empty(len(child), np.int64)
+        at[top.order[top.child[leaves]]] = leaves  # each tile's leaf in the top tree
+        top_lo, top_hi, top_child, top_count = top.lo, top.hi, top.child, top.count
+        top_lo[at], top_hi[at], top_child[at], top_count[at] = lo, hi, child, count
+        above = top.depth - 1
+    m = len(top_child)
+    top_child[at[count == 0]] += np.int32(m)
+    return top_lo, top_hi, top_child, top_count.astype(np.int32), above
+
+
 def build_tiled(triangles: np.ndarray, starts: np.ndarray, leaf_size: int = LEAF_SIZE) -> BVH:
     """A BVH over (n, 3, 3) triangles made of one per range ``starts[k]:starts[k + 1]`` (a tile each, non-empty),
-    under a top tree over their boxes, so that no build holds more than a tile's temporaries. Each tile's
-    root takes the place of its leaf in the top tree; one range is :func:`build` itself."""
-    if len(starts) == 2:
-        return build(triangles, leaf_size)
+    joined under a top tree over their boxes (:func:`join_roots`), so that no build holds more than a
+    tile's temporaries; one range is :func:`build` itself."""
     subs = [build(triangles[a:b], leaf_size) for a, b in zip(starts[:-1], starts[1:])]
-    boxes = np.stack([np.stack([t.lo[0], t.hi[0], (t.lo[0] + t.hi[0]) / 2]) for t in subs])  # (k, 3, 3): box corners
-    top = build(boxes, leaf_size=1)
-    m_top = top.n_nodes
-    base = m_top + np.cumsum([0] + [t.n_nodes - 1 for t in subs])  # where each tile's nodes 1… go
-    lo, hi = [top.lo], [top.hi]
-    child, count = [top.child.copy()], [top.count.copy()]
-    leaves = np.flatnonzero(top.count > 0)
-    leaf_of = np.empty(len(subs), np.int64)
-    leaf_of[top.order[top.child[leaves]]] = leaves  # each tile's leaf in the top tree
-    for k, (t, at) in enumerate(zip(subs, leaf_of)):
-        c = np.where(t.count > 0, t.child + starts[k], t.child - 1 + base[k]).astype(np.int32)
-        lo[0][at], hi[0][at], child[0][at], count[0][at] = t.lo[0], t.hi[0], c[0], t.count[0]
-        lo.append(t.lo[1:])
-        hi.append(t.hi[1:])
-        child.append(c[1:])
-        count.append(t.count[1:])
-    order = np.concatenate([t.order + np.int32(a) for t, a in zip(subs, starts)])
-    depth = top.depth - 1 + max(t.depth for t in subs)
+    first_node = np.cumsum([0] + [t.n_nodes - 1 for t in subs])
+    child = [tile_nodes(t, a, f) for t, a, f in zip(subs, starts, first_node)]
+    lo, hi, top_child, count, above = join_roots(np.stack([t.lo[0] for t in subs]), np.stack([t.hi[0] for t in subs]),
+                                                 np.array([c[0] for c in child]), np.array([t.count[0] for t in subs]))
+    m = len(top_child)
+    depth = above + max(t.depth for t in subs)
     if depth > BVH_DEPTH:
         raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
-    return BVH(np.concatenate(lo), np.concatenate(hi), np.concatenate(child), np.concatenate(count), order, depth)
+    return BVH(np.concatenate([lo] + [t.lo[1:] for t in subs]), np.concatenate([hi] + [t.hi[1:] for t in subs]),
+               np.concatenate([top_child] + [np.where(t.count[1:] == 0, c[1:] + np.int32(m), c[1:])
+                                             for t, c in zip(subs, child)]),
+               np.concatenate([count] + [t.count[1:] for t in subs]),
+               np.concatenate([t.order + np.int32(a) for t, a in zip(subs, starts)]), depth)
 
 
 def _split(rec: np.ndarray, key: np.ndarray, heads: np.ndarray, m: np.ndarray, bins: int) -> np.ndarray:

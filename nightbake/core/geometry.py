@@ -322,41 +322,35 @@ def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray 
     lo, hi = np.split(m.bounds_xy(), 2)
     if np.all(hi - lo < tile_m):
         return whole
-    if len(m.names) > 1:  # named blocks: their parts' box centres, averaged
-        block_of_part = [nm.split("/")[0] for nm in m.names]
-        names = sorted(set(block_of_part))
-        of = np.array([names.index(b) for b in block_of_part])
-        centre = np.array([np.r_[v[:, :2].min(axis=0) + v[:, :2].max(axis=0)] / 2 for v in m.verts])
-        n = np.bincount(of)
-        centre = np.stack([np.bincount(of, centre[:, k]) / n for k in range(2)], axis=1)[of]
-        pieces = [(p, None) for p in range(len(m.names))]
-    else:
+    cols = int((hi[0] - lo[0]) // tile_m) + 1
+
+    def tile_of(centre: np.ndarray) -> np.ndarray:  # (k, 2) world xy → (k,) tile, row by row
+        cell = np.floor((centre - lo) / tile_m).astype(np.int64)
+        return cell[:, 1] * cols + cell[:, 0]
+
+    if len(m.names) > 1:  # named blocks: the centre of a block is its parts' box centres, averaged
+        block = np.unique([nm.split("/")[0] for nm in m.names], return_inverse=True)[1].ravel()
+        centre = np.array([(v[:, :2].min(axis=0) + v[:, :2].max(axis=0)) / 2 for v in m.verts])
+        n = np.bincount(block)
+        tile = tile_of(np.stack([np.bincount(block, centre[:, k]) / n for k in range(2)], axis=1))[block]
+    else:  # one part: the centre of a connected part is its faces' first corners, averaged
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
         f, xy = m.faces[0], m.verts[0][:, :2]
         edges = np.concatenate([f[:, :2], f[:, 1:]]).astype(np.int32)
-        nv = len(xy)
-        _, label = connected_components(coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])),
-                                                   shape=(nv, nv)), directed=False)
-        comp = label[f[:, 0]]
-        count = np.bincount(comp)
-        centre = np.stack([np.bincount(comp, xy[f[:, 0], k]) for k in range(2)], axis=1) / np.maximum(count, 1)[:, None]
-        del edges, label
-        groups = index_groups(comp, len(count))
-        pieces = [(0, g) for g in groups]
-    cell = np.floor((centre - lo) / tile_m).astype(np.int64)
-    tile = cell[:, 1] * (int(cell[:, 0].max()) + 1) + cell[:, 0]
-    out = []
-    kept, of_tile = np.unique(tile, return_inverse=True)
+        graph = coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])), shape=(len(xy),) * 2)
+        del edges
+        comp = connected_components(graph, directed=False)[1][f[:, 0]]
+        del graph
+        n = np.bincount(comp)
+        first = xy[f[:, 0]]
+        tile = tile_of(np.stack([np.bincount(comp, first[:, k]) for k in range(2)], axis=1) / n[:, None])[comp]
+    kept, dense = np.unique(tile, return_inverse=True)
     if len(kept) == 1:
         return whole
-    for members in index_groups(of_tile.ravel(), len(kept)):
-        if pieces[0][1] is None:
-            out.append([pieces[k] for k in members])
-        else:  # one part: its faces in their order
-            out.append([(0, np.sort(np.concatenate([pieces[k][1] for k in members])))])
-    return out
+    groups = index_groups(dense.ravel(), len(kept))  # ascending within a tile: parts and faces in their order
+    return [[(p, None) for p in g] for g in groups] if len(m.names) > 1 else [[(0, g)] for g in groups]
 
 
 def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf) -> Iterator[Buildings]:

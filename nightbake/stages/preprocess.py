@@ -234,8 +234,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
             small["block_first"].append(index.first + first)
             small["block_count"].append(index.count)
             small["block_box"].append(index.box)
-            # inner nodes point past the top tree, at the tile's nodes after its root; leaves at its triangles
-            child = np.where(tree.count > 0, tree.child + first, tree.child - 1 + n["nodes"]).astype(np.int32)
+            child = bvh_mod.tile_nodes(tree, first, n["nodes"])
             roots.append((tree.lo[0], tree.hi[0], child[0], tree.count[0], tree.depth))
             cols.append(bvh_lo=tree.lo[1:], bvh_hi=tree.hi[1:], bvh_child=child[1:], bvh_count=tree.count[1:],
                         bvh_order=tree.order + np.int32(first))
@@ -296,36 +295,25 @@ def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
         write_npz(path, **arrays)
     finally:
         cols.discard()
-        texels.arrays().discard()
+        texels.discard()
     return dict(triangles=n["triangles"], blocks=n["blocks"], atlases=n["atlases"], atlas_texels=n["texels"],
                 bvh_nodes=len(roots) and n["nodes"] + 2 * len(roots) - 1, dropped=n["dropped"])
 
 
 def _joined_bvh(roots: list[tuple], cols: _Columns) -> dict:
     """The BVH arrays of the tiles' trees (their nodes after their roots in ``cols``) under a top tree over
-    their roots' boxes, each root in the place of its tile's leaf: one tile's tree is itself."""
+    their roots' boxes (:func:`bvh.join_roots`)."""
     lo, hi, child, count, depth = (np.array(c) for c in zip(*roots))
-    if len(roots) == 1:
-        top_lo, top_hi, top_child, top_count, top_depth = lo, hi, child, count, 1
-    else:
-        top = bvh_mod.build(np.stack([lo, hi, (lo + hi) / 2], axis=1), leaf_size=1)
-        leaves = np.flatnonzero(top.count > 0)
-        at = np.empty(len(roots), np.int64)
-        at[top.order[top.child[leaves]]] = leaves  # each tile's leaf in the top tree
-        top_lo, top_hi, top_child, top_count = top.lo, top.hi, top.child.copy(), top.count.copy()
-        top_lo[at], top_hi[at], top_child[at], top_count[at] = lo, hi, child, count
-        top_depth = top.depth
-    m = len(top_child)
-    top_child[np.isin(np.arange(m), at if len(roots) > 1 else [0]) & (top_count == 0)] += m  # past the top tree
-    tile_depth = top_depth - 1 + int(depth.max())
-    if tile_depth > BVH_DEPTH:
-        raise RuntimeError(f"BVH depth {tile_depth} exceeds the kernel stack ({BVH_DEPTH})")
+    top_lo, top_hi, top_child, top_count, above = bvh_mod.join_roots(lo, hi, child, count)
+    m, depth = len(top_child), above + int(depth.max())
+    if depth > BVH_DEPTH:
+        raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
     counts = cols.files["bvh_count"].array()
     return dict(bvh_lo=cols.chunked("bvh_lo", top_lo), bvh_hi=cols.chunked("bvh_hi", top_hi),
-                bvh_child=cols.chunked("bvh_child", top_child.astype(np.int32),
+                bvh_child=cols.chunked("bvh_child", top_child,
                                        lambda rows, c: np.where(counts[rows] == 0, c + np.int32(m), c)),
-                bvh_count=cols.chunked("bvh_count", top_count.astype(np.int32)), bvh_order=cols.chunked("bvh_order"),
-                bvh_depth=np.array(tile_depth))
+                bvh_count=cols.chunked("bvh_count", top_count), bvh_order=cols.chunked("bvh_order"),
+                bvh_depth=np.array(depth))
 
 
 def check_floor(scene: Scene, lamps: Lamps, buildings: Buildings, domain: tuple[float, float, float, float],
