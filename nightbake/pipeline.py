@@ -49,8 +49,8 @@ def run_preprocess(ws: Workspace) -> None:
 
     def geometry() -> None:
         path = ws.out / "prepared.npz"
-        with atomic_path(path) as tmp:  # made a tile at a time, through files beside it
-            made = preprocess.write_prepared(s, tmp, ws.out)
+        with atomic_path(path) as tmp, ws.report.bar("buildings, tile by tile", 1) as up:
+            made = preprocess.write_prepared(s, tmp, ws.out, up)  # through files beside it
         if dropped := made.pop("dropped"):
             ws.report.warn(f"{dropped} degenerate (zero-area) or repeated triangles dropped from {s.buildings.mesh}")
         ws.manifest.record_output("prepared", path, kind="npz", **made)

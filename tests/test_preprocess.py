@@ -105,7 +105,10 @@ def test_a_city_prepared_tile_by_tile_is_the_city_prepared_whole(tmp_path):
                                        extra="[photons]\nfacade_texel_m = 0.5\n"))
         scene = type(scene)(**{**scene.__dict__, "buildings": type(scene.buildings)(
             **{**scene.buildings.__dict__, "tile_m": tile})})
-        made[tile] = write_prepared(scene, tmp_path / f"p{tile:g}.npz", tmp_path)
+        said = []
+        made[tile] = write_prepared(scene, tmp_path / f"p{tile:g}.npz", tmp_path, lambda *a: said.append(a))
+        tiles = 12 if tile == 50.0 else 1  # each tile said as it is done
+        assert said == [(k, tiles) for k in range(1, tiles + 1)]
         prepared[tile] = Prepared.load(tmp_path / f"p{tile:g}.npz")
     assert not list(tmp_path.glob(".*partial*"))  # the scratch columns are gone
     whole, tiled = prepared[500.0], prepared[50.0]

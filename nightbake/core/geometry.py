@@ -353,12 +353,17 @@ def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray 
     return [[(p, None) for p in g] for g in groups] if len(m.names) > 1 else [[(0, g)] for g in groups]
 
 
-def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf) -> Iterator[Buildings]:
+def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf,
+                        count: Callable[[int], None] | None = None) -> Iterator[Buildings]:
     """The buildings of each tile of ``tile_m`` (:func:`tile_pieces`), one at a time: a tile's blocks, facade
-    sides and repeated triangles are found within it, so a block crossing a tile edge is cut there."""
+    sides and repeated triangles are found within it, so a block crossing a tile edge is cut there.
+    ``count`` is told how many tiles there are before the first."""
     m = read_mesh(path)
     blocks = dropped = 0
-    for pieces in tile_pieces(m, tile_m):
+    tiles = tile_pieces(m, tile_m)
+    if count is not None:
+        count(len(tiles))
+    for pieces in tiles:
         b = _tile_buildings(m, pieces, origin, blocks)
         blocks, dropped = blocks + len(b.block_names), dropped + b.dropped
         yield b

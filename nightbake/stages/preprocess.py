@@ -14,7 +14,7 @@ import math
 import os
 import warnings
 from collections import defaultdict, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -202,17 +202,25 @@ class _Columns:
             f.path.unlink(missing_ok=True)
 
 
-def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
+def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[int, int], None] | None = None
+                   ) -> dict:
     """Prepare the buildings (if any) a tile at a time into ``path`` (an open temporary .npz; no pickles):
     each tile's triangles, blocks, BVH and facade atlases are made and written to ``scratch`` before the
     next tiles are read, and the tiles' BVHs joined under a top tree over their boxes — preprocess holds
-    a few tiles' work, the mesh as read and some numbers per block, not a city's arrays. Returns what the
-    manifest records of it."""
+    a few tiles' work, the mesh as read and some numbers per block, not a city's arrays. ``progress`` is
+    told the tiles done and their number as each is. Returns what the manifest records of it."""
     texel_m = scene.photons.facade_texel_m
     cols, texels = _Columns(scratch), TexelWriter(scratch)
     small: dict[str, list] = defaultdict(list)  # per block, atlas and chart
     roots: list[tuple] = []  # per tile: its BVH root's box, child and count, and the tree's depth
-    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "dropped"), 0)
+    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "dropped",
+                       "tiles", "tiles_done"), 0)
+
+    def done() -> None:
+        n["tiles_done"] += 1
+        if progress is not None:
+            progress(n["tiles_done"], n["tiles"])
+
     queue: deque = deque()  # tiles read whose atlases are still being packed: (id, buildings, parts, bases)
     atlas_texels = 0.0
 
@@ -220,9 +228,11 @@ def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
         nonlocal atlas_texels
         if scene.buildings is None:
             return
-        for k, b in enumerate(load_building_tiles(scene.buildings.mesh, scene.origin, scene.buildings.tile_m)):
+        for k, b in enumerate(load_building_tiles(scene.buildings.mesh, scene.origin, scene.buildings.tile_m,
+                                                  count=lambda t: n.update(tiles=t))):
             n["dropped"] += b.dropped
             if not len(b):
+                done()
                 continue
             b = in_block_order(b, block_order(b))  # so a block's triangles are one range
             atlas_texels = check_atlases(scene, b, scratch, atlas_texels)
@@ -260,6 +270,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path) -> dict:
         n["charts"] += a.n_charts
         n["texels"] += a.n_texels
         n["by_atlas"] += len(a.by_atlas[1])
+        done()
 
     try:
         for (k, tag), packed in pack_stream(tiles(), texel_m):
