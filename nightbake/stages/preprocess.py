@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections import defaultdict, deque
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -162,12 +162,17 @@ def floor_domain(scene: Scene, lamps: Lamps, buildings: Buildings) -> tuple[floa
     return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 2].max()), float(a[:, 3].max())
 
 
-# a prepared file's arrays made a tile at a time: dtype and the shape of a row
+# a prepared file's arrays made a tile at a time: dtype and the shape of a row (per triangle, BVH node,
+# footprint byte, block, atlas and chart: a city has 10⁶ triangles and 10⁵ blocks and charts)
 COLUMNS = {"tri": (np.float32, (3, 3)), "normals": (np.float32, (3,)), "material": (np.uint8, ()),
            "block": (np.int32, ()), "side": (np.uint8, ()), "tri_atlas": (np.int32, ()), "tri_uv": (np.float32, (3, 2)),
            "tri_chart": (np.int32, ()), "tri_texel_area": (np.float32, ()), "atlas_tri": (np.int64, ()),
            "bvh_lo": (np.float32, (3,)), "bvh_hi": (np.float32, (3,)), "bvh_child": (np.int32, ()),
-           "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ())}
+           "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ()), "wkb": (np.uint8, ()), "wkb_offset": (np.int64, ()),
+           "block_first": (np.int64, ()), "block_count": (np.int64, ()), "block_box": (np.float32, (6,)),
+           "atlas_block": (np.int32, ()), "atlas_side": (np.uint8, ()), "atlas_width": (np.int32, ()),
+           "atlas_height": (np.int32, ()), "atlas_offset": (np.int64, ()), "atlas_tri_start": (np.int64, ()),
+           "chart_rect": (np.int32, (5,)), "chart_box": (np.float32, (4,))}
 ROWS_AT_ONCE = 1 << 16  # rows of a column copied into the prepared file at a time
 
 
@@ -183,10 +188,10 @@ class _Columns:
         for k, a in arrays.items():
             self.files[k].append(a)
 
-    def chunked(self, name: str, head: np.ndarray | None = None, fn=None) -> Chunked:
+    def chunked(self, name: str, head=(), fn=None) -> Chunked:
         """The column for :func:`write_npz`, after the rows ``head`` if given, each piece ``fn(rows, piece)``."""
         a = self.files[name].array()
-        head = np.zeros((0, *a.shape[1:]), a.dtype) if head is None else head
+        head = np.array(head, a.dtype).reshape(-1, *a.shape[1:])
         n = len(a)
 
         def pieces():
@@ -211,10 +216,10 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
     told the tiles done and their number as each is. Returns what the manifest records of it."""
     texel_m = scene.photons.facade_texel_m
     cols, texels = _Columns(scratch), TexelWriter(scratch)
-    small: dict[str, list] = defaultdict(list)  # per block, atlas and chart
+    names: list[str] = []  # per block
     roots: list[tuple] = []  # per tile: its BVH root's box, child and count, and the tree's depth
-    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "dropped",
-                       "tiles", "tiles_done"), 0)
+    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "wkb",
+                       "dropped", "tiles", "tiles_done"), 0)
 
     def done() -> None:
         n["tiles_done"] += 1
@@ -239,11 +244,10 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
             first, index, tree = n["triangles"], BlockIndex.of(b), bvh_mod.build(b.triangles)
             cols.append(tri=b.triangles, normals=b.normals, material=b.material, block=b.block + np.int32(n["blocks"]),
                         side=b.side)
-            small["block_names"].extend(b.block_names)
-            small["footprints"].append(b.footprints)
-            small["block_first"].append(index.first + first)
-            small["block_count"].append(index.count)
-            small["block_box"].append(index.box)
+            names.extend(b.block_names)
+            cols.append(wkb=b.footprints.wkb, wkb_offset=b.footprints.offset[1:] + n["wkb"],
+                        block_first=index.first + first, block_count=index.count, block_box=index.box)
+            n["wkb"] += len(b.footprints.wkb)
             child = bvh_mod.tile_nodes(tree, first, n["nodes"])
             roots.append((tree.lo[0], tree.hi[0], child[0], tree.count[0], tree.depth))
             cols.append(bvh_lo=tree.lo[1:], bvh_hi=tree.hi[1:], bvh_child=child[1:], bvh_count=tree.count[1:],
@@ -262,10 +266,9 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
                     tri_texel_area=a.tri_texel_area, atlas_tri=a.by_atlas[1] + first)
         rect = a.chart_rect.copy()
         rect[:, 0] += n["atlases"]
-        for k, v in (("atlas_block", a.block + first_block), ("atlas_side", a.side), ("atlas_width", a.width),
-                     ("atlas_height", a.height), ("atlas_offset", a.offset[1:] + n["texels"]), ("chart_rect", rect),
-                     ("chart_box", a.chart_box), ("atlas_tri_start", a.by_atlas[0][1:] + n["by_atlas"])):
-            small[k].append(v)
+        cols.append(atlas_block=a.block + first_block, atlas_side=a.side, atlas_width=a.width, atlas_height=a.height,
+                    atlas_offset=a.offset[1:] + n["texels"], chart_rect=rect, chart_box=a.chart_box,
+                    atlas_tri_start=a.by_atlas[0][1:] + n["by_atlas"])
         n["atlases"] += a.n_atlases
         n["charts"] += a.n_charts
         n["texels"] += a.n_texels
@@ -280,27 +283,13 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
         while queue:
             finish()
 
-        def cat(name: str, dtype, shape=(), first=None) -> np.ndarray:
-            parts = ([] if first is None else [np.array(first, dtype)]) + small[name]
-            return np.concatenate(parts + [np.zeros((0, *shape), dtype)]).astype(dtype)
-
-        prints = Footprints.of(*small["footprints"])
-        arrays = dict(
-            tri=cols.chunked("tri"), normals=cols.chunked("normals"), material=cols.chunked("material"),
-            block=cols.chunked("block"), side=cols.chunked("side"),
-            block_names=np.array(small["block_names"], dtype=str), dropped=np.array(n["dropped"]),
-            wkb=prints.wkb, wkb_offset=prints.offset,
-            atlas_texel=np.array(texel_m), atlas_block=cat("atlas_block", np.int32),
-            atlas_side=cat("atlas_side", np.uint8), atlas_width=cat("atlas_width", np.int32),
-            atlas_height=cat("atlas_height", np.int32), atlas_offset=cat("atlas_offset", np.int64, first=[0]),
-            tri_atlas=cols.chunked("tri_atlas"), tri_uv=cols.chunked("tri_uv"), tri_chart=cols.chunked("tri_chart"),
-            tri_texel_area=cols.chunked("tri_texel_area"))
+        c = cols.chunked
+        arrays = {k: c(k) for k in COLUMNS if not k.startswith("bvh_")}
+        arrays.update({k: c(k, [0]) for k in ("wkb_offset", "atlas_offset", "atlas_tri_start")})
         stored = texels.arrays()
-        arrays.update(owner=stored.chunked("owner"), chart=stored.chunked("chart"),
-                      chart_rect=cat("chart_rect", np.int32, (5,)), chart_box=cat("chart_box", np.float32, (4,)),
-                      atlas_tri_start=cat("atlas_tri_start", np.int64, first=[0]), atlas_tri=cols.chunked("atlas_tri"),
-                      block_first=cat("block_first", np.int64), block_count=cat("block_count", np.int64),
-                      block_box=cat("block_box", np.float32, (6,)), version=np.array(PREPARED_VERSION))
+        arrays.update(block_names=np.array(names, dtype=str), dropped=np.array(n["dropped"]),
+                      atlas_texel=np.array(texel_m), owner=stored.chunked("owner"), chart=stored.chunked("chart"),
+                      version=np.array(PREPARED_VERSION))
         if roots:
             arrays.update(_joined_bvh(roots, cols))
         write_npz(path, **arrays)
