@@ -249,6 +249,20 @@ def test_a_block_crossing_a_tile_edge_is_cut_there(tmp_path):
     assert cut.block_names == ("block_0000", "block_0001", "block_0002")
 
 
+def test_a_vertex_no_face_uses_makes_no_tile(tmp_path):
+    """A one-part mesh's tiles come from its faces' parts: a stray vertex 5 km off adds none."""
+    from nightbake.core.geometry import load_building_tiles
+
+    path = write_boxes(tmp_path / "city.ply", spread_city())
+    mesh = trimesh.load(str(path), process=False)
+    stray = tmp_path / "stray.ply"
+    trimesh.Trimesh(np.vstack([mesh.vertices, [[5000.0, 5000.0, 0.0]]]), mesh.faces, process=False).export(str(stray))
+    a, b = list(load_building_tiles(path, np.zeros(2), 50.0)), list(load_building_tiles(stray, np.zeros(2), 50.0))
+    assert len(a) == len(b) == 12
+    for x, y in zip(a, b):
+        assert np.array_equal(x.triangles, y.triangles) and x.block_names == y.block_names
+
+
 def test_a_city_within_one_tile_is_loaded_as_it_was_whole(tmp_path):
     path = write_boxes(tmp_path / "city.ply", RING + [TOWER])
     a, b = load_buildings(path, np.zeros(2)), load_buildings(path, np.zeros(2), 61.0)
@@ -289,3 +303,26 @@ def test_a_ply_of_polygons_or_text_is_left_to_trimesh(tmp_path):
     assert _read_binary_ply(tmp_path / "quad.ply") is None
     b = load_buildings(tmp_path / "quad.ply", np.zeros(2))  # trimesh makes two triangles of the quad
     assert len(b) == 2 and np.all(b.material == ROOF)
+
+
+@pytest.mark.parametrize("shape", ["random", "chain", "shuffled chain"])
+def test_vertex_parts_are_the_connected_components(shape, monkeypatch):
+    """The chunked hook-and-point labelling partitions the vertices as scipy's graph search does, over
+    several chunks, and for a strip whose vertex numbers run against it (many hooking rounds)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(5)
+    n = 3000
+    if shape == "random":  # sparse: hundreds of parts, some single vertices
+        faces = rng.integers(0, n, (1200, 3))
+    else:  # one long strip of triangles (i, i+1, i+2)
+        ids = np.arange(n) if shape == "chain" else rng.permutation(n)
+        faces = ids[np.arange(n - 2)[:, None] + np.arange(3)]
+    monkeypatch.setattr(geometry, "FACES_AT_ONCE", 97)  # many chunks a round
+    label = geometry.vertex_parts(faces, n)
+    edges = np.concatenate([faces[:, :2], faces[:, 1:]])
+    k, want = connected_components(coo_matrix((np.ones(len(edges)), edges.T), shape=(n, n)), directed=False)
+    pairs = np.unique(np.stack([label, want], axis=1), axis=0)
+    assert len(pairs) == k == len(np.unique(label))  # one label per part, one part per label
+    assert (label[faces] == label[faces[:, :1]]).all()

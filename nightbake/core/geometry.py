@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from numpy.lib.recfunctions import structured_to_unstructured
 
 from nightbake.core.budget import MAX_COORD_M
 from nightbake.device.contract import MAT_GLASS as GLASS, MAT_ROOF as ROOF, MAT_UNDERSIDE as UNDERSIDE
@@ -135,6 +136,26 @@ def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
     return [order[cuts[k]:cuts[k + 1]] for k in range(n)]
 
 
+FACES_AT_ONCE = 1 << 18  # faces read per step of vertex_parts (and of tile_pieces)
+
+
+def vertex_parts(faces: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int32: for each of n vertices a label of its connected part (faces (m, 3) sharing vertices;
+    equal labels, one part). Each face hooks its corners' roots to the smallest, a chunk of faces at a
+    time, then every vertex is pointed at its root, until nothing moves: scipy's graph of a city's edges
+    would be 50 bytes a face, all at once."""
+    label = np.arange(n, dtype=np.int32)
+    while True:
+        before = label.copy()
+        for s in range(0, len(faces), FACES_AT_ONCE):
+            r = label[np.asarray(faces[s:s + FACES_AT_ONCE])]  # (k, 3) each corner's root
+            np.minimum.at(label, r.ravel(), np.repeat(r.min(axis=1), 3))
+        while not np.array_equal(up := label[label], label):  # every vertex to its root
+            label = up
+        if np.array_equal(label, before):
+            return label
+
+
 ROWS_AT_ONCE = 1 << 16  # rows hashed per step of equal_rows
 
 
@@ -180,7 +201,7 @@ class MeshParts:
     """A mesh file as read: each part's vertices and faces, as the file shares them (a city's triangles
     made three corners each in float64 would be 72 bytes a triangle, of all of them at once)."""
 
-    verts: list[np.ndarray]  # per part (v, 3) float64, world
+    verts: list[np.ndarray]  # per part (v, 3) float64 or, from a binary PLY, the file's floats; world
     faces: list[np.ndarray]  # per part (m, 3) int64 into its verts
     names: list[str]         # each part's node name
     glass: list[bool]        # whether each part is glass
@@ -188,7 +209,7 @@ class MeshParts:
     def triangles(self, part: int, faces: np.ndarray | None = None) -> np.ndarray:
         """(m, 3, 3) float64 world corners of a part's faces (all, or the indices ``faces``)."""
         f = self.faces[part] if faces is None else self.faces[part][faces]
-        return self.verts[part][f]
+        return self.verts[part][f].astype(np.float64)
 
     def bounds_xy(self) -> np.ndarray:
         """(4,) world xmin, ymin, xmax, ymax of the faces' corners."""
@@ -254,8 +275,9 @@ PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": 
 
 
 def _read_binary_ply(path: Path) -> MeshParts | None:
-    """A little-endian binary PLY whose vertices (x, y, z first) come before faces of three corners each:
-    its vertices read, its faces left in the file (a memory map). None for any other PLY (trimesh reads it)."""
+    """A little-endian binary PLY whose vertices (x, y, z first) come before faces of three corners each,
+    left in the file (memory maps; x, y, z copied out only where they differ in type). None for any
+    other PLY (trimesh reads it)."""
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
     end = head.find(b"end_header\n")
@@ -295,7 +317,7 @@ def _read_binary_ply(path: Path) -> MeshParts | None:
     fm = np.memmap(path, fdt, "r", start + nv * vdt.itemsize, (nf,))
     if any((fm["n"][s:s + (1 << 20)] != 3).any() for s in range(0, nf, 1 << 20)):
         return None  # polygons: trimesh triangulates them
-    v = np.stack([vm["x"], vm["y"], vm["z"]], axis=1).astype(np.float64)
+    v = structured_to_unstructured(vm[["x", "y", "z"]], copy=False)  # a view where they share a type
     parts = MeshParts([], [], [], [])
     _add_part(parts, path.name, f"{path.name} {path.name}", v, fm["v"], path)
     return parts
@@ -333,24 +355,26 @@ def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray 
         centre = np.array([(v[:, :2].min(axis=0) + v[:, :2].max(axis=0)) / 2 for v in m.verts])
         n = np.bincount(block)
         tile = tile_of(np.stack([np.bincount(block, centre[:, k]) / n for k in range(2)], axis=1))[block]
-    else:  # one part: the centre of a connected part is its faces' first corners, averaged
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        f, xy = m.faces[0], m.verts[0][:, :2]
-        edges = np.concatenate([f[:, :2], f[:, 1:]]).astype(np.int32)
-        graph = coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])), shape=(len(xy),) * 2)
-        del edges
-        comp = connected_components(graph, directed=False)[1][f[:, 0]]
-        del graph
-        n = np.bincount(comp)
-        first = xy[f[:, 0]]
-        tile = tile_of(np.stack([np.bincount(comp, first[:, k]) for k in range(2)], axis=1) / n[:, None])[comp]
-    kept, dense = np.unique(tile, return_inverse=True)
+        kept, dense = np.unique(tile, return_inverse=True)
+        return whole if len(kept) == 1 else [[(p, None) for p in g] for g in index_groups(dense, len(kept))]
+    # one part: the centre of a connected part is its vertices' mean; tiles are numbered per part, not
+    # per face (np.unique's inverse over a city's faces would hold 5 copies of them)
+    f, xy = m.faces[0], m.verts[0][:, :2]
+    root = vertex_parts(f, len(xy))
+    of_face = np.concatenate([root[np.asarray(f[s:s + FACES_AT_ONCE, 0])] for s in range(0, len(f), FACES_AT_ONCE)])
+    used = np.zeros(len(xy), bool)  # the roots of faces: a vertex no face uses is a part of its own
+    used[of_face] = True
+    roots = np.flatnonzero(used)
+    n = np.bincount(root, minlength=len(xy))[roots]
+    centre = np.stack([np.bincount(root, xy[:, k], len(xy))[roots] for k in range(2)], axis=1) / n[:, None]
+    kept, dense = np.unique(tile_of(centre), return_inverse=True)
     if len(kept) == 1:
         return whole
-    groups = index_groups(dense.ravel(), len(kept))  # ascending within a tile: parts and faces in their order
-    return [[(p, None) for p in g] for g in groups] if len(m.names) > 1 else [[(0, g)] for g in groups]
+    tile = np.zeros(len(xy), np.int32)  # per root
+    tile[roots] = dense.ravel()
+    of_face = tile[of_face]
+    del root, tile
+    return [[(0, g)] for g in index_groups(of_face, len(kept))]  # ascending within a tile: faces in their order
 
 
 def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf,
@@ -480,12 +504,8 @@ def _computed_blocks(tri: np.ndarray, material: np.ndarray) -> tuple[np.ndarray,
     verts = tri.reshape(-1, 3)
     vid = equal_rows(lambda i: np.rint(verts[i] * 1e5).astype(np.int64), len(verts))[0].reshape(-1, 3)
     nv = int(vid.max()) + 1
-    # a triangle joins its corners: the graph of the vertices alone is half the size of triangles + vertices
-    edges = np.concatenate([vid[:, :2], vid[:, 1:]]).astype(np.int32)
-    graph = coo_matrix((np.ones(len(edges), np.float32), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
-    _, label = connected_components(graph, directed=False)
     # parts numbered by their first triangle
-    _, first, of_tri = np.unique(label[vid[:, 0]], return_index=True, return_inverse=True)
+    _, first, of_tri = np.unique(vertex_parts(vid, nv)[vid[:, 0]], return_index=True, return_inverse=True)
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(len(first))
     part = rank[of_tri.ravel()]
