@@ -22,7 +22,7 @@ from nightbake.config import Scene
 from nightbake.core.atlas import AtlasMaps
 from nightbake.core.budget import release_freed_memory
 from nightbake.core.geometry import GLASS
-from nightbake.core.imageio import link_or_copy, read_exr, write_exr, write_text
+from nightbake.core.imageio import atomic_path, link_or_copy, read_exr, write_exr
 from nightbake.core.lamps import Lamps, load_lamps
 from nightbake.core.raster import Grid
 from nightbake.device.facades import FacadeTexels
@@ -503,7 +503,9 @@ class Workspace:
 
     def save_json(self, name: str, rel: str, data: dict, **info) -> None:
         path = self.out / rel
-        write_text(path, json.dumps(data, indent=1) + "\n")
+        with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=1)  # a piece at a time: a city's lamp grid as one string is tens of MB
+            f.write("\n")
         self.manifest.record_output(name, path, kind="json", **info)
 
     def run_product(self, name: str, key: str, outputs: list[str], make) -> bool:
