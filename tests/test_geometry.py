@@ -124,19 +124,18 @@ def test_atlases_cover_every_lit_triangle(tmp_path):
 CALLS = [0]  # pack calls in this process
 
 
-def hang_once(verts, faces, texel_m, keep=None):
-    """pack_chart, except that the second call of one process (the first process there, a marker file
-    says) never returns: a hung xatlas, after an atlas sent."""
+def hang_once(verts, faces, texel_m, keep=None, marker=None):
+    """pack_chart, except that the second call of one process (the first process there, the file
+    ``marker`` says) never returns: a hung xatlas, after an atlas sent."""
     import os
     import time
-    from pathlib import Path
 
     from nightbake.core.atlas import pack_chart
 
     CALLS[0] += 1
     if CALLS[0] == 2:
         try:  # created atomically: of two workers starting together, one alone hangs
-            os.close(os.open(Path(os.environ["NIGHTBAKE_TEST_HANG"]), os.O_CREAT | os.O_EXCL))
+            os.close(os.open(marker, os.O_CREAT | os.O_EXCL))
             time.sleep(3600)
         except FileExistsError:
             pass
@@ -175,14 +174,15 @@ def assert_same_atlases(here: list, pooled: list) -> None:
         np.testing.assert_array_equal(ch, ch2)
 
 
-def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path, monkeypatch):
+def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path):
+    from functools import partial
+
     from nightbake.core.atlas import pack_all, pack_chart
 
     jobs = box_jobs(tmp_path)
     here = [pack_chart(v, f, 0.5) for v, f in jobs]
-    monkeypatch.setenv("NIGHTBAKE_TEST_HANG", str(tmp_path / "hung"))
     with pytest.warns(NightbakeWarning, match="xatlas hung 1 time in 8 facade atlases"):
-        pooled = pack_all(jobs, 0.5, pack=hang_once, workers=2, seconds=1.0, min_jobs=1)
+        pooled = pack_all(jobs, 0.5, pack=partial(hang_once, marker=tmp_path / "hung"), workers=2, seconds=1.0)
     assert (tmp_path / "hung").exists()
     assert_same_atlases(here, pooled)
 
@@ -196,7 +196,7 @@ def test_a_process_first_atlas_may_take_longer_than_the_patience_for_the_others(
     assert 1.0 * POOL_FIRST > 2.0 + 5.0  # the sleep and a process's start-up
     with warnings.catch_warnings():
         warnings.simplefilter("error", NightbakeWarning)  # a worker killed as hung would warn
-        pooled = pack_all(jobs, 0.5, pack=slow_start, workers=1, seconds=1.0, min_jobs=1)
+        pooled = pack_all(jobs, 0.5, pack=slow_start, workers=1, seconds=1.0)
     assert_same_atlases([pack_chart(v, f, 0.5) for v, f in jobs], pooled)
 
 

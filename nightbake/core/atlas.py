@@ -15,7 +15,6 @@ prepared file (:class:`TexelArrays`), and never hold a whole city's facade map.
 
 from __future__ import annotations
 
-import itertools
 import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
@@ -409,7 +408,6 @@ def pack_chart(verts: np.ndarray, faces: np.ndarray, texel_m: float, keep: list 
     return int(atlas.width), int(atlas.height), uv, charts
 
 
-POOL_MIN_JOBS = 200    # meshes from which packing goes to worker processes (each starts in about a second)
 POOL_SECONDS = 0.25    # a worker silent this long (plus 1 ms per face of its mesh) is hung: killed, restarted
 POOL_FIRST = 40.0      # times that for a process's first atlas: its start-up, or the atlas a worker was killed on
 POOL_RESTARTS = 1000
@@ -417,6 +415,16 @@ POOL_RESTARTS = 1000
 
 POOL_CHUNK = 32        # jobs a worker is given at once: it waits for the next chunk only once per chunk
 POOL_AHEAD = 64        # chunks packed ahead of the first result not yet taken: what is buffered stays bounded
+
+
+def _worker_context(multiprocessing):
+    """A forkserver context whose server has imported the packer; a spawning one where there is none
+    (Windows)."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["__main__", "nightbake.core.atlas", "xatlas"])  # read when the server starts
+    return ctx
 
 
 def _pack_worker(conn, texel_m: float, pack) -> None:
@@ -430,16 +438,17 @@ def _pack_worker(conn, texel_m: float, pack) -> None:
 
 
 def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], texel_m: float, pack=pack_chart,
-                workers: int | None = None, seconds: float = POOL_SECONDS, min_jobs: int = POOL_MIN_JOBS
-                ) -> Iterator[tuple[object, tuple]]:
+                workers: int | None = None, seconds: float = POOL_SECONDS) -> Iterator[tuple[object, tuple]]:
     """(tag, ``pack`` of (verts, faces)) of each (tag, verts, faces) of ``jobs``, in order, each job made
     only as a worker is about to need it, so that a city's meshes and atlases are never all held.
 
-    From ``min_jobs`` jobs on, worker processes share the jobs a chunk at a time, which uses the cores and
-    survives xatlas: its task scheduler can miss its shutdown wake-up and wait forever in
-    ``xatlas::Destroy`` (here 1 to 3 times in 10⁴ atlases). A worker sends each atlas before destroying
-    it, and one silent for ``seconds`` is killed and restarted on the rest of its chunk, so a hang costs
-    ``seconds`` and loses nothing. A box building packs in half a millisecond and the slowest of 1,800
+    Worker processes share the jobs a chunk at a time, which uses the cores and survives xatlas: its
+    task scheduler can miss its shutdown wake-up and wait forever in ``xatlas::Destroy`` (here 1 to 3
+    times in 10⁴ atlases, so a test suite's thousands of small packings would hang in-process now and
+    then). A worker sends each atlas before destroying it, and one silent for ``seconds`` is killed and
+    restarted on the rest of its chunk, so a hang costs ``seconds`` and loses nothing. Workers are
+    forked from a server process that has the packer loaded (tens of milliseconds each, where a spawned
+    one takes a second). A box building packs in half a millisecond and the slowest of 1,800
     timed in a city in 4 ms: 0.25 s is 60 times that, and the first atlas of a process, which may be one
     too slow for that (or the start-up of the process), is given ``POOL_FIRST`` times as long; an atlas
     killed for being slow is packed again, as a first atlas."""
@@ -451,13 +460,7 @@ def pack_stream(jobs: Iterable[tuple[object, np.ndarray, np.ndarray]], texel_m: 
     from nightbake.errors import NightbakeError
 
     jobs = iter(jobs)
-    head = list(itertools.islice(jobs, min_jobs))
-    if len(head) < min_jobs:
-        yield from ((tag, pack(v, f, texel_m)) for tag, v, f in head)
-        return
-    jobs = itertools.chain(head, jobs)
-    del head
-    ctx = multiprocessing.get_context("spawn")
+    ctx = _worker_context(multiprocessing)
     tags: dict[int, object] = {}     # job → tag, from when it is sent until it is yielded
     ready: dict[int, tuple] = {}     # results come in out of order, and leave in order
     running: dict = {}  # worker → [process, connection, time of its last news, its unfinished jobs, fresh]
