@@ -209,7 +209,7 @@ class MeshParts:
     def triangles(self, part: int, faces: np.ndarray | None = None) -> np.ndarray:
         """(m, 3, 3) float64 world corners of a part's faces (all, or the indices ``faces``)."""
         f = self.faces[part] if faces is None else self.faces[part][faces]
-        return self.verts[part][f].astype(np.float64)
+        return np.asarray(self.verts[part][f], np.float64)
 
     def bounds_xy(self) -> np.ndarray:
         """(4,) world xmin, ymin, xmax, ymax of the faces' corners."""
@@ -361,7 +361,8 @@ def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray 
     # per face (np.unique's inverse over a city's faces would hold 5 copies of them)
     f, xy = m.faces[0], m.verts[0][:, :2]
     root = vertex_parts(f, len(xy))
-    of_face = np.concatenate([root[np.asarray(f[s:s + FACES_AT_ONCE, 0])] for s in range(0, len(f), FACES_AT_ONCE)])
+    of_face = np.concatenate([root[np.asarray(f[s:s + FACES_AT_ONCE, 0])]  # each face's part
+                              for s in range(0, len(f), FACES_AT_ONCE)])
     used = np.zeros(len(xy), bool)  # the roots of faces: a vertex no face uses is a part of its own
     used[of_face] = True
     roots = np.flatnonzero(used)

@@ -168,11 +168,11 @@ COLUMNS = {"tri": (np.float32, (3, 3)), "normals": (np.float32, (3,)), "material
            "block": (np.int32, ()), "side": (np.uint8, ()), "tri_atlas": (np.int32, ()), "tri_uv": (np.float32, (3, 2)),
            "tri_chart": (np.int32, ()), "tri_texel_area": (np.float32, ()), "atlas_tri": (np.int64, ()),
            "bvh_lo": (np.float32, (3,)), "bvh_hi": (np.float32, (3,)), "bvh_child": (np.int32, ()),
-           "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ()), "wkb": (np.uint8, ()), "wkb_offset": (np.int64, ()),
-           "block_first": (np.int64, ()), "block_count": (np.int64, ()), "block_box": (np.float32, (6,)),
-           "atlas_block": (np.int32, ()), "atlas_side": (np.uint8, ()), "atlas_width": (np.int32, ()),
-           "atlas_height": (np.int32, ()), "atlas_offset": (np.int64, ()), "atlas_tri_start": (np.int64, ()),
-           "chart_rect": (np.int32, (5,)), "chart_box": (np.float32, (4,))}
+           "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ()), "wkb": (np.uint8, ()),
+           "wkb_offset": (np.int64, ()), "block_first": (np.int64, ()), "block_count": (np.int64, ()),
+           "block_box": (np.float32, (6,)), "atlas_block": (np.int32, ()), "atlas_side": (np.uint8, ()),
+           "atlas_width": (np.int32, ()), "atlas_height": (np.int32, ()), "atlas_offset": (np.int64, ()),
+           "atlas_tri_start": (np.int64, ()), "chart_rect": (np.int32, (5,)), "chart_box": (np.float32, (4,))}
 ROWS_AT_ONCE = 1 << 16  # rows of a column copied into the prepared file at a time
 
 
@@ -212,8 +212,9 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
     """Prepare the buildings (if any) a tile at a time into ``path`` (an open temporary .npz; no pickles):
     each tile's triangles, blocks, BVH and facade atlases are made and written to ``scratch`` before the
     next tiles are read, and the tiles' BVHs joined under a top tree over their boxes — preprocess holds
-    a few tiles' work, the mesh as read and some numbers per block, not a city's arrays. ``progress`` is
-    told the tiles done and their number as each is. Returns what the manifest records of it."""
+    a few tiles' work, the mesh as read (left in the file, for a binary PLY) and the blocks' names, not a
+    city's arrays. ``progress`` is told the tiles done and their number as each is. Returns what the
+    manifest records of it."""
     texel_m = scene.photons.facade_texel_m
     cols, texels = _Columns(scratch), TexelWriter(scratch)
     names: list[str] = []  # per block
@@ -283,9 +284,8 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
         while queue:
             finish()
 
-        c = cols.chunked
-        arrays = {k: c(k) for k in COLUMNS if not k.startswith("bvh_")}
-        arrays.update({k: c(k, [0]) for k in ("wkb_offset", "atlas_offset", "atlas_tri_start")})
+        starts = {"wkb_offset": [0], "atlas_offset": [0], "atlas_tri_start": [0]}  # offsets open with a 0
+        arrays = {k: cols.chunked(k, starts.get(k, ())) for k in COLUMNS if not k.startswith("bvh_")}
         stored = texels.arrays()
         arrays.update(block_names=np.array(names, dtype=str), dropped=np.array(n["dropped"]),
                       atlas_texel=np.array(texel_m), owner=stored.chunked("owner"), chart=stored.chunked("chart"),
