@@ -13,7 +13,6 @@ import contextlib
 import functools
 import signal
 import threading
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Optional
@@ -22,7 +21,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from nightbake.errors import NightbakeError, NightbakeWarning
+from nightbake.errors import NightbakeError
 
 app = typer.Typer(
     name="nightbake",
@@ -43,12 +42,9 @@ def command(name: str | None = None) -> Callable:
         @functools.wraps(fn)
         def run_command(*args, **kwargs):
             from nightbake.core.files import os_error
+            from nightbake.progress import warnings_said
 
-            show = warnings.showwarning
-            with warnings.catch_warnings(), contextlib.ExitStack() as held:
-                warnings.showwarning = lambda message, category, *rest: (
-                    err.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
-                    if issubclass(category, NightbakeWarning) else show(message, category, *rest))
+            with warnings_said(err), contextlib.ExitStack() as held:
                 _held.append(held)
                 try:
                     return fn(*args, **kwargs)

@@ -3,12 +3,28 @@
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Iterator
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
                            TimeRemainingColumn)
 from rich.text import Text
+
+from nightbake.errors import NightbakeWarning
+
+
+@contextlib.contextmanager
+def warnings_said(console: Console) -> Iterator[None]:
+    """Within it, a NightbakeWarning prints on ``console`` as "warning: …", without the source line (it
+    concerns the result, not the code); any other warning as Python shows it."""
+    show = warnings.showwarning
+    with warnings.catch_warnings():
+        warnings.showwarning = lambda message, category, *rest: (
+            console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
+            if issubclass(category, NightbakeWarning) else show(message, category, *rest))
+        yield
 
 
 class RateColumn(ProgressColumn):

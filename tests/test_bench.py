@@ -94,3 +94,22 @@ def test_the_work_split_over_two_processes_writes_what_one_process_writes(tmp_pa
     alone = written("out-work-one")
     assert sum(name.startswith("improved/lamps/") for name in alone) == len(lamps)
     assert {**written("out-work-half0"), **written("out-work-half1")} == alone
+
+
+def _warn_and_return(x):
+    import warnings
+
+    from nightbake.errors import NightbakeWarning
+
+    warnings.warn("xatlas hung 1 time", NightbakeWarning, stacklevel=1)
+    return x + 1
+
+
+def test_a_benchmark_process_says_its_warnings_as_the_command_line_does(capfd):
+    """A stage run in a fresh process prints "warning: …", not Python's file, line and source."""
+    from nightbake.studies.bench import in_fresh_process
+
+    assert in_fresh_process(_warn_and_return, 1) == 2
+    err = capfd.readouterr().err
+    assert "warning: xatlas hung 1 time" in err
+    assert "NightbakeWarning" not in err and "warnings.warn" not in err

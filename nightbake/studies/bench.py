@@ -514,7 +514,15 @@ def in_fresh_process(fn: Callable, *args):
     import multiprocessing
 
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(fn, *args).result()
+        return pool.submit(_warnings_said, fn, *args).result()
+
+
+def _warnings_said(fn: Callable, *args):
+    """``fn(*args)``, its warnings said as the command line says them."""
+    from nightbake.progress import Reporter, warnings_said
+
+    with warnings_said(Reporter().console):
+        return fn(*args)
 
 
 def _growth_point(task: str, arg) -> tuple[float, float]:
