@@ -305,7 +305,7 @@ FAR_M = 1e5  # beyond this from the origin, float32 local coordinates are coarse
 def _with_origin(scene: Scene, line: int | None) -> Scene:
     """The scene with its origin set: the user's, unless absent or far from the data (then the data's
     centre, rounded to 100 m, and a notice saying so). Reading the lamps here also checks them."""
-    from nightbake.core.geometry import load_mesh_triangles
+    from nightbake.core.geometry import read_mesh
     from nightbake.core.lamps import load_lamps
 
     given = scene.scene.origin
@@ -314,8 +314,8 @@ def _with_origin(scene: Scene, line: int | None) -> Scene:
         what, box = "lamps", np.r_[p[:, :2].min(axis=0), p[:, :2].max(axis=0)]
     elif scene.floor.bounds is not None:
         what, box = "[floor] bounds", np.asarray(scene.floor.bounds)
-    elif scene.buildings is not None and len(tri := load_mesh_triangles(scene.buildings.mesh)[0]):
-        what, box = "buildings", np.r_[tri[..., :2].min(axis=(0, 1)), tri[..., :2].max(axis=(0, 1))]
+    elif scene.buildings is not None:  # read_mesh finds triangles or says why not
+        what, box = "buildings", read_mesh(scene.buildings.mesh).bounds_xy()
     else:
         return dataclasses.replace(scene, scene=dataclasses.replace(scene.scene, origin=given or (0.0, 0.0)))
     far = 0.0

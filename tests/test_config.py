@@ -96,3 +96,17 @@ def test_set_overrides_parse_values_and_name_bad_keys(tmp_path):
             parse_overrides([bad])
     with pytest.raises(NightbakeError, match="choose one of"):
         load_scene(tmp_path, parse_overrides(["photons.direct=rays"]))
+
+
+@pytest.mark.parametrize("mesh", ["city.ply", "city.glb"])
+def test_without_lamps_or_an_origin_the_origin_is_the_buildings_centre(tmp_path, mesh):
+    """The centre of the mesh's box (x 300,010–300,150, y 5,000,020–5,000,060), rounded to 100 m."""
+    from conftest import write_boxes
+
+    write_boxes(tmp_path / mesh, [(300010, 5000020, 300050, 5000060, 10), (300120, 5000020, 300150, 5000040, 6)])
+    (tmp_path / "lamps.csv").write_text("id,x,y,z,flux_lm\n")
+    (tmp_path / "scene.toml").write_text(f'[scene]\nname = "far"\n[lamps]\nfile = "lamps.csv"\n'
+                                         f'[buildings]\nmesh = "{mesh}"\n')
+    scene = load_scene(tmp_path / "scene.toml")
+    assert scene.scene.origin == (300100.0, 5000000.0)
+    assert "the centre of the buildings" in scene.notices[-1]

@@ -192,9 +192,14 @@ def build(triangles: np.ndarray, leaf_size: int = LEAF_SIZE, bins: int = SAH_BIN
     child_all, count_all = child[:total].copy(), count[:total].copy()
     del child, count
     lo, hi = _node_bounds(child_all, count_all, rec[order, 0:3], rec[order, 3:6], levels + [total])
-    if len(levels) > BVH_DEPTH:
-        raise RuntimeError(f"BVH depth {len(levels)} exceeds the kernel stack ({BVH_DEPTH})")
-    return BVH(lo, hi, child_all, count_all, order, depth=len(levels))
+    return BVH(lo, hi, child_all, count_all, order, depth=_checked_depth(len(levels)))
+
+
+def _checked_depth(depth: int) -> int:
+    """``depth``, which the kernels' traversal stack must hold."""
+    if depth > BVH_DEPTH:
+        raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
+    return depth
 
 
 def tile_nodes(tree: BVH, first_triangle: int, first_node: int) -> np.ndarray:
@@ -204,13 +209,13 @@ def tile_nodes(tree: BVH, first_triangle: int, first_node: int) -> np.ndarray:
     return np.where(tree.count > 0, tree.child + first_triangle, tree.child - 1 + first_node).astype(np.int32)
 
 
-def join_roots(lo: np.ndarray, hi: np.ndarray, child: np.ndarray, count: np.ndarray
+def join_roots(lo: np.ndarray, hi: np.ndarray, child: np.ndarray, count: np.ndarray, depth: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """The first nodes of a BVH over tiles' trees: a top tree over the boxes (k, 3) of their roots, each
     root (children as :func:`tile_nodes` gives them) in the place of its tile's leaf. Returns lo, hi,
-    child and count of the top's m nodes, an inner root's children moved past them, and the levels the
-    top adds above the roots; the tiles' other nodes follow, their inner children shifted by m. One
-    tile's root is the whole top."""
+    child and count of the top's m nodes, an inner root's children moved past them, and the joined
+    tree's depth (the tiles' ``depth`` (k,) under the top's levels); the tiles' other nodes follow, their
+    inner children shifted by m. One tile's root is the whole top."""
     at = np.zeros(1, np.int64)
     top_lo, top_hi, top_child, top_count, above = lo.copy(), hi.copy(), child.astype(np.int32), count.copy(), 0
     if len(child) > 1:
@@ -223,7 +228,7 @@ def join_roots(lo: np.ndarray, hi: np.ndarray, child: np.ndarray, count: np.ndar
         above = top.depth - 1
     m = len(top_child)
     top_child[at[count == 0]] += np.int32(m)
-    return top_lo, top_hi, top_child, top_count.astype(np.int32), above
+    return top_lo, top_hi, top_child, top_count.astype(np.int32), _checked_depth(above + int(np.max(depth)))
 
 
 def build_tiled(triangles: np.ndarray, starts: np.ndarray, leaf_size: int = LEAF_SIZE) -> BVH:
@@ -233,12 +238,10 @@ def build_tiled(triangles: np.ndarray, starts: np.ndarray, leaf_size: int = LEAF
     subs = [build(triangles[a:b], leaf_size) for a, b in zip(starts[:-1], starts[1:])]
     first_node = np.cumsum([0] + [t.n_nodes - 1 for t in subs])
     child = [tile_nodes(t, a, f) for t, a, f in zip(subs, starts, first_node)]
-    lo, hi, top_child, count, above = join_roots(np.stack([t.lo[0] for t in subs]), np.stack([t.hi[0] for t in subs]),
-                                                 np.array([c[0] for c in child]), np.array([t.count[0] for t in subs]))
+    lo, hi, top_child, count, depth = join_roots(np.stack([t.lo[0] for t in subs]), np.stack([t.hi[0] for t in subs]),
+                                                 np.array([c[0] for c in child]), np.array([t.count[0] for t in subs]),
+                                                 np.array([t.depth for t in subs]))
     m = len(top_child)
-    depth = above + max(t.depth for t in subs)
-    if depth > BVH_DEPTH:
-        raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
     return BVH(np.concatenate([lo] + [t.lo[1:] for t in subs]), np.concatenate([hi] + [t.hi[1:] for t in subs]),
                np.concatenate([top_child] + [np.where(t.count[1:] == 0, c[1:] + np.int32(m), c[1:])
                                              for t, c in zip(subs, child)]),

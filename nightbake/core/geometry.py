@@ -136,7 +136,7 @@ def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
     return [order[cuts[k]:cuts[k + 1]] for k in range(n)]
 
 
-FACES_AT_ONCE = 1 << 18  # faces read per step of vertex_parts (and of tile_pieces)
+FACES_AT_ONCE = 1 << 18  # faces read per step of a mesh's passes over them (a city has 10⁶)
 
 
 def vertex_parts(faces: np.ndarray, n: int) -> np.ndarray:
@@ -216,8 +216,8 @@ class MeshParts:
         boxes = []
         for v, f in zip(self.verts, self.faces):
             used = np.zeros(len(v), bool)
-            for s in range(0, len(f), 1 << 20):
-                used[np.asarray(f[s:s + (1 << 20)]).ravel()] = True
+            for s in range(0, len(f), FACES_AT_ONCE):
+                used[np.asarray(f[s:s + FACES_AT_ONCE]).ravel()] = True
             boxes.append(np.r_[v[used, :2].min(axis=0), v[used, :2].max(axis=0)])
         return np.r_[np.min(boxes, axis=0)[:2], np.max(boxes, axis=0)[2:]]
 
@@ -315,7 +315,7 @@ def _read_binary_ply(path: Path) -> MeshParts | None:
         return None
     vm = np.memmap(path, vdt, "r", start, (nv,))
     fm = np.memmap(path, fdt, "r", start + nv * vdt.itemsize, (nf,))
-    if any((fm["n"][s:s + (1 << 20)] != 3).any() for s in range(0, nf, 1 << 20)):
+    if any((fm["n"][s:s + FACES_AT_ONCE] != 3).any() for s in range(0, nf, FACES_AT_ONCE)):
         return None  # polygons: trimesh triangulates them
     v = structured_to_unstructured(vm[["x", "y", "z"]], copy=False)  # a view where they share a type
     parts = MeshParts([], [], [], [])

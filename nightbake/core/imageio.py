@@ -117,13 +117,6 @@ class NpyAppender:
         return FileArray(self.path, self.HEADER, self.dtype, (self.n, *self.row_shape))
 
 
-def chunked_rows(a: np.ndarray | FileArray, rows: int, fn: Callable[[slice], np.ndarray] | None = None) -> Chunked:
-    """``a`` for :func:`write_npz` as pieces of ``rows`` rows (each ``fn(rows)`` instead, if given)."""
-    n = len(a)
-    return Chunked(a.dtype, tuple(a.shape), lambda: ((a[s:s + rows] if fn is None else fn(slice(s, min(n, s + rows))))
-                                                     for s in range(0, n, rows)))
-
-
 def npy_member(path: Path) -> tuple[int, np.dtype, tuple[int, ...]]:
     """Where the array of a .npy file lies: (byte offset of its data, dtype, shape)."""
     with open(path, "rb") as f:

@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core import budget, bvh as bvh_mod
-from nightbake.device.contract import BVH_DEPTH
 from nightbake.core.atlas import (PADDING, TEXEL_ARRAYS, AtlasParts, AtlasSet, TexelArrays, TexelWriter, atlas_meshes,
                                   block_order, pack_stream)
 from nightbake.config import Scene
@@ -303,11 +302,8 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
 def _joined_bvh(roots: list[tuple], cols: _Columns) -> dict:
     """The BVH arrays of the tiles' trees (their nodes after their roots in ``cols``) under a top tree over
     their roots' boxes (:func:`bvh.join_roots`)."""
-    lo, hi, child, count, depth = (np.array(c) for c in zip(*roots))
-    top_lo, top_hi, top_child, top_count, above = bvh_mod.join_roots(lo, hi, child, count)
-    m, depth = len(top_child), above + int(depth.max())
-    if depth > BVH_DEPTH:
-        raise RuntimeError(f"BVH depth {depth} exceeds the kernel stack ({BVH_DEPTH})")
+    top_lo, top_hi, top_child, top_count, depth = bvh_mod.join_roots(*(np.array(c) for c in zip(*roots)))
+    m = len(top_child)
     counts = cols.files["bvh_count"].array()
     return dict(bvh_lo=cols.chunked("bvh_lo", top_lo), bvh_hi=cols.chunked("bvh_hi", top_hi),
                 bvh_child=cols.chunked("bvh_child", top_child,
