@@ -177,10 +177,10 @@ def assert_same_atlases(here: list, pooled: list) -> None:
 def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(tmp_path):
     from functools import partial
 
-    from nightbake.core.atlas import pack_all, pack_chart
+    from nightbake.core.atlas import pack_all
 
     jobs = box_jobs(tmp_path)
-    here = [pack_chart(v, f, 0.5) for v, f in jobs]
+    here = pack_all(jobs, 0.5, workers=1)  # xatlas in this process could hang the suite (pack_stream)
     with pytest.warns(NightbakeWarning, match="xatlas hung 1 time in 8 facade atlases"):
         pooled = pack_all(jobs, 0.5, pack=partial(hang_once, marker=tmp_path / "hung"), workers=2, seconds=1.0)
     assert (tmp_path / "hung").exists()
@@ -190,14 +190,14 @@ def test_packing_in_processes_gives_the_same_atlases_and_outlives_a_hung_xatlas(
 def test_a_process_first_atlas_may_take_longer_than_the_patience_for_the_others(tmp_path):
     import warnings
 
-    from nightbake.core.atlas import POOL_FIRST, pack_all, pack_chart
+    from nightbake.core.atlas import POOL_FIRST, pack_all
 
     jobs = box_jobs(tmp_path)
     assert 1.0 * POOL_FIRST > 2.0 + 5.0  # the sleep and a process's start-up
     with warnings.catch_warnings():
         warnings.simplefilter("error", NightbakeWarning)  # a worker killed as hung would warn
         pooled = pack_all(jobs, 0.5, pack=slow_start, workers=1, seconds=1.0)
-    assert_same_atlases([pack_chart(v, f, 0.5) for v, f in jobs], pooled)
+    assert_same_atlases(pack_all(jobs, 0.5, workers=1), pooled)
 
 
 # ----------------------------------------------------------------------------- tiles
