@@ -197,7 +197,7 @@ def close_lamps(ws: Workspace, cam: Camera, coarse: tuple[int, int] = (80, 45)) 
     eye, dirs = compose.primary_rays(small)
     t, prim, _, _ = ws.device.closest_hits(np.broadcast_to(eye, dirs.shape), dirs, np.float32(2 * c))
     seen = (eye + t.astype(np.float64)[:, None] * dirs)[prim != -1][:, :2]
-    idx = np.array([ws.lamps.index_of(i) for i in near_ids])
+    idx = ws.lamps.rows_of(near_ids)
     xy = ws.lamps.position[idx, :2]
     lit = np.zeros(len(idx), bool)
     for k0 in range(0, len(seen), 512):

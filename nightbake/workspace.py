@@ -311,7 +311,7 @@ class Workspace:
                          "device": self.kernel_device, **s.aerial.lookup_key})
         members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
         sig = K.aerial_signatures(lamps)
-        keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig[lamps.ids[k]]]
+        keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig.at(k)]
                                     for k in members.get(t, ())]]) for t in tiling}
         old = m.outputs.get(name)
         with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height} in {len(tiling)} "
@@ -345,7 +345,7 @@ class Workspace:
             # a hair wider than r_max: the kernel decides per texel in float32
             near[a0, a1] = bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
             keys[page_key(a0, a1)] = K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(),
-                                                                sig[lamps.ids[k]]] for k in near[a0, a1]]])
+                                                                sig.at(k)] for k in near[a0, a1]]])
 
         def produce(a0: int, a1: int) -> list[np.ndarray]:
             page = a.page(a0, a1)

@@ -1,5 +1,7 @@
 """The lamps CSV: world → local coordinates, and clear errors for every malformed row."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -127,3 +129,20 @@ def test_the_same_file_is_parsed_once_until_it_or_a_photometric_file_it_names_ch
     ies.write_text(street_luminaire_ies("street", 12000.0, 0.8))  # the photometric file changed
     assert load(tmp_path, text).flux[0] == pytest.approx(12000.0, rel=1e-6) and len(parses) == 2
     assert load(tmp_path, text.replace("3000", "4000")).flux[1] == 4000.0 and len(parses) == 3
+
+
+def test_rows_are_found_by_id_among_many_and_among_equal_hashes(tmp_path):
+    n = 5000
+    (tmp_path / "l.csv").write_text("id,x,y,z,flux_lm\n" + "".join(f"lamp-{k},{k},0,8,1000\n" for k in range(n)))
+    lamps = load_lamps(tmp_path / "l.csv", np.zeros(2), "isotropic")
+    want = np.random.default_rng(3).permutation(n)
+    assert lamps.rows_of([f"lamp-{k}" for k in want]).tolist() == want.tolist()
+    assert [lamps.index_of(f"lamp-{k}") for k in want[:50]] == want[:50].tolist()
+    assert lamps.select(["lamp-7", "lamp-2"]).ids == ("lamp-7", "lamp-2")
+    for missing in (lambda: lamps.index_of("lamp-x"), lambda: lamps.rows_of(["lamp-1", "lamp-x"])):
+        with pytest.raises(NightbakeError, match="no lamp with id 'lamp-x'"):
+            missing()
+    # CPython hashes -1 and -2 alike: the search walks past an id of the same hash to the one asked for
+    assert hash(-1) == hash(-2)
+    twins = replace(lamps.subset([0, 1, 2]), ids=(-1, -2, 5))
+    assert [twins.index_of(i) for i in (-2, -1, 5)] == [1, 0, 2] and twins.rows_of([-2, 5, -1]).tolist() == [1, 2, 0]

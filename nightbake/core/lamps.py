@@ -16,7 +16,7 @@ import csv
 import hashlib
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -68,14 +68,32 @@ class Lamps:
         return out
 
     @cached_property
-    def _row_of(self) -> dict[str, int]:
-        return {lamp_id: i for i, lamp_id in enumerate(self.ids)}
+    def _by_hash(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ids' hashes in ascending order and the rows they are of: 16 bytes a lamp, where a dict of
+        id → row takes 66 (7 MB in a city of 100,000 lamps)."""
+        h = np.fromiter(map(hash, self.ids), np.int64, len(self.ids))
+        order = np.argsort(h, kind="stable")
+        return h[order], order
 
     def index_of(self, lamp_id: str) -> int:
-        try:
-            return self._row_of[lamp_id]
-        except KeyError:
-            raise NightbakeError(f"no lamp with id {lamp_id!r}") from None
+        h, rows = self._by_hash
+        key = hash(lamp_id)
+        j = int(np.searchsorted(h, key))
+        while j < len(h) and h[j] == key:  # ids of equal hash follow each other
+            if self.ids[rows[j]] == lamp_id:
+                return int(rows[j])
+            j += 1
+        raise NightbakeError(f"no lamp with id {lamp_id!r}")
+
+    def rows_of(self, lamp_ids) -> np.ndarray:
+        """(k,) int64 rows of these ids, in that order (one search for all of them)."""
+        lamp_ids = list(lamp_ids)
+        h, rows = self._by_hash
+        want = np.fromiter(map(hash, lamp_ids), np.int64, len(lamp_ids))
+        first = rows[np.minimum(np.searchsorted(h, want), len(h) - 1)] if len(h) else np.full(len(want), -1)
+        # the first row of each hash is mostly the id asked for; index_of walks on (or says there is none)
+        return np.array([r if r >= 0 and self.ids[r] == i else self.index_of(i)
+                         for r, i in zip(first.tolist(), lamp_ids)], np.int64)
 
     def intensity(self, i: int, d_world: np.ndarray, octahedral: int = 0) -> np.ndarray:
         """Candela of lamp ``i`` toward (..., 3) world directions; ``octahedral`` = n > 0: a table profile
@@ -90,11 +108,11 @@ class Lamps:
         idx = np.asarray(idx, dtype=np.int64)
         return Lamps(tuple(self.ids[i] for i in idx), self.position[idx], self.flux[idx],
                      self.profile_index[idx], self.profiles, self.azimuth_deg[idx], self.tilt_deg[idx],
-                     tuple(self.spectra[i] for i in idx))
+                     tuple(self.spectrum[i] for i in idx) if self.spectrum else ())
 
     def select(self, lamp_ids) -> Lamps:
         """The lamps of these ids, in that order."""
-        return self.subset([self.index_of(i) for i in lamp_ids])
+        return self.subset(self.rows_of(lamp_ids))
 
     @property
     def spectra(self) -> tuple[str, ...]:
@@ -143,8 +161,7 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
     w = hit[0]
     position = w.position.copy()
     position[:, :2] -= np.asarray(origin, np.float64)[:2]
-    return Lamps(w.ids, position, w.flux.copy(), w.profile_index.copy(), w.profiles, w.azimuth_deg.copy(),
-                 w.tilt_deg.copy(), w.spectrum)
+    return replace(w, position=position)  # the other columns shared with the parse kept, read-only
 
 
 def _files_read(lamps: Lamps) -> list:
@@ -226,8 +243,11 @@ class _LampTable:
             return Lamps((), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int32), tuple(self.profiles),
                          np.zeros(0), np.zeros(0))
         a = np.concatenate(self.values)
-        return Lamps(tuple(self.ids), a[:, :3].copy(), a[:, 3].copy(), np.concatenate(self.profile_rows),
-                     tuple(self.profiles), a[:, 4].copy(), a[:, 5].copy(), tuple(self.spectra))
+        cols = [a[:, :3].copy(), a[:, 3].copy(), np.concatenate(self.profile_rows), a[:, 4].copy(), a[:, 5].copy()]
+        for c in cols:
+            c.flags.writeable = False
+        spectra = () if all(sp == NEUTRAL for sp in self.spectra) else tuple(self.spectra)
+        return Lamps(tuple(self.ids), cols[0], cols[1], cols[2], tuple(self.profiles), cols[3], cols[4], spectra)
 
     def _profile(self, spec: str, line: int) -> int:
         if spec not in self.profile_ids:

@@ -296,14 +296,16 @@ class LightState:
         """Derive I, L_remaining (and its facade twin), the cache's facade pages and the lamp states from
         the present keys; write what changed. Returns whether anything was written."""
         ws, m = self.ws, self.ws.manifest
-        current = set(self.keys.values())
+
+        def current(key: str, lamp_id: str) -> bool:  # the lamp's present key: asked of one lamp, not made for all
+            return self.keys.get(lamp_id) == key
         for key in self.cache.keys:  # a cached lamp whose share a killed run did not keep
-            if key in current and key not in self.record.entries:
+            if current(key, self.cache.entry(key).lamp) and key not in self.record.entries:
                 e = self.cache.entry(key)
                 image, g = self.cache.floor(key)
                 self._keep_share(key, e.lamp, Share.of(image, g, self.settings.improve_texel_m, *self.cache.facade(key),
                                                        ws.prepared.atlases), e.flux_lm, {})
-        for key in [k for k in self.record.entries if k not in current and k not in self.cache]:
+        for key in [k for k, e in self.record.entries.items() if not current(k, e.lamp) and k not in self.cache]:
             (ws.out / self.record.entries.pop(key).file).unlink(missing_ok=True)
             self._shares.pop(key)
         computed = self.computed()

@@ -36,11 +36,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
 
 from nightbake.core.lamps import Lamps
+from nightbake.errors import NightbakeError
 from nightbake.photometry import Profile
 from nightbake.store.manifest import InputRecord, sha256_file, sha256_json
 
@@ -93,27 +95,54 @@ def profile_digest(p: Profile) -> str:
     return h.hexdigest()
 
 
-def _per_lamp(lamps: Lamps, context: str, with_flux: bool) -> dict[str, str]:
-    prof = [profile_digest(p) for p in lamps.profiles]
+class LampDigests(Mapping[str, str]):
+    """Lamp id → its key of KEY_CHARS hex digits, held as KEY_CHARS / 2 bytes a lamp in the lamps' order
+    (a dict of strings takes 110 bytes a lamp: 11 MB in a city of 100,000)."""
+
+    def __init__(self, lamps: Lamps, raw: np.ndarray):
+        self.lamps, self.raw = lamps, raw  # (n, KEY_CHARS // 2) uint8
+
+    def at(self, k: int) -> str:
+        """The key of row ``k``."""
+        return self.raw[k].tobytes().hex()
+
+    def __getitem__(self, lamp_id: str) -> str:
+        try:
+            return self.at(self.lamps.index_of(lamp_id))
+        except NightbakeError:
+            raise KeyError(lamp_id) from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.lamps.ids)
+
+    def __len__(self) -> int:
+        return len(self.lamps)
+
+    def items(self) -> Iterator[tuple[str, str]]:  # in row order, each key made as it is asked for
+        return zip(self.lamps.ids, map(self.at, range(len(self))))
+
+
+def _per_lamp(lamps: Lamps, context: str, with_flux: bool) -> LampDigests:
+    prof = [profile_digest(p).encode() for p in lamps.profiles]
     cols = [lamps.position, lamps.azimuth_deg[:, None], lamps.tilt_deg[:, None]]
     if with_flux:
         cols.append(lamps.flux[:, None])
     rows = np.ascontiguousarray(np.concatenate(cols, axis=1), np.float64) if len(lamps) else np.zeros((0, 5))
-    out = {}
+    out = np.empty((len(lamps), KEY_CHARS // 2), np.uint8)
     for i, lamp_id in enumerate(lamps.ids):
         h = hashlib.sha256(context.encode())
-        h.update(lamp_id.encode("utf-8") + b"\0" + prof[lamps.profile_index[i]].encode() + rows[i].tobytes())
-        out[lamp_id] = h.hexdigest()[:KEY_CHARS]
-    return out
+        h.update(lamp_id.encode("utf-8") + b"\0" + prof[lamps.profile_index[i]] + rows[i].tobytes())
+        out[i] = np.frombuffer(h.digest(), np.uint8, KEY_CHARS // 2)
+    return LampDigests(lamps, out)
 
 
-def lamp_keys(lamps: Lamps, trace_context: str) -> dict[str, str]:
+def lamp_keys(lamps: Lamps, trace_context: str) -> LampDigests:
     """Per lamp, the key of its photon maps: ``trace_context`` (see :func:`trace_context`) and the lamp's
     id (its random key), position, orientation and profile content — not its flux."""
     return _per_lamp(lamps, trace_context, with_flux=False)
 
 
-def aerial_signatures(lamps: Lamps) -> dict[str, str]:
+def aerial_signatures(lamps: Lamps) -> LampDigests:
     """Per lamp, everything its aerial pattern depends on: position, flux, orientation, profile content."""
     return _per_lamp(lamps, "aerial", with_flux=True)
 

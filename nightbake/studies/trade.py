@@ -111,7 +111,7 @@ def reference_lamps(scene: Scene, ws: pipeline.Workspace, n: int) -> list[str]:
 
 
 def street_window(ws: pipeline.Workspace, ids: list[str], margin: float) -> tuple[float, ...]:
-    p = ws.lamps.position[[ws.lamps.index_of(i) for i in ids], :2] + ws.scene.origin
+    p = ws.lamps.position[ws.lamps.rows_of(ids), :2] + ws.scene.origin
     return (float(p[:, 0].min() - margin), float(p[:, 1].min() - margin), float(p[:, 0].max() + margin),
             float(p[:, 1].max() + margin))
 

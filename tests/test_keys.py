@@ -1,0 +1,29 @@
+"""Per-lamp keys: each a digest of exactly what the lamp's products depend on, held compactly."""
+
+import hashlib
+
+import numpy as np
+
+from nightbake.core.lamps import load_lamps
+from nightbake.store import keys as K
+
+
+def test_a_lamps_keys_are_the_digest_of_its_id_profile_and_placement_in_lamp_order(tmp_path):
+    (tmp_path / "l.csv").write_text("id,x,y,z,flux_lm,profile,azimuth_deg,tilt_deg\n"
+                                    "B,1,2,8,1000,cosine:2,90,5\nA,3,4,6,500,isotropic,0,0\n")
+    lamps = load_lamps(tmp_path / "l.csv", np.zeros(2), "isotropic")
+    keys, sigs = K.lamp_keys(lamps, "context"), K.aerial_signatures(lamps)
+
+    def reference(k: int, context: str, flux: bool) -> str:  # the key spelt out, one lamp at a time
+        row = [*lamps.position[k], lamps.azimuth_deg[k], lamps.tilt_deg[k]] + ([lamps.flux[k]] if flux else [])
+        prof = K.profile_digest(lamps.profiles[lamps.profile_index[k]])
+        h = hashlib.sha256(context.encode() + lamps.ids[k].encode() + b"\0" + prof.encode()
+                           + np.array(row, np.float64).tobytes())
+        return h.hexdigest()[:K.KEY_CHARS]
+    assert dict(keys.items()) == {"B": reference(0, "context", False), "A": reference(1, "context", False)}
+    assert list(keys) == ["B", "A"] and len(keys) == 2 and keys["A"] == keys.at(1) == reference(1, "context", False)
+    assert [sigs.at(k) for k in range(2)] == [reference(k, "aerial", True) for k in range(2)]
+    assert keys.get("C") is None and "C" not in keys and "A" in keys
+    brighter = lamps.subset([0, 1])
+    brighter.flux[1] *= 2  # flux moves the aerial signature, not the photon maps' key
+    assert K.lamp_keys(brighter, "context")["A"] == keys["A"] and K.aerial_signatures(brighter).at(1) != sigs.at(1)
