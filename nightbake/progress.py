@@ -15,15 +15,20 @@ from rich.text import Text
 from nightbake.errors import NightbakeWarning
 
 
-@contextlib.contextmanager
-def warnings_said(console: Console) -> Iterator[None]:
-    """Within it, a NightbakeWarning prints on ``console`` as "warning: …", without the source line (it
+def say_warnings(console: Console) -> None:
+    """From now on, a NightbakeWarning prints on ``console`` as "warning: …", without the source line (it
     concerns the result, not the code); any other warning as Python shows it."""
     show = warnings.showwarning
+    warnings.showwarning = lambda message, category, *rest: (
+        console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
+        if issubclass(category, NightbakeWarning) else show(message, category, *rest))
+
+
+@contextlib.contextmanager
+def warnings_said(console: Console) -> Iterator[None]:
+    """Within it, warnings are said as :func:`say_warnings` says them."""
     with warnings.catch_warnings():
-        warnings.showwarning = lambda message, category, *rest: (
-            console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
-            if issubclass(category, NightbakeWarning) else show(message, category, *rest))
+        say_warnings(console)
         yield
 
 

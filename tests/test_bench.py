@@ -101,15 +101,18 @@ def _warn_and_return(x):
 
     from nightbake.errors import NightbakeWarning
 
-    warnings.warn("xatlas hung 1 time", NightbakeWarning, stacklevel=1)
+    warnings.warn(f"xatlas hung {x} times", NightbakeWarning, stacklevel=1)
     return x + 1
 
 
 def test_a_benchmark_process_says_its_warnings_as_the_command_line_does(capfd):
-    """A stage run in a fresh process prints "warning: …", not Python's file, line and source."""
-    from nightbake.studies.bench import in_fresh_process
+    """A stage run in a fresh process, or a task in a pool of them, prints "warning: …", not Python's
+    file, line and source."""
+    from nightbake.studies.bench import fresh_processes, in_fresh_process
 
     assert in_fresh_process(_warn_and_return, 1) == 2
+    with fresh_processes(2) as pool:
+        assert list(pool.map(_warn_and_return, [3, 4, 5])) == [4, 5, 6]
     err = capfd.readouterr().err
-    assert "warning: xatlas hung 1 time" in err
+    assert all(f"warning: xatlas hung {x} times" in err for x in (1, 3, 4, 5))
     assert "NightbakeWarning" not in err and "warnings.warn" not in err

@@ -507,22 +507,26 @@ def bench_compose(say: Callable[[str], None] = print, quick: bool = False) -> li
 
 # ----------------------------------------------------------------------------- cost growth
 
-def in_fresh_process(fn: Callable, *args):
-    """``fn(*args)`` in a fresh (spawned, not daemonic: it may start processes of its own) process, so
-    that its peak memory is its own."""
+def fresh_processes(n: int = 1):
+    """A pool of ``n`` fresh (spawned, not daemonic: they may start processes of their own) processes,
+    each saying its warnings as the command line does."""
     import concurrent.futures
     import multiprocessing
 
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(_warnings_said, fn, *args).result()
+    return concurrent.futures.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_say_warnings)
 
 
-def _warnings_said(fn: Callable, *args):
-    """``fn(*args)``, its warnings said as the command line says them."""
-    from nightbake.progress import Reporter, warnings_said
+def _say_warnings() -> None:
+    from nightbake.progress import Reporter, say_warnings
 
-    with warnings_said(Reporter().console):
-        return fn(*args)
+    say_warnings(Reporter().console)
+
+
+def in_fresh_process(fn: Callable, *args):
+    """``fn(*args)`` in a fresh process (:func:`fresh_processes`), so that its peak memory is its own."""
+    with fresh_processes() as pool:
+        return pool.submit(fn, *args).result()
 
 
 def _growth_point(task: str, arg) -> tuple[float, float]:
@@ -818,11 +822,9 @@ def _worker_pass(scene: str, out: str, lamps: list[str], tag: str, start) -> flo
 def work_scaling(scene: str, out: str, lamps: list[str]) -> tuple[float, float]:
     """The tracing work's own speed-up, without Dask or a client: (seconds for one process to do a
     worker's work for ``lamps``, seconds for two processes doing alternate halves at once)."""
-    import concurrent.futures
     import multiprocessing
 
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Manager() as manager, concurrent.futures.ProcessPoolExecutor(2, mp_context=ctx) as pool:
+    with multiprocessing.get_context("spawn").Manager() as manager, fresh_processes(2) as pool:
         one = pool.submit(_worker_pass, scene, out, lamps, "one", manager.Barrier(1)).result()
         both = manager.Barrier(2)
         halves = [pool.submit(_worker_pass, scene, out, lamps[k::2], f"half{k}", both) for k in (0, 1)]
@@ -852,11 +854,8 @@ def machine_scaling(runs: int = CLUSTER_RUNS, work: dict[str, int] = PROBE_WORK)
     """This machine's own speed-up of 2 processes over 1, per probe: (median seconds of one run alone,
     median of two at once, one in each process), ``runs`` times each — the ceiling of any 2-worker
     speed-up measured in the same hour is 2 × the first over the second."""
-    import concurrent.futures
-    import multiprocessing
-
     out = {}
-    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with fresh_processes(2) as pool:
         list(pool.map(_probe, ["cpu", "cpu"], [1, 1]))  # both processes started
         for kind, n in work.items():
             one, two = [], []
