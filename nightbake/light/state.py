@@ -66,7 +66,9 @@ class LightState:
 
     def computed(self) -> dict[str, str]:
         """Lamp id → key of the lamps whose share holds, in lamp order."""
-        return {i: k for i, k in self.keys.items() if k in self.record.entries}
+        lamps, keys = self.ws.lamps, self.keys
+        held = [(lamps.index_of(e.lamp), e.lamp, k) for k, e in self.record.entries.items() if keys.get(e.lamp) == k]
+        return {i: k for _, i, k in sorted(held)}
 
     def cached_lamps(self) -> list[str]:
         """The computed lamps whose maps the cache holds, least recently used first."""

@@ -118,9 +118,6 @@ class LampDigests(Mapping[str, str]):
     def __len__(self) -> int:
         return len(self.lamps)
 
-    def items(self) -> Iterator[tuple[str, str]]:  # in row order, each key made as it is asked for
-        return zip(self.lamps.ids, map(self.at, range(len(self))))
-
 
 def _per_lamp(lamps: Lamps, context: str, with_flux: bool) -> LampDigests:
     prof = [profile_digest(p).encode() for p in lamps.profiles]
