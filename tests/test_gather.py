@@ -315,6 +315,25 @@ def test_stored_mask_tiles_are_made_once_and_read_back_as_made(tmp_path, monkeyp
         assert np.load(f)["mask"].shape == (masks.TILE + 2 * masks.R,) * 2
 
 
+def test_the_mask_cache_holds_no_more_bytes_than_its_capacity_of_tiles(tmp_path):
+    """Tiles are made 64 at a time; an evicted tile's bytes go, not kept by the batch it was made in."""
+    from nightbake.device.floor import FloorMasks
+
+    ws = workspace(tmp_path, [LAMP], boxes=[(4.0, -6.0, 12.0, 6.0, 5.0)], names=["b/0"])
+    p = ws.scene.photons
+    small = FloorMasks(ws.prepared.near, p.floor_texel_m, p.splat_radius_m, capacity=4)
+    whole = FloorMasks(ws.prepared.near, p.floor_texel_m, p.splat_radius_m)
+    small.prefetch(np.array([[-512, -512]]), 1024)  # up to capacity // 2 tiles in one batch
+    for y in range(-512, 512, 256):  # 16 tiles through a cache of 4, with their normalisers
+        mask, norm = small.slot(-512, y, 1024, height=256)
+        want = whole.slot(-512, y, 1024, height=256)
+        np.testing.assert_array_equal(mask, want[0])
+        np.testing.assert_array_equal(norm, want[1])
+    for cache in (small.tiles, small.norms):
+        held = {id(a if a.base is None else a.base): (a if a.base is None else a.base).nbytes for a in cache.values()}
+        assert len(cache) == 4 and sum(held.values()) == sum(a.nbytes for a in cache.values())
+
+
 def test_the_triangle_grid_finds_every_triangle_a_scan_of_their_boxes_finds():
     """Triangles spanning several cells, negative coordinates, points far outside, radii below and above
     the cell: the grid gives exactly the boxes within reach (in double) that reach below z."""

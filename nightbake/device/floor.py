@@ -88,7 +88,7 @@ class FloorMasks:
             part = keys[a:a + 64]
             m = self._masks(np.array([(i * T - R, j * T - R) for i, j in part]), T + 2 * R, self.texel)
             for k, key in enumerate(part):
-                self.tiles[key] = m[k]
+                self.tiles[key] = m[k].copy()  # not a view: an evicted tile frees its bytes, not held by its batch
                 if self.store is not None:
                     self._write(key, m[k])
 
@@ -124,7 +124,7 @@ class FloorMasks:
                   np.float32(self.kr2), rt.to_device(np.stack([self.tiles[k] for k in keys])), norm)
         nm = rt.from_device(norm, (n, T, T), np.float32)
         for k, key in enumerate(keys):
-            self.norms[key] = nm[k]
+            self.norms[key] = nm[k].copy()
 
     def _keys(self, ix: int, iy: int, w: int, h: int) -> tuple[range, range]:
         T = self.TILE
