@@ -76,6 +76,7 @@ class Lamps:
         return h[order], order
 
     def index_of(self, lamp_id: str) -> int:
+        """The row of lamp ``lamp_id``; an error naming it where there is none."""
         h, rows = self._by_hash
         key = hash(lamp_id)
         j = int(np.searchsorted(h, key))
