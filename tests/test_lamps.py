@@ -1,5 +1,6 @@
 """The lamps CSV: world → local coordinates, and clear errors for every malformed row."""
 
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -146,3 +147,21 @@ def test_rows_are_found_by_id_among_many_and_among_equal_hashes(tmp_path):
     assert hash(-1) == hash(-2)
     twins = replace(lamps.subset([0, 1, 2]), ids=(-1, -2, 5))
     assert [twins.index_of(i) for i in (-2, -1, 5)] == [1, 0, 2] and twins.rows_of([-2, 5, -1]).tolist() == [1, 2, 0]
+
+
+def test_lamps_sent_to_another_process_find_their_rows_by_its_own_hashes(tmp_path):
+    """Each process hashes strings with its own seed: a pickled Lamps must not carry this one's index."""
+    import pickle
+    import subprocess
+    import sys
+
+    (tmp_path / "l.csv").write_text("id,x,y,z,flux_lm\n" + "".join(f"L{k},{k},0,8,1000\n" for k in range(50)))
+    lamps = load_lamps(tmp_path / "l.csv", np.zeros(2), "isotropic")
+    assert lamps.index_of("L37") == 37  # the index is made here, with this process's hashes
+    (tmp_path / "lamps.pkl").write_bytes(pickle.dumps(lamps))
+    code = ("import pickle, sys; lamps = pickle.load(open(sys.argv[1], 'rb')); "
+            "print(lamps.index_of('L37'), lamps.rows_of(['L3', 'L49']).tolist())")
+    for seed in ("1", "2"):
+        got = subprocess.run([sys.executable, "-c", code, str(tmp_path / "lamps.pkl")], capture_output=True,
+                             text=True, env={**os.environ, "PYTHONHASHSEED": seed}, check=True).stdout
+        assert got.split("\n")[0] == "37 [3, 49]"

@@ -75,6 +75,10 @@ class Lamps:
         order = np.argsort(h, kind="stable")
         return h[order], order
 
+    def __getstate__(self) -> dict:
+        # the id index is of this process's string hashes (PYTHONHASHSEED): another process makes its own
+        return {k: v for k, v in self.__dict__.items() if k != "_by_hash"}
+
     def index_of(self, lamp_id: str) -> int:
         """The row of lamp ``lamp_id``; an error naming it where there is none."""
         h, rows = self._by_hash
