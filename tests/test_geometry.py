@@ -276,7 +276,7 @@ def test_a_binary_ply_is_read_as_trimesh_reads_it_its_faces_left_in_the_file(tmp
 
     path = write_boxes(tmp_path / "city.ply", spread_city())
     fast = g.read_mesh(path)
-    assert isinstance(fast.faces[0].base, np.memmap) or isinstance(fast.faces[0], np.memmap)
+    assert _buffer(fast.faces[0]) is _buffer(fast.verts[0]) is fast.maps[0]  # views of the file's map
     monkeypatch.setattr(g, "_read_binary_ply", lambda p: None)
     slow = g.read_mesh(path)
     assert fast.names == slow.names and fast.glass == slow.glass
@@ -287,6 +287,47 @@ def test_a_binary_ply_is_read_as_trimesh_reads_it_its_faces_left_in_the_file(tmp
     b = load_buildings(path, np.zeros(2), 50.0)
     for name in ("triangles", "normals", "material", "block", "side"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def _buffer(a: np.ndarray):
+    """The object holding an array's memory, under its views."""
+    while True:
+        if isinstance(a, memoryview):
+            a = a.obj
+        elif isinstance(a, np.ndarray) or type(a).__name__ == "DummyArray":  # DummyArray: numpy's as_strided
+            a = a.base
+        else:
+            return a
+
+
+def _resident_kb(path) -> int | None:
+    """kB of this process's maps of ``path`` resident now (Linux's smaps), None where there is no smaps."""
+    try:
+        lines = open("/proc/self/smaps").read().splitlines()
+    except OSError:
+        return None
+    kb, mine = 0, False
+    for ln in lines:
+        if not ln.split(":")[0].isalpha() or len(ln.split()) >= 5 and "-" in ln.split()[0]:  # a map's header
+            mine = ln.rstrip().endswith(str(path))
+        elif mine and ln.startswith("Rss:"):
+            kb += int(ln.split()[1])
+    return kb
+
+
+def test_a_binary_ply_s_pages_read_leave_the_process_when_dropped_its_arrays_unchanged(tmp_path):
+    from nightbake.core import geometry as g
+
+    path = write_boxes(tmp_path / "city.ply", spread_city())
+    m = g.read_mesh(path)
+    faces, verts = np.array(m.faces[0]), np.array(m.verts[0])  # reading every page
+    if _resident_kb(path) is None:
+        pytest.skip("no /proc/self/smaps here")
+    assert _resident_kb(path) > 0
+    m.drop_pages()
+    assert _resident_kb(path) == 0
+    assert np.array_equal(m.faces[0], faces) and np.array_equal(m.verts[0], verts)  # read again from the file
+    assert _resident_kb(path) > 0
 
 
 def test_a_ply_of_polygons_or_text_is_left_to_trimesh(tmp_path):

@@ -9,8 +9,9 @@ the block's footprint). Roofs go with the exterior facades; undersides
 from __future__ import annotations
 
 import gc
+import mmap
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +133,8 @@ def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
     (a city has tens of thousands of blocks)."""
     labels = np.asarray(labels)
     order = np.argsort(labels, kind="stable")
+    if len(order) < 2**31:  # views of it outlive the call: a city's faces' in 4 bytes each, not 8
+        order = order.astype(np.int32)
     cuts = np.searchsorted(labels[order], np.arange(n + 1))
     return [order[cuts[k]:cuts[k + 1]] for k in range(n)]
 
@@ -205,6 +208,15 @@ class MeshParts:
     faces: list[np.ndarray]  # per part (m, 3) int64 into its verts
     names: list[str]         # each part's node name
     glass: list[bool]        # whether each part is glass
+    maps: list[mmap.mmap] = field(default_factory=list)  # the file maps the arrays view, if any
+
+    def drop_pages(self) -> None:
+        """Let the pages of the mapped file read so far go from this process (they stay in the system's
+        cache, read again if touched): else a pass over a city's mesh keeps all of it resident (21 MB of
+        100,000 lamps' city) through preprocess."""
+        for m in self.maps:
+            if hasattr(m, "madvise") and hasattr(mmap, "MADV_DONTNEED"):  # Linux; elsewhere the system's policy
+                m.madvise(mmap.MADV_DONTNEED)
 
     def triangles(self, part: int, faces: np.ndarray | None = None) -> np.ndarray:
         """(m, 3, 3) float64 world corners of a part's faces (all, or the indices ``faces``)."""
@@ -313,13 +325,16 @@ def _read_binary_ply(path: Path) -> MeshParts | None:
     fdt = np.dtype([("n", "<" + flist[0]), ("v", "<" + flist[1], (3,))])
     if path.stat().st_size < start + nv * vdt.itemsize + nf * fdt.itemsize or nv == 0 or nf == 0:
         return None
-    vm = np.memmap(path, vdt, "r", start, (nv,))
-    fm = np.memmap(path, fdt, "r", start + nv * vdt.itemsize, (nf,))
+    with open(path, "rb") as fh:
+        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    vm = np.frombuffer(mm, vdt, nv, start)
+    fm = np.frombuffer(mm, fdt, nf, start + nv * vdt.itemsize)
     if any((fm["n"][s:s + FACES_AT_ONCE] != 3).any() for s in range(0, nf, FACES_AT_ONCE)):
         return None  # polygons: trimesh triangulates them
     v = structured_to_unstructured(vm[["x", "y", "z"]], copy=False)  # a view where they share a type
-    parts = MeshParts([], [], [], [])
+    parts = MeshParts([], [], [], [], [mm])
     _add_part(parts, path.name, f"{path.name} {path.name}", v, fm["v"], path)
+    parts.drop_pages()
     return parts
 
 
@@ -386,10 +401,12 @@ def load_building_tiles(path: Path, origin: np.ndarray, tile_m: float = np.inf,
     m = read_mesh(path)
     blocks = dropped = 0
     tiles = tile_pieces(m, tile_m)
+    m.drop_pages()
     if count is not None:
         count(len(tiles))
     for pieces in tiles:
         b = _tile_buildings(m, pieces, origin, blocks)
+        m.drop_pages()
         blocks, dropped = blocks + len(b.block_names), dropped + b.dropped
         yield b
     if blocks == 0:

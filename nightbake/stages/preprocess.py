@@ -222,6 +222,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
                        "dropped", "tiles", "tiles_done"), 0)
 
     def done() -> None:
+        budget.release_freed_memory()  # a tile's arrays, freed among what the next tiles keep
         n["tiles_done"] += 1
         if progress is not None:
             progress(n["tiles_done"], n["tiles"])
@@ -295,6 +296,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
     finally:
         cols.discard()
         texels.discard()
+        budget.release_freed_memory()  # the mesh as read and its tiles' pieces, before the lamp grid
     return dict(triangles=n["triangles"], blocks=n["blocks"], atlases=n["atlases"], atlas_texels=n["texels"],
                 bvh_nodes=len(roots) and n["nodes"] + 2 * len(roots) - 1, dropped=n["dropped"])
 
