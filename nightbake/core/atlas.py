@@ -200,8 +200,12 @@ class AtlasSet:
         owner, chart = ([self.texels.range(k, int(self.offset[atl[r0]]), int(self.offset[atl[r1 - 1] + 1]))
                          for r0, r1 in zip(runs, stops)] for k in TEXEL_ARRAYS)
         owner = np.concatenate(owner + [np.zeros(0, np.int32)])
-        chart = np.concatenate(chart + [np.zeros(0, np.int32)]).astype(np.int64)
-        shift = np.repeat(c_start[atl] - base[:-1], sizes)  # global chart → local, texel by texel
+        chart = np.concatenate(chart + [np.zeros(0, np.int32)]).astype(np.int32, copy=False)
+        # global chart → local, texel by texel, in the files' 4 bytes: a page has 10⁶ texels
+        shift = np.repeat((c_start[atl] - base[:-1]).astype(np.int32), sizes)
+        local_owner = np.searchsorted(tri, owner).astype(np.int32)
+        local_owner[owner < 0] = -1
+        del owner
         rect = self.chart_rect[charts].copy()
         rect[:, 0] = local_atlas[rect[:, 0]]
         tc = self.tri_chart[tri].astype(np.int64)
@@ -211,8 +215,7 @@ class AtlasSet:
                          local_atlas[self.tri_atlas[tri]].astype(np.int32), self.tri_uv[tri],
                          np.where(tc >= 0, tc - tc_shift, -1).astype(np.int32), self.tri_texel_area[tri], rect,
                          self.chart_box[charts],
-                         TexelArrays({"owner": np.where(owner >= 0, np.searchsorted(tri, owner), -1).astype(np.int32),
-                                      "chart": np.where(chart >= 0, chart - shift, -1).astype(np.int32)}))
+                         TexelArrays({"owner": local_owner, "chart": np.where(chart >= 0, chart - shift, np.int32(-1))}))
         return AtlasSelection(atl, tri, charts, self.offset[atl].astype(np.int64), local)
 
     @cached_property
