@@ -5,6 +5,7 @@ import os
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from test_staleness import make_scene, nightbake, products
@@ -33,6 +34,24 @@ def in_process(scene, tmp_path_factory):
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_local_cluster_gives_the_in_process_maps_bit_for_bit(scene, in_process, tmp_path, workers):
     assert traced(scene, tmp_path / "out", "--workers", str(workers)) == in_process
+
+
+def test_batches_are_patches_of_neighbours_within_windows_of_the_order_asked_each_lamp_in_one():
+    from nightbake.light.cluster import batches
+
+    grid = np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2) * 40.0
+    xy = grid[np.random.default_rng(3).permutation(len(grid))]  # lamps asked in no order of place
+    got = batches(xy, workers=2, per_batch=8)
+    assert sorted(k for b in got for k in b) == list(range(len(xy)))
+    assert all(b == sorted(b) and 0 < len(b) <= 8 for b in got)
+    window = 4 * 2 * 8  # a few batches a worker
+    assert all(len({k // window for k in b}) == 1 for b in got)
+    assert [min(b) // window for b in got] == sorted(min(b) // window for b in got)
+
+    def box(b: list[int]) -> float:  # m² of a batch's patch
+        return float(np.prod(np.ptp(xy[b], axis=0) + 40.0))
+    runs = [list(range(k, k + 8)) for k in range(0, len(xy), 8)]  # batches in the order asked
+    assert np.mean([box(b) for b in got]) < 0.4 * np.mean([box(b) for b in runs])  # 0.28 here, 1 for runs
 
 
 class DieOnce(distributed.WorkerPlugin):

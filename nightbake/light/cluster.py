@@ -12,7 +12,8 @@ it is given with the in-process tracer. A lamp's result depends on that lamp alo
 numbers are keyed by its id, its gather by its own texels — so the client keeps each lamp's share as
 its batch completes and I is the ordered sum of the shares (:class:`LightState`): the maps are
 bit-identical for any number of workers and any completion order. Dask runs a dead worker's
-batches again; an interrupted client keeps what completed and resumes from it.
+batches again; an interrupted client keeps what completed and resumes from it. A batch is a patch of
+the city (:func:`batches`), so that the floor masks and triangles one worker makes serve its batch.
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ import math
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from nightbake.core import budget
+from nightbake.core.atlas import morton_order
 from nightbake.errors import NightbakeError
 
 _WORKSPACES: dict = {}  # on a worker: (scene, overrides, out) → its Workspace
@@ -65,18 +69,32 @@ class Cluster:
         from distributed import as_completed
 
         keys = ws.light.keys
-        n = max(1, min(per_batch, math.ceil(len(lamp_ids) / (4 * self.workers))))  # a few batches a worker
-        batches = [list(range(k, min(k + n, len(lamp_ids)))) for k in range(0, len(lamp_ids), n)]
         overrides = ws.scene.overrides
         futures = {self.client.submit(trace_batch, str(ws.scene.path), overrides, str(ws.out.resolve()),
                                       {lamp_ids[k]: keys[lamp_ids[k]] for k in b}, ws.kernel_device, pure=False): b
-                   for b in batches}
+                   for b in batches(ws.lamps.position[ws.lamps.rows_of(lamp_ids), :2], self.workers, per_batch)}
         try:
             for future in as_completed(futures):
                 for k, (result, share) in zip(futures[future], future.result()):
                     yield k, result, share
         finally:
             self.client.cancel(list(futures))
+
+
+def batches(xy: np.ndarray, workers: int, per_batch: int) -> list[list[int]]:
+    """The positions 0 … k-1 of k lamps at ``xy`` (k, 2) in batches of at most ``per_batch``, a few a
+    worker, each a run of neighbours along a Morton curve (ascending within it): batches of lamps in the
+    order asked (nearest a place first) would give every worker lamps all over, and every worker would
+    make the floor masks and find the triangles of all of them. The curve runs within windows of a few
+    batches a worker, in the order asked, since a lamp completed waits for those asked before it (the
+    cache takes them in order)."""
+    n = max(1, min(per_batch, math.ceil(len(xy) / (4 * workers))))
+    window = 4 * workers * n
+    out = []
+    for w0 in range(0, len(xy), window):
+        order = w0 + morton_order(xy[w0:w0 + window])
+        out += [sorted(order[k:k + n].tolist()) for k in range(0, len(order), n)]
+    return out
 
 
 @contextlib.contextmanager

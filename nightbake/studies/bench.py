@@ -803,14 +803,18 @@ def _cluster_trace_seconds(scene: str, out: str, lamps: list[str], workers: int,
         return time.perf_counter() - t0
 
 
-def _worker_pass(scene: str, out: str, lamps: list[str], tag: str, start) -> float:
-    """In a one-core process: what a worker does for ``lamps`` (trace, write each share and facade map),
-    timed from when every process of the run has warmed its tracer (``start``: a barrier)."""
-    from nightbake.light.cluster import cores_env
+def _worker_pass(scene: str, out: str, lamps: list[str], tag: str, start, part: tuple[int, int] = (0, 1)) -> float:
+    """In a one-core process: what worker k of n (``part``) does for ``lamps`` on a cluster, taking every
+    n-th of its batches (trace, write each share and facade map), timed from when every process of the
+    run has warmed its tracer (``start``: a barrier)."""
+    from nightbake.light.cluster import batches, cores_env
 
     os.environ.update(cores_env(1))  # before the context is made
     ws = _fresh_workspace(scene, out, f"out-work-{tag}")
     light = ws.light
+    k, n = part
+    mine = batches(ws.lamps.position[ws.lamps.rows_of(lamps), :2], n, light.settings.lamps_per_group(ws.has_glass))
+    lamps = [lamps[i] for b in mine[k::n] for i in b]
     list(light.tracer.trace(ws.lamps.select(lamps[:1])))
     start.wait()
     t0 = time.perf_counter()
@@ -821,13 +825,14 @@ def _worker_pass(scene: str, out: str, lamps: list[str], tag: str, start) -> flo
 
 def work_scaling(scene: str, out: str, lamps: list[str]) -> tuple[float, float]:
     """The tracing work's own speed-up, without Dask or a client: (seconds for one process to do a
-    worker's work for ``lamps``, seconds for two processes doing alternate halves at once)."""
+    worker's work for ``lamps``, seconds for two processes at once, each taking alternate batches of
+    two workers' as a cluster makes them)."""
     import multiprocessing
 
     with multiprocessing.get_context("spawn").Manager() as manager, fresh_processes(2) as pool:
         one = pool.submit(_worker_pass, scene, out, lamps, "one", manager.Barrier(1)).result()
         both = manager.Barrier(2)
-        halves = [pool.submit(_worker_pass, scene, out, lamps[k::2], f"half{k}", both) for k in (0, 1)]
+        halves = [pool.submit(_worker_pass, scene, out, lamps, f"half{k}", both, (k, 2)) for k in (0, 1)]
         return one, max(f.result() for f in halves)
 
 
@@ -930,7 +935,7 @@ def bench_city(say: Callable[[str], None] = print, quick: bool = False, lamps: l
         work = [work_scaling(r["scene"], r["out"], r["cluster_sample"]) for _ in range(CLUSTER_RUNS)]
         alone, both = (float(np.median(v)) for v in zip(*work))
         say(f"the workers' own work for those lamps (trace, write each share), without Dask or a client, medians of "
-            f"{CLUSTER_RUNS} runs: {alone:.2f} s in one process, {both:.2f} s in two at once (alternate halves): "
+            f"{CLUSTER_RUNS} runs: {alone:.2f} s in one process, {both:.2f} s in two at once (alternate batches): "
             f"{alone / both:.2f}×")
         machine = machine_scaling(CLUSTER_RUNS, {k: max(1, n // 10) for k, n in PROBE_WORK.items()} if quick
                                   else PROBE_WORK)
