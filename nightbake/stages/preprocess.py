@@ -222,7 +222,6 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
                        "dropped", "tiles", "tiles_done"), 0)
 
     def done() -> None:
-        budget.release_freed_memory()  # a tile's arrays, freed among what the next tiles keep
         n["tiles_done"] += 1
         if progress is not None:
             progress(n["tiles_done"], n["tiles"])
