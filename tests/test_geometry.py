@@ -1,5 +1,7 @@
 """Buildings: blocks from names or touching footprints, courtyard facades, degenerate triangles."""
 
+import re
+
 import numpy as np
 import pytest
 import trimesh
@@ -308,7 +310,7 @@ def _resident_kb(path) -> int | None:
         return None
     kb, mine = 0, False
     for ln in lines:
-        if not ln.split(":")[0].isalpha() or len(ln.split()) >= 5 and "-" in ln.split()[0]:  # a map's header
+        if re.match(r"[0-9a-f]+-[0-9a-f]+ ", ln):  # a map's header: its address range … its file
             mine = ln.rstrip().endswith(str(path))
         elif mine and ln.startswith("Rss:"):
             kb += int(ln.split()[1])
