@@ -102,8 +102,7 @@ def lookup_error(ws: Workspace) -> dict:
 
 def run_trace(ws: Workspace, lamp_ids: list[str]) -> dict:
     """Trace (or find in the cache) the given lamps; the trace stage of `nightbake trace`."""
-    known = set(ws.lamps.ids)
-    unknown = [i for i in lamp_ids if i not in known]
+    unknown = [i for i in lamp_ids if i not in ws.lamps.ids]
     if unknown:
         raise NightbakeError(f"no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     t0 = time.perf_counter()
@@ -236,8 +235,7 @@ def run_measure(ws: Workspace, window: tuple[float, float, float, float], texel:
     grid = window_grid(window, texel, ws.scene.origin)
     if lamp_ids is None:
         lamp_ids = lamps_reaching(ws, grid)
-    known = set(ws.lamps.ids)
-    unknown = [i for i in lamp_ids if i not in known]
+    unknown = [i for i in lamp_ids if i not in ws.lamps.ids]
     if unknown:
         raise NightbakeError(f"--lamps: no lamp with id {unknown[0]!r}", ws.scene.lamps.file)
     if source == "aerial":

@@ -1,7 +1,6 @@
 """The lamps CSV: world → local coordinates, and clear errors for every malformed row."""
 
 import os
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -122,11 +121,12 @@ def test_the_same_file_is_parsed_once_until_it_or_a_photometric_file_it_names_ch
     ies = tmp_path / "street.ies"
     ies.write_text(street_luminaire_ies("street", 10000.0, 0.8))
     text = "id,x,y,z,flux_lm,profile\nA,10,20,8,,street.ies\nB,0,0,6,3000,cosine:2\n"
-    a = load(tmp_path, text, origin=(10.0, 0.0))
-    b = load(tmp_path, text)  # as a command reads it a second time, with another origin
+    a = load(tmp_path, text)  # as a command reads it: in world coordinates (finding the origin), then
+    b = load(tmp_path, text, origin=(10.0, 0.0))  # about the scene's origin
     assert len(parses) == 1 and a.profiles is b.profiles
-    assert a.position[0].tolist() == [0.0, 20.0, 8.0] and b.position[0].tolist() == [10.0, 20.0, 8.0]
+    assert a.position[0].tolist() == [10.0, 20.0, 8.0] and b.position[0].tolist() == [0.0, 20.0, 8.0]
     assert a.flux[0] == b.flux[0] == pytest.approx(10000.0, rel=1e-6)
+    assert load(tmp_path, text, origin=(10.0, 0.0)) is b and not b.position.flags.writeable  # one copy held
     ies.write_text(street_luminaire_ies("street", 12000.0, 0.8))  # the photometric file changed
     assert load(tmp_path, text).flux[0] == pytest.approx(12000.0, rel=1e-6) and len(parses) == 2
     assert load(tmp_path, text.replace("3000", "4000")).flux[1] == 4000.0 and len(parses) == 3
@@ -143,10 +143,6 @@ def test_rows_are_found_by_id_among_many_and_among_equal_hashes(tmp_path):
     for missing in (lambda: lamps.index_of("lamp-x"), lambda: lamps.rows_of(["lamp-1", "lamp-x"])):
         with pytest.raises(NightbakeError, match="no lamp with id 'lamp-x'"):
             missing()
-    # CPython hashes -1 and -2 alike: the search walks past an id of the same hash to the one asked for
-    assert hash(-1) == hash(-2)
-    twins = replace(lamps.subset([0, 1, 2]), ids=(-1, -2, 5))
-    assert [twins.index_of(i) for i in (-2, -1, 5)] == [1, 0, 2] and twins.rows_of([-2, 5, -1]).tolist() == [1, 2, 0]
 
 
 def test_lamps_sent_to_another_process_find_their_rows_by_its_own_hashes(tmp_path):

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.lib.recfunctions import structured_to_unstructured
 
 from nightbake.core.budget import MAX_COORD_M
+from nightbake.core.packed import Packed, Strings
 from nightbake.device.contract import MAT_GLASS as GLASS, MAT_ROOF as ROOF, MAT_UNDERSIDE as UNDERSIDE
 from nightbake.device.contract import MAT_WALL as WALL
 from nightbake.errors import NightbakeError
@@ -28,37 +29,26 @@ EXTERIOR, INTERIOR = 0, 1
 MAX_HEIGHT_M = 1e5
 
 
-class Footprints(Sequence):
+class Footprints(Packed):
     """The blocks' footprints as WKB, each made a shapely geometry when read: a city's are 300,000 Python
     objects, and no stage but preprocess looks at more than a few."""
 
-    def __init__(self, wkb: np.ndarray, offset: np.ndarray):
-        self.wkb, self.offset = wkb, np.asarray(offset, np.int64)  # (bytes,) uint8, (B + 1,)
+    @property
+    def wkb(self) -> np.ndarray:
+        return self.data
+
+    def _decode(self, raw: bytes):
+        import shapely
+
+        return shapely.from_wkb(raw)
 
     @classmethod
     def of(cls, *groups: Sequence) -> Footprints:
         """The footprints of the groups (shapely geometries, or Footprints) one after the other."""
         import shapely
 
-        wkb, offset = [], [np.zeros(1, np.int64)]
-        for g in groups:
-            if not isinstance(g, Footprints):
-                g = [shapely.to_wkb(f) for f in g]
-                g = Footprints(np.frombuffer(b"".join(g), np.uint8).copy(), np.cumsum([0] + [len(x) for x in g]))
-            wkb.append(g.wkb)
-            offset.append(g.offset[1:] + offset[-1][-1])
-        return cls(np.concatenate(wkb + [np.zeros(0, np.uint8)]), np.concatenate(offset))
-
-    def __len__(self) -> int:
-        return len(self.offset) - 1
-
-    def __getitem__(self, i: int):
-        import shapely
-
-        if not -len(self) <= i < len(self):
-            raise IndexError(i)
-        i %= len(self)
-        return shapely.from_wkb(self.wkb[self.offset[i]:self.offset[i + 1]].tobytes())
+        return cls.concat([g if isinstance(g, Footprints) else cls.of_bytes(shapely.to_wkb(f) for f in g)
+                           for g in groups])
 
 
 @dataclass(frozen=True)
@@ -70,7 +60,7 @@ class Buildings:
     material: np.ndarray   # (n,) uint8: WALL, ROOF, GLASS, UNDERSIDE
     block: np.ndarray      # (n,) int32 index into block_names
     side: np.ndarray       # (n,) uint8: EXTERIOR or INTERIOR
-    block_names: tuple[str, ...]
+    block_names: Sequence[str]  # (B,) a name per block (Strings: each made when read)
     footprints: Sequence   # per block, a shapely (Multi)Polygon in local xy (Footprints: each made when read)
     dropped: int = 0       # degenerate (zero-area) and repeated triangles removed at load
 
@@ -111,7 +101,7 @@ class Buildings:
         if len(tiles) == 1:
             return tiles.pop()
         first = np.cumsum([0] + [len(t.block_names) for t in tiles])
-        names = tuple(n for t in tiles for n in t.block_names)
+        names = Strings.concat([Strings.of(t.block_names) for t in tiles])
         prints = Footprints.of(*(t.footprints for t in tiles))
         dropped = sum(t.dropped for t in tiles)
         columns = {k: [getattr(t, k) for t in tiles] for k in ("triangles", "normals", "material", "block", "side")}
@@ -125,7 +115,7 @@ class Buildings:
     @staticmethod
     def empty() -> Buildings:
         return Buildings(np.zeros((0, 3, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8),
-                         np.zeros(0, np.int32), np.zeros(0, np.uint8), (), ())
+                         np.zeros(0, np.int32), np.zeros(0, np.uint8), Strings.of(()), ())
 
 
 def index_groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
@@ -468,7 +458,7 @@ def _tile_buildings(m: MeshParts, pieces: list, origin: np.ndarray, first_block:
     tri = tri.astype(np.float32)  # one at a time: a float64 array is freed before the next is copied
     normals = normals.astype(np.float32)
     return Buildings(tri, normals, material.astype(np.uint8),
-                     block.astype(np.int32), side, tuple(block_names), Footprints.of(footprints), dropped)
+                     block.astype(np.int32), side, Strings.of(block_names), Footprints.of(footprints), dropped)
 
 
 FOOTPRINTS_AT_ONCE = 8192  # groups per step of _footprints: a city's flat triangles as shapely objects are 100 MB

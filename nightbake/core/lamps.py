@@ -17,13 +17,13 @@ import hashlib
 import math
 import re
 from dataclasses import dataclass, replace
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from nightbake.core.budget import MAX_COORD_M, release_freed_memory
 from nightbake.core.files import read_text
+from nightbake.core.packed import Strings
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
 from nightbake.photometry.ies import tilt_factor
@@ -41,7 +41,7 @@ OPTIONAL = ("profile", "azimuth_deg", "tilt_deg", "dimming", "spectrum")
 class Lamps:
     """n lamps in the local frame (world - origin)."""
 
-    ids: tuple[str, ...]
+    ids: Strings               # (n,) unique ids (a tuple given is packed)
     position: np.ndarray       # (n, 3) float64, m
     flux: np.ndarray           # (n,) float64, lm (dimming applied)
     profile_index: np.ndarray  # (n,) int32 into ``profiles``
@@ -49,6 +49,9 @@ class Lamps:
     azimuth_deg: np.ndarray    # (n,) float64
     tilt_deg: np.ndarray       # (n,) float64
     spectrum: tuple[str, ...] = ()  # (n,) canonical spectrum specs (spectra.check_spectrum); () all neutral
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ids", Strings.of(self.ids))
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -67,38 +70,20 @@ class Lamps:
             out[i] = np.frombuffer(h[:8], "<u4")
         return out
 
-    @cached_property
-    def _by_hash(self) -> tuple[np.ndarray, np.ndarray]:
-        """The ids' hashes in ascending order and the rows they are of: 16 bytes a lamp, where a dict of
-        id → row takes 66 (7 MB in a city of 100,000 lamps)."""
-        h = np.fromiter(map(hash, self.ids), np.int64, len(self.ids))
-        order = np.argsort(h, kind="stable")
-        return h[order], order
-
-    def __getstate__(self) -> dict:
-        # the id index is of this process's string hashes (PYTHONHASHSEED): another process makes its own
-        return {k: v for k, v in self.__dict__.items() if k != "_by_hash"}
-
     def index_of(self, lamp_id: str) -> int:
         """The row of lamp ``lamp_id``; an error naming it where there is none."""
-        h, rows = self._by_hash
-        key = hash(lamp_id)
-        j = int(np.searchsorted(h, key))
-        while j < len(h) and h[j] == key:  # ids of equal hash follow each other
-            if self.ids[rows[j]] == lamp_id:
-                return int(rows[j])
-            j += 1
-        raise NightbakeError(f"no lamp with id {lamp_id!r}")
+        k = self.ids.find(lamp_id)
+        if k < 0:
+            raise NightbakeError(f"no lamp with id {lamp_id!r}")
+        return k
 
     def rows_of(self, lamp_ids) -> np.ndarray:
         """(k,) int64 rows of these ids, in that order (one search for all of them)."""
         lamp_ids = list(lamp_ids)
-        h, rows = self._by_hash
-        want = np.fromiter(map(hash, lamp_ids), np.int64, len(lamp_ids))
-        first = rows[np.minimum(np.searchsorted(h, want), len(h) - 1)] if len(h) else np.full(len(want), -1)
-        # the first row of each hash is mostly the id asked for; index_of walks on (or says there is none)
-        return np.array([r if r >= 0 and self.ids[r] == i else self.index_of(i)
-                         for r, i in zip(first.tolist(), lamp_ids)], np.int64)
+        rows = self.ids.rows_of(lamp_ids)
+        if (rows < 0).any():
+            raise NightbakeError(f"no lamp with id {lamp_ids[int(np.argmax(rows < 0))]!r}")
+        return rows
 
     def intensity(self, i: int, d_world: np.ndarray, octahedral: int = 0) -> np.ndarray:
         """Candela of lamp ``i`` toward (..., 3) world directions; ``octahedral`` = n > 0: a table profile
@@ -111,7 +96,7 @@ class Lamps:
 
     def subset(self, idx: np.ndarray) -> Lamps:
         idx = np.asarray(idx, dtype=np.int64)
-        return Lamps(tuple(self.ids[i] for i in idx), self.position[idx], self.flux[idx],
+        return Lamps(self.ids.take(idx), self.position[idx], self.flux[idx],
                      self.profile_index[idx], self.profiles, self.azimuth_deg[idx], self.tilt_deg[idx],
                      tuple(self.spectrum[i] for i in idx) if self.spectrum else ())
 
@@ -149,25 +134,29 @@ def _csv_rows(text: str, path: Path):
 CHUNK_ROWS = 8192  # rows parsed at a time: the parse holds one chunk's cells, never the whole file's
 
 
-_LAST: dict = {}  # the last file parsed: its key → (its lamps in world coordinates, the files they read)
+_LAST: dict = {}  # the last file parsed: its key → (its lamps, the origin they are about, the files they read)
 
 
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spectrum: str = NEUTRAL) -> Lamps:
     """Parse and validate the lamps CSV; errors name the file and line. A command reads it twice (the
     scene's origin, then the workspace): the same text, with the profile and spectrum files it names
-    unchanged, is parsed once."""
+    unchanged, is parsed once, and its lamps are held about one origin at a time (read-only)."""
     text = read_text(path, "utf-8-sig")
     key = (str(path), default_profile, default_spectrum, hashlib.sha256(text.encode("utf-8")).hexdigest())
+    origin = np.asarray(origin, np.float64)[:2]
     hit = _LAST.get(key)
-    if hit is None or hit[1] != _files_read(hit[0]):
+    if hit is None or hit[2] != _files_read(hit[0]) or (hit[1].any() and not np.array_equal(hit[1], origin)):
         world = _parse(text, path, default_profile, default_spectrum)
         _LAST.clear()
-        release_freed_memory()  # the parse's cells, freed among the ids kept: 16 MB of 100,000 lamps' RSS
-        _LAST[key] = hit = (world, _files_read(world))
-    w = hit[0]
-    position = w.position.copy()
-    position[:, :2] -= np.asarray(origin, np.float64)[:2]
-    return replace(w, position=position)  # the other columns shared with the parse kept, read-only
+        release_freed_memory()  # the parse's cells: 16 MB of 100,000 lamps' RSS
+        _LAST[key] = hit = (world, np.zeros(2), _files_read(world))
+    lamps, about, files = hit
+    if not np.array_equal(about, origin):  # world coordinates made local, in place of them: x - o, as always
+        position = lamps.position.copy()
+        position[:, :2] -= origin
+        position.flags.writeable = False
+        _LAST[key] = (lamps := replace(lamps, position=position), origin, files)
+    return lamps
 
 
 def _files_read(lamps: Lamps) -> list:
@@ -219,7 +208,7 @@ class _LampTable:
         self.path, self.width = path, len(header)
         self.col = {c: header.index(c) for c in header}
         self.default_profile, self.default_spectrum = default_profile, default_spectrum
-        self.ids: list[str] = []
+        self.ids: list[Strings] = []  # per chunk: no lamp keeps a Python string past the parse
         self.seen: dict[str, int] = {}  # id → its line
         self.values: list[np.ndarray] = []  # (k, 6) per chunk: x, y, z, flux × dimming, azimuth, tilt (world)
         self.profile_rows: list[np.ndarray] = []  # (k,) int32 per chunk
@@ -239,7 +228,7 @@ class _LampTable:
         values, prof, ids, spectra = got
         for line_and_cells, lamp_id in zip(chunk, ids):
             self.seen[lamp_id] = line_and_cells[0]
-        self.ids += ids
+        self.ids.append(Strings.of(ids))
         self.spectra += spectra
         self.values.append(values)
         self.profile_rows.append(prof)
@@ -253,7 +242,7 @@ class _LampTable:
         for c in cols:
             c.flags.writeable = False
         spectra = () if all(sp == NEUTRAL for sp in self.spectra) else tuple(self.spectra)
-        return Lamps(tuple(self.ids), cols[0], cols[1], cols[2], tuple(self.profiles), cols[3], cols[4], spectra)
+        return Lamps(Strings.concat(self.ids), cols[0], cols[1], cols[2], tuple(self.profiles), cols[3], cols[4], spectra)
 
     def _profile(self, spec: str, line: int) -> int:
         if spec not in self.profile_ids:

@@ -113,8 +113,8 @@ def view_lighting(state, close: bool, spectrum: str | None = None) -> TotalLight
     computed, I of the computed ones and — for a close view — the cache's maps of those it holds; of
     the lamps of one ``spectrum`` (None: every lamp)."""
     ws = state.ws
-    mine = set(ws.lamps.ids) if spectrum is None else {i for i, sp in zip(ws.lamps.ids, ws.lamps.spectra)
-                                                        if sp == spectrum}
+    mine = ws.lamps.ids if spectrum is None else {i for i, sp in zip(ws.lamps.ids, ws.lamps.spectra)
+                                                   if sp == spectrum}
     cached = [i for i in (state.cached_lamps() if close else []) if i in mine]
     computed = [i for i in state.computed() if i in mine]
     cached_set = set(cached)

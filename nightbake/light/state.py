@@ -313,7 +313,7 @@ class LightState:
         computed = self.computed()
         wrote = self._save_improved(computed)
         lamps = ws.lamps
-        aerial = lamps.subset([k for k, i in enumerate(lamps.ids) if i not in computed])
+        aerial = lamps.subset(np.setdiff1d(np.arange(len(lamps)), lamps.rows_of(computed)))
         wrote |= ws.update_aerial("L_remaining", aerial)
         wrote |= ws.update_aerial("L_facade_remaining", aerial, facade=True)
         cached = self.cached_lamps()

@@ -30,10 +30,11 @@ from nightbake.core.geometry import UNDERSIDE, Buildings, Footprints, load_build
 from nightbake.core.imageio import (LUMA, PARTIAL, Chunked, NpyAppender, npz_arrays, read_image, srgb_to_linear,
                                     write_npz)
 from nightbake.core.lamps import Lamps
+from nightbake.core.packed import Strings
 from nightbake.core.raster import Grid
 from nightbake.core.region import BlockIndex, NearTriangles, in_block_order
 
-PREPARED_VERSION = 5  # bump when prepared.npz changes shape: older folders are preprocessed again
+PREPARED_VERSION = 6  # bump when prepared.npz changes shape: older folders are preprocessed again
 # the arrays per triangle, per chart and per BVH node stay in the prepared file, read as a stage asks
 IN_FILE = ("tri", "normals", "material", "block", "side", "tri_atlas", "tri_uv", "tri_chart", "tri_texel_area",
            "chart_rect", "chart_box", "atlas_tri", "wkb", "bvh_lo", "bvh_hi", "bvh_child", "bvh_count", "bvh_order")
@@ -122,7 +123,7 @@ class Prepared:
         z = {k: v if k in IN_FILE else np.asarray(v) for k, v in npz_arrays(path).items() if k not in TEXEL_ARRAYS}
         prints = Footprints(z["wkb"], z["wkb_offset"])
         b = Buildings(z["tri"], z["normals"], z["material"], z["block"], z["side"],
-                      tuple(str(s) for s in z["block_names"]), prints, int(z["dropped"]))
+                      Strings(z["block_name"], z["block_name_offset"]), prints, int(z["dropped"]))
         tree = None
         if "bvh_lo" in z:
             tree = bvh_mod.BVH(z["bvh_lo"], z["bvh_hi"], z["bvh_child"], z["bvh_count"], z["bvh_order"],
@@ -216,7 +217,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
     manifest records of it."""
     texel_m = scene.photons.facade_texel_m
     cols, texels = _Columns(scratch), TexelWriter(scratch)
-    names: list[str] = []  # per block
+    names: list[Strings] = []  # per tile, its blocks' names
     roots: list[tuple] = []  # per tile: its BVH root's box, child and count, and the tree's depth
     n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "wkb",
                        "dropped", "tiles", "tiles_done"), 0)
@@ -244,7 +245,7 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
             first, index, tree = n["triangles"], BlockIndex.of(b), bvh_mod.build(b.triangles)
             cols.append(tri=b.triangles, normals=b.normals, material=b.material, block=b.block + np.int32(n["blocks"]),
                         side=b.side)
-            names.extend(b.block_names)
+            names.append(Strings.of(b.block_names))
             cols.append(wkb=b.footprints.wkb, wkb_offset=b.footprints.offset[1:] + n["wkb"],
                         block_first=index.first + first, block_count=index.count, block_box=index.box)
             n["wkb"] += len(b.footprints.wkb)
@@ -286,7 +287,8 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
         starts = {"wkb_offset": [0], "atlas_offset": [0], "atlas_tri_start": [0]}  # offsets open with a 0
         arrays = {k: cols.chunked(k, starts.get(k, ())) for k in COLUMNS if not k.startswith("bvh_")}
         stored = texels.arrays()
-        arrays.update(block_names=np.array(names, dtype=str), dropped=np.array(n["dropped"]),
+        packed = Strings.concat(names)
+        arrays.update(block_name=packed.data, block_name_offset=packed.offset, dropped=np.array(n["dropped"]),
                       atlas_texel=np.array(texel_m), owner=stored.chunked("owner"), chart=stored.chunked("chart"),
                       version=np.array(PREPARED_VERSION))
         if roots:

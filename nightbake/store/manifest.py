@@ -25,7 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from nightbake.core.imageio import atomic_path
+from nightbake.core.packed import Strings
 from nightbake.errors import NightbakeError
 
 SCHEMA = "nightbake-manifest/3"
@@ -214,29 +217,40 @@ class LampState(Record):
 class LampStates(Record):
     """Every lamp's state, stored by state: the ids of the ``aerial`` lamps (in lamp order) and, for the
     ``improved`` and ``cached`` ones, their keys — a city's 100,000 lamps are a list of ids, not 100,000
-    records. Reads as a mapping id → :class:`LampState`."""
+    records, and in memory one buffer (:class:`Strings`). Reads as a mapping id → :class:`LampState`."""
 
-    aerial: list[str] = field(default_factory=list)
+    aerial: Strings = field(default_factory=lambda: Strings.of(()))
     improved: dict[str, str] = field(default_factory=dict)
     cached: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.aerial = Strings.of(self.aerial)
 
     @classmethod
     def of(cls, ids, computed: dict[str, str], cached: set[str]) -> LampStates:
         """The states of lamps ``ids``: cached (in ``cached``), else improved (in ``computed``: their keys),
         else aerial."""
-        return cls([i for i in ids if i not in computed], {i: k for i, k in computed.items() if i not in cached},
+        ids = Strings.of(ids)
+        aerial = np.ones(len(ids), bool)
+        rows = ids.rows_of(computed)
+        aerial[rows[rows >= 0]] = False
+        return cls(ids.take(aerial), {i: k for i, k in computed.items() if i not in cached},
                    {i: k for i, k in computed.items() if i in cached})
 
     @classmethod
     def from_records(cls, data: dict) -> LampStates:
         """The states as nightbake-manifest/2 kept them: a record per lamp."""
-        out = cls()
+        aerial, out = [], cls()
         for i, v in data.items():
             if v["state"] == "aerial":
-                out.aerial.append(i)
+                aerial.append(i)
             else:
                 getattr(out, v["state"])[i] = v["key"]
+        out.aerial = Strings.of(aerial)
         return out
+
+    def to_json(self) -> dict:
+        return {"aerial": list(self.aerial), "improved": self.improved, "cached": self.cached}
 
     def __getitem__(self, lamp_id: str) -> LampState:
         for state in ("cached", "improved"):
@@ -286,6 +300,12 @@ class Manifest:
                 raise NightbakeError(f"manifest schema {got!r} is not {SCHEMA!r} (another nightbake version "
                                      "made this folder); use a fresh output folder", self.path)
         try:
+            # the lamp states first, their ids as read let go before the other records are made: records
+            # made among them would hold the heap's pages they leave (100,000 lamps' ids are 6 MB)
+            lamps = data.pop("lamps", None) or {}
+            self.lamps = (LampStates.from_records(lamps) if data.get("schema") == "nightbake-manifest/2"
+                          else LampStates.from_json(lamps))
+            del lamps
             self.scene: dict = data.get("scene", {})
             self.parameters: dict = data.get("parameters", {})
             self.products: dict[str, str] = data.get("products", {})
@@ -294,9 +314,6 @@ class Manifest:
             self.outputs: dict[str, OutputRecord] = self._section(data, "outputs")
             self.stages: dict[str, StageRecord] = self._section(data, "stages")
             self.aerial: dict[str, AerialRecord] = self._section(data, "aerial")
-            lamps = data.get("lamps") or {}
-            self.lamps = (LampStates.from_records(lamps) if data.get("schema") == "nightbake-manifest/2"
-                          else LampStates.from_json(lamps))
             self.views: dict[str, ViewRecord] = self._section(data, "views")
             self.cache: CacheRecord | None = CacheRecord.from_json(data["cache"]) if data.get("cache") else None
             self.improved = ImprovedRecord.from_json(data.get("improved") or {})
