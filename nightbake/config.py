@@ -270,6 +270,7 @@ def find_scene_file(path: str | Path) -> Path:
 
 def load_scene(path: str | Path, overrides: dict[str, dict[str, Any]] | None = None) -> Scene:
     """Read, validate and resolve a scene file. ``overrides[table][key]`` win over the file."""
+    budget.map_large_arrays()  # before the lamps are read: the allocator's policy for the whole process
     file = find_scene_file(path)
     text = read_text(file)
     try:

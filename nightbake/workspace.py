@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.config import Scene
+from nightbake.core import budget
 from nightbake.core.atlas import AtlasMaps
 from nightbake.core.budget import release_freed_memory
 from nightbake.core.geometry import GLASS
@@ -52,6 +53,7 @@ class Workspace:
     """A scene and its output folder."""
 
     def __init__(self, scene: Scene, out: Path, reporter: Reporter | None = None):
+        budget.map_large_arrays()
         self.scene = scene
         self.out = Path(out)
         self.report = reporter or Reporter(quiet=True)
@@ -340,16 +342,17 @@ class Workspace:
                          **s.aerial.lookup_key})
         sig = K.aerial_signatures(lamps)
         starts = self.facade_pages()
-        near, keys = {}, {}
-        for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist()):
+
+        def near(a0: int, a1: int) -> np.ndarray:  # found again when baked: a city's lists are megabytes
             # a hair wider than r_max: the kernel decides per texel in float32
-            near[a0, a1] = bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
-            keys[page_key(a0, a1)] = K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(),
-                                                                sig.at(k)] for k in near[a0, a1]]])
+            return bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
+        keys = {page_key(a0, a1): K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(),
+                                                             sig.at(k)] for k in near(a0, a1)]])
+                for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist())}
 
         def produce(a0: int, a1: int) -> list[np.ndarray]:
             page = a.page(a0, a1)
-            flat = bake.facade_map(lamps.subset(near[a0, a1]), FacadeTexels(
+            flat = bake.facade_map(lamps.subset(near(a0, a1)), FacadeTexels(
                 self.prepared.buildings.subset(page.triangles), page.atlases), r_max, s.aerial.octahedral)
             return [page.atlases.image(flat, k) for k in range(a1 - a0)]
         old = m.outputs.get(name)

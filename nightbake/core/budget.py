@@ -90,17 +90,32 @@ def grid_texels(width_m: float, height_m: float, texel_m: float) -> float:
 
 
 @functools.cache
-def _malloc_trim():
+def _glibc(name: str):
     try:
-        return ctypes.CDLL(None).malloc_trim  # glibc's
+        return getattr(ctypes.CDLL(None), name)  # glibc's
     except (OSError, AttributeError):  # another C library: its own policy
         return None
+
+
+MMAP_THRESHOLD = 1 << 20  # bytes from which an allocation is mapped on its own, and unmapped when freed
+M_MMAP_THRESHOLD = -3  # mallopt's parameter (malloc.h)
+
+
+@functools.cache
+def map_large_arrays() -> None:
+    """Map every allocation of MMAP_THRESHOLD or more on its own, once a process. glibc raises that
+    threshold to the largest block freed (up to 32 MB), after which a tile's or page's arrays are cut from
+    the heap, and what they leave between longer-lived blocks stays resident: 36 to 43 MB between the
+    facade pages of a 10,000- and a 100,000-lamp city, measured in RssAnon."""
+    mallopt = _glibc("mallopt")
+    if mallopt is not None:
+        mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
 
 
 def release_freed_memory() -> None:
     """Give the pages the C heap holds free back to the system. The arrays of one tile or page are freed
     into the heap, whose resident size would otherwise stay at its high-water mark, and that mark
     creeps up with the number of tiles and pages a stage writes."""
-    trim = _malloc_trim()
+    trim = _glibc("malloc_trim")
     if trim is not None:
         trim(0)
