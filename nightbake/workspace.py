@@ -429,9 +429,9 @@ class Workspace:
             images = [np.ascontiguousarray(img, np.float32) for img in produce(a0, a1)]
             lit = any(img.any() for img in images)
             if lit:
-                write_page(path, a0, images, [{"block": str(b.block_names[at.block[k]]),
-                                               "side": ["exterior", "interior"][int(at.side[k])]} for k in range(a0, a1)],
-                           units)
+                names = b.block_names.take(at.block[a0:a1])  # one read for the page's atlases
+                write_page(path, a0, images, [{"block": n, "side": ["exterior", "interior"][int(side)]}
+                                              for n, side in zip(names, at.side[a0:a1].tolist())], units)
             return lit
         for old in [n for n in self.manifest.outputs if n.rpartition("_")[0] == name and n.rpartition("_")[2].isdigit()]:
             self.delete_output(old)  # the map of one file per atlas an earlier version kept

@@ -54,3 +54,16 @@ def test_pickled_strings_carry_no_index_of_this_processs_hashes():
     assert s.find("灯-12") == 3  # the index is made here
     back = pickle.loads(pickle.dumps(s))
     assert "_index" not in back.__dict__ and back == s and back.find("灯-12") == 3
+
+
+def test_strings_left_in_a_prepared_file_read_as_those_held(tmp_path):
+    from nightbake.core.imageio import FileArray, npz_arrays, write_npz
+
+    held = Strings.of(f"block_{k:05d}-ß" for k in range(20000))
+    write_npz(tmp_path / "p.npz", name=held.data, name_offset=held.offset)
+    z = npz_arrays(tmp_path / "p.npz")
+    left = Strings(z["name"], z["name_offset"])
+    assert isinstance(left.offset, FileArray) and isinstance(left.data, FileArray)  # nothing read yet
+    assert left == held and left[12345] == held[12345] and left[-1] == held[-1]
+    rows = np.random.default_rng(2).integers(0, 20000, 300)
+    assert left.take(rows) == held.take(rows) and left.find("block_00007-ß") == 7

@@ -12,6 +12,8 @@ from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from nightbake.core.imageio import FileArray
+
 DECODE_AT_ONCE = 8192  # records decoded per step of an iteration
 
 
@@ -19,8 +21,9 @@ class Packed(Sequence):
     """n records: ``data`` (bytes,) uint8 one after the other, record k is ``data[offset[k]:offset[k + 1]]``."""
 
     def __init__(self, data: np.ndarray, offset: np.ndarray):
-        # data: (bytes,) uint8, or a FileArray left in its file (a city's footprints); offset: (n + 1,)
-        self.data, self.offset = data, np.asarray(offset, np.int64)
+        # data (bytes,) uint8 and offset (n + 1,) int64: arrays, or FileArrays left in a prepared file
+        self.data = data
+        self.offset = offset if isinstance(offset, FileArray) else np.asarray(offset, np.int64)
 
     def _decode(self, raw: bytes):
         raise NotImplementedError
