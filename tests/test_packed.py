@@ -23,9 +23,8 @@ def test_strings_read_back_as_given_by_row_slice_rows_and_mask():
         s[len(WORDS)]
 
 
-def test_strings_of_a_numpy_array_and_joined_equal_those_of_python_strings():
-    assert Strings.from_array(np.array(WORDS)) == Strings.of(WORDS)
-    assert Strings.from_array(np.array([], str)) == [] and Strings.of([]) == []
+def test_strings_joined_equal_those_of_python_strings():
+    assert Strings.of([]) == [] and len(Strings.of([])) == 0
     joined = Strings.concat([Strings.of(WORDS[:2]), Strings.of([]), Strings.of(WORDS[2:])])
     assert joined == Strings.of(WORDS) and joined.data.dtype == np.uint8
 

@@ -105,8 +105,9 @@ M_MMAP_THRESHOLD = -3  # mallopt's parameter (malloc.h)
 def map_large_arrays() -> None:
     """Map every allocation of MMAP_THRESHOLD or more on its own, once a process. glibc raises that
     threshold to the largest block freed (up to 32 MB), after which a tile's or page's arrays are cut from
-    the heap, and what they leave between longer-lived blocks stays resident: 36 to 43 MB between the
-    facade pages of a 10,000- and a 100,000-lamp city, measured in RssAnon."""
+    the heap, and what they leave between longer-lived blocks stays resident (RssAnon between facade
+    pages: 36 MB more for a 10,000-lamp city, 43 MB for a 100,000-lamp one). The price is a fresh
+    page-fault per page of each such array: the 100,000-lamp city's facade bake takes 4 s more."""
     mallopt = _glibc("mallopt")
     if mallopt is not None:
         mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)

@@ -1,9 +1,7 @@
 """Many small records of bytes held in one buffer: a city's lamp ids, block names and footprints.
 
-A city's 100,000 lamp ids as Python strings take 6 MB, and the heap pages they lie
-scattered over while a CSV is parsed stay resident with them (8 MB more, measured at
-the facade bake's peak). Held here, they take their bytes and an offset each, and a
-record becomes a Python object only when it is read.
+A city's 100,000 lamp ids as Python strings take 6 MB; held here, they take their bytes
+and an offset each (1.4 MB), and a record becomes a Python object only when it is read.
 """
 
 from __future__ import annotations
@@ -49,7 +47,8 @@ class Packed(Sequence):
         """The records at ``idx`` (k,) (rows, or a mask of n), in that order."""
         idx = np.asarray(idx)
         idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64).ravel()
-        start, size = self.offset[idx], self.offset[idx + 1] - self.offset[idx]
+        start = self.offset[idx]
+        size = self.offset[idx + 1] - start
         offset = np.zeros(len(idx) + 1, np.int64)
         np.cumsum(size, out=offset[1:])
         # byte j of record r comes from start[r] + (j - offset[r])
@@ -83,19 +82,6 @@ class Strings(Packed):
     @classmethod
     def of(cls, items: Iterable[str]) -> Strings:
         return items if isinstance(items, Strings) else cls.of_bytes(s.encode("utf-8") for s in items)
-
-    @classmethod
-    def from_array(cls, a: np.ndarray) -> Strings:
-        """The strings of a numpy ``str`` array (n,), without a Python string for each."""
-        a = np.asarray(a, str).ravel()
-        if not len(a):
-            return cls.of(())
-        raw = np.char.encode(a, "utf-8")  # fixed width, NUL-padded
-        size = np.char.str_len(raw).astype(np.int64)
-        byte = raw.view(np.uint8).reshape(len(a), raw.dtype.itemsize)
-        offset = np.zeros(len(a) + 1, np.int64)
-        np.cumsum(size, out=offset[1:])
-        return cls(byte[np.arange(byte.shape[1]) < size[:, None]], offset)
 
     def __eq__(self, other) -> bool:
         if isinstance(other, Strings):
