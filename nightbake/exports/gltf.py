@@ -21,6 +21,7 @@ import json
 import math
 import shutil
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,7 @@ class Baked:
     normals: np.ndarray       # (n, 3)
     material: np.ndarray      # (n,) WALL/ROOF/GLASS/UNDERSIDE
     block: np.ndarray         # (n,) block index
-    block_names: tuple
+    block_names: Sequence[str]  # (B,) a name per block (Strings)
     atlases: object           # AtlasSet
     facade_rgb: np.ndarray    # (T, 3) E_total per facade texel, linear Rec.709 lux (0 outside charts)
     floor_rgb: np.ndarray     # (H, W, 3) E_total on the floor grid, linear Rec.709 lux
