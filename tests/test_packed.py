@@ -66,3 +66,11 @@ def test_strings_left_in_a_prepared_file_read_as_those_held(tmp_path):
     assert left == held and left[12345] == held[12345] and left[-1] == held[-1]
     rows = np.random.default_rng(2).integers(0, 20000, 300)
     assert left.take(rows) == held.take(rows) and left.find("block_00007-ß") == 7
+
+
+def test_records_without_an_encoding_read_as_their_bytes():
+    from nightbake.core.packed import Packed
+
+    raw = [b"\x00\x01", b"", b"wkb"]
+    p = Packed.of_bytes(raw)
+    assert list(p) == raw and p[-1] == b"wkb" and list(p.take([2, 0])) == [b"wkb", b"\x00\x01"]

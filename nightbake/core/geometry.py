@@ -33,10 +33,6 @@ class Footprints(Packed):
     """The blocks' footprints as WKB, each made a shapely geometry when read: a city's are 300,000 Python
     objects, and no stage but preprocess looks at more than a few."""
 
-    @property
-    def wkb(self) -> np.ndarray:
-        return self.data
-
     def _decode(self, raw: bytes):
         import shapely
 

@@ -16,7 +16,8 @@ DECODE_AT_ONCE = 8192  # records decoded per step of an iteration
 
 
 class Packed(Sequence):
-    """n records: ``data`` (bytes,) uint8 one after the other, record k is ``data[offset[k]:offset[k + 1]]``."""
+    """n records: ``data`` (bytes,) uint8 one after the other, record k is ``data[offset[k]:offset[k + 1]]``,
+    read as ``bytes`` (a subclass reads them as what they encode)."""
 
     def __init__(self, data: np.ndarray, offset: np.ndarray):
         # data (bytes,) uint8 and offset (n + 1,) int64: arrays, or FileArrays left in a prepared file
@@ -24,7 +25,7 @@ class Packed(Sequence):
         self.offset = offset if isinstance(offset, FileArray) else np.asarray(offset, np.int64)
 
     def _decode(self, raw: bytes):
-        raise NotImplementedError
+        return raw
 
     @classmethod
     def of_bytes(cls, records: Iterable[bytes]):

@@ -247,9 +247,9 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
             cols.append(tri=b.triangles, normals=b.normals, material=b.material, block=b.block + np.int32(n["blocks"]),
                         side=b.side)
             names.append(Strings.of(b.block_names))
-            cols.append(wkb=b.footprints.wkb, wkb_offset=b.footprints.offset[1:] + n["wkb"],
+            cols.append(wkb=b.footprints.data, wkb_offset=b.footprints.offset[1:] + n["wkb"],
                         block_first=index.first + first, block_count=index.count, block_box=index.box)
-            n["wkb"] += len(b.footprints.wkb)
+            n["wkb"] += len(b.footprints.data)
             child = bvh_mod.tile_nodes(tree, first, n["nodes"])
             roots.append((tree.lo[0], tree.hi[0], child[0], tree.count[0], tree.depth))
             cols.append(bvh_lo=tree.lo[1:], bvh_hi=tree.hi[1:], bvh_child=child[1:], bvh_count=tree.count[1:],
