@@ -77,20 +77,31 @@ def mixed_rows(n):
     return "\n".join(rows) + "\n\n"
 
 
-def test_a_chunk_read_by_columns_equals_the_rows_read_one_by_one(tmp_path, monkeypatch):
+def assert_same_lamps(a, b):
+    assert a.ids == b.ids and list(a.ids) == list(b.ids)
+    for name in ("position", "flux", "profile_index", "azimuth_deg", "tilt_deg"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
+    assert [p.name for p in a.profiles] == [p.name for p in b.profiles] and a.spectrum == b.spectrum
+
+
+def test_a_file_cut_by_numpy_equals_its_chunks_read_by_columns_and_its_rows_one_by_one(tmp_path, monkeypatch):
     import nightbake.core.lamps as L
 
     monkeypatch.setattr(L, "CHUNK_ROWS", 7)
-    fast = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
-    monkeypatch.setattr(L._LampTable, "_columns", lambda self, chunk: None)  # every chunk row by row
+    monkeypatch.setattr(L, "CUT_BYTES", 100)  # many blocks, cut mid-file
+    cut = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
+    monkeypatch.setattr(L, "_cut", lambda *a: None)  # the csv module's parse, chunk by chunk
     monkeypatch.setattr(L, "_LAST", {})  # not the parse just made
-    slow = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
-    assert fast.ids == slow.ids and len(fast) == 40
-    for name in ("position", "flux", "profile_index", "azimuth_deg", "tilt_deg"):
-        a, b = getattr(fast, name), getattr(slow, name)
-        assert a.dtype == b.dtype and np.array_equal(a, b), name
-    assert [p.name for p in fast.profiles] == [p.name for p in slow.profiles] == ["isotropic", "cosine:2", "cosine:0.5"]
-    assert fast.flux[1] == (1000 + 17) * 0.5 and fast.position[2].tolist() == [6.5, -15.0, 6.0]
+    chunks = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
+    monkeypatch.setattr(L._LampTable, "_columns", lambda self, chunk: None)  # every chunk row by row
+    monkeypatch.setattr(L, "_LAST", {})
+    rows = load(tmp_path, mixed_rows(40), origin=(1000.0, 0.0))
+    assert len(cut) == 40
+    assert_same_lamps(cut, rows)
+    assert_same_lamps(chunks, rows)
+    assert [p.name for p in cut.profiles] == ["isotropic", "cosine:2", "cosine:0.5"]
+    assert cut.flux[1] == (1000 + 17) * 0.5 and cut.position[2].tolist() == [6.5, -15.0, 6.0]
 
 
 @pytest.mark.parametrize("line, column, value, message", [
@@ -116,8 +127,8 @@ def test_the_same_file_is_parsed_once_until_it_or_a_photometric_file_it_names_ch
     from nightbake.photometry.write import street_luminaire_ies
 
     parses = []
-    parse = L._parse
-    monkeypatch.setattr(L, "_parse", lambda *a: parses.append(1) or parse(*a))
+    parse = L._read
+    monkeypatch.setattr(L, "_read", lambda *a: parses.append(1) or parse(*a))
     ies = tmp_path / "street.ies"
     ies.write_text(street_luminaire_ies("street", 10000.0, 0.8))
     text = "id,x,y,z,flux_lm,profile\nA,10,20,8,,street.ies\nB,0,0,6,3000,cosine:2\n"
@@ -161,3 +172,98 @@ def test_lamps_sent_to_another_process_find_their_rows_by_its_own_hashes(tmp_pat
         got = subprocess.run([sys.executable, "-c", code, str(tmp_path / "lamps.pkl")], capture_output=True,
                              text=True, env={**os.environ, "PYTHONHASHSEED": seed}, check=True).stdout
         assert got.split("\n")[0] == "37 [3, 49]"
+
+
+def _cell(draw, st, kind, row):
+    """One valid cell of a ``kind`` column as a user's file may write it: spaces around, numerals in any
+    form, optional cells left empty."""
+    pad = st.sampled_from(["", " ", "\t", "  "])
+    if kind == "id":
+        core = draw(st.text("AbZé-_/. ", max_size=5)) + str(row)
+    elif kind == "profile":
+        core = draw(st.sampled_from(["", "isotropic", "cosine:2", "cosine:0.5"]))
+    elif kind == "spectrum":
+        core = draw(st.sampled_from(["", "neutral", "hps", "led-3000k"]))
+    else:
+        lo = {"z": 0.5, "tilt_deg": -90.0, "dimming": 0.0, "flux_lm": 0.0}.get(kind, -360.0)
+        v = draw(st.one_of(st.floats(lo, 90.0 if kind == "tilt_deg" else 360.0), st.sampled_from([1.0, 12.0])))
+        core = draw(st.sampled_from(["{:g}", "{:.3f}", "{:e}", "{:+.1f}", "{:.0f}"])).format(v)
+        if float(core) < lo or (kind == "z" and float(core) <= 0):
+            core = "1"
+        if kind in ("azimuth_deg", "tilt_deg", "dimming"):
+            core = draw(st.sampled_from([core, core, ""]))
+        core = draw(st.sampled_from([core] * 8 + ["1_0", ".5"]))
+    return draw(pad) + core + draw(pad)
+
+
+FAULTS = ["", "x", "nan", "-3", "1e400", "A0", "cosine:-1", "mauve"]  # a cell no column accepts everywhere
+
+
+def _files():
+    from hypothesis import strategies as st
+
+    @st.composite
+    def csv_file(draw):
+        from nightbake.core.lamps import OPTIONAL
+
+        cols = ["id", "x", "y", "z", "flux_lm"] + draw(st.lists(st.sampled_from(OPTIONAL), unique=True))
+        cols = draw(st.permutations(cols))
+        end = draw(st.sampled_from(["\n", "\r\n"]))
+        lines = [" , ".join(cols) if draw(st.booleans()) else ",".join(cols)]
+        for row in range(draw(st.integers(0, 12))):
+            if draw(st.integers(0, 5)) == 0:
+                lines.append(draw(st.sampled_from(["", " ", ",,,", " , ,\t"])))
+            lines.append(",".join(_cell(draw, st, c, row) for c in cols))
+        if len(lines) > 1 and draw(st.integers(0, 3)) == 0:  # one faulty cell
+            k = draw(st.integers(1, len(lines) - 1))
+            cells = lines[k].split(",")
+            cells[draw(st.integers(0, len(cells) - 1))] = draw(st.sampled_from(FAULTS))
+            lines[k] = ",".join(cells)
+        text = end.join(lines) + draw(st.sampled_from(["", end, end + end]))
+        return draw(st.sampled_from(["", "\ufeff"])) + text
+    return csv_file()
+
+
+def test_numpy_cuts_any_file_as_the_csv_module_reads_it_or_leaves_it_to_the_csv_module(tmp_path):
+    """Where the cut reads a file, the lamps equal the csv module's parse of it; where the csv module
+    finds a fault, the cut declines (and the csv parse names the line)."""
+    from hypothesis import HealthCheck, given, settings
+
+    import nightbake.core.lamps as L
+
+    read = []
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(_files())
+    def check(text):
+        data = text.encode("utf-8")
+        cut = L._cut(data, tmp_path / "l.csv", "isotropic", "neutral")
+        try:
+            ref = L._parse(data.decode("utf-8-sig"), tmp_path / "l.csv", "isotropic", "neutral")
+        except NightbakeError:
+            ref = None
+        assert (cut is None) >= (ref is None)  # a file the csv module refuses, the cut refuses too
+        if cut is not None:
+            assert_same_lamps(cut, ref)
+            read.append(len(cut))
+    check()
+    assert sum(n > 0 for n in read) >= 50  # the cut read files with lamps in them, not only empty ones
+
+
+@pytest.mark.parametrize("text", ['id,x,y,z,flux_lm\n"A,1",0,0,8,1\n', "id,x,y,z,flux_lm\rA,0,0,8,1\r",
+                                  "id,x,y,z,flux_lm\nA\u00a0,0,0,8,1\n"])
+def test_what_only_the_csv_module_reads_it_reads(tmp_path, text):
+    import nightbake.core.lamps as L
+
+    assert L._cut(text.encode(), tmp_path / "l.csv", "isotropic", "neutral") is None
+    assert load(tmp_path, text).ids == (text.split("\n")[1].split('"')[1] if '"' in text else "A",)
+
+
+def test_a_duplicate_id_in_another_block_is_named_with_both_lines(tmp_path, monkeypatch):
+    import nightbake.core.lamps as L
+
+    monkeypatch.setattr(L, "CUT_BYTES", 64)
+    rows = "".join(f"L{k},{k},0,8,100\n" for k in range(30)) + "L3,0,0,8,100\n"
+    with pytest.raises(NightbakeError, match="duplicate lamp id 'L3' \\(first on line 5\\)") as e:
+        load(tmp_path, "id,x,y,z,flux_lm\n" + rows)
+    assert e.value.line == 32

@@ -50,7 +50,11 @@ def read_bytes(path: Path) -> bytes:
 
 def read_text(path: Path, encoding: str = "utf-8") -> str:
     """A text file's contents; undecodable bytes are an error naming the line they are on."""
-    data = read_bytes(path)
+    return decode_text(read_bytes(path), path, encoding)
+
+
+def decode_text(data: bytes, path: Path, encoding: str = "utf-8") -> str:
+    """The text of file ``path``'s bytes; undecodable bytes (or NUL) are an error naming their line."""
     try:
         text = data.decode(encoding)
     except UnicodeDecodeError as e:

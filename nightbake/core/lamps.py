@@ -12,6 +12,7 @@ lamp's light (:mod:`nightbake.photometry.spectra`): it tints views and exports, 
 
 from __future__ import annotations
 
+import codecs
 import csv
 import hashlib
 import math
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from nightbake.core.budget import MAX_COORD_M, release_freed_memory
-from nightbake.core.files import read_text
+from nightbake.core.files import decode_text, read_bytes
 from nightbake.core.packed import Strings
 from nightbake.errors import NightbakeError
 from nightbake.photometry import TABLE, Profile, resolve_profile, world_to_local
@@ -139,16 +140,17 @@ _LAST: dict = {}  # the last file parsed: its key → (its lamps, the origin the
 
 def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spectrum: str = NEUTRAL) -> Lamps:
     """Parse and validate the lamps CSV; errors name the file and line. A command reads it twice (the
-    scene's origin, then the workspace): the same text, with the profile and spectrum files it names
-    unchanged, is parsed once, and its lamps are held about one origin at a time (read-only)."""
-    text = read_text(path, "utf-8-sig")
-    key = (str(path), default_profile, default_spectrum, hashlib.sha256(text.encode("utf-8")).hexdigest())
+    scene's origin, then the workspace): the same bytes, with the profile and spectrum files they name
+    unchanged, are parsed once, and their lamps are held about one origin at a time (read-only)."""
+    data = read_bytes(path)
+    key = (str(path), default_profile, default_spectrum, hashlib.sha256(data).hexdigest())
     origin = np.asarray(origin, np.float64)[:2]
     hit = _LAST.get(key)
     if hit is None or hit[2] != _files_read(hit[0]) or (hit[1].any() and not np.array_equal(hit[1], origin)):
-        world = _parse(text, path, default_profile, default_spectrum)
         _LAST.clear()
-        release_freed_memory()  # the parse's cells: 16 MB of 100,000 lamps' RSS
+        world = _read(data, path, default_profile, default_spectrum)
+        del data
+        release_freed_memory()  # the parse's buffers
         _LAST[key] = hit = (world, np.zeros(2), _files_read(world))
     lamps, about, files = hit
     if not np.array_equal(about, origin):  # world coordinates made local, in place of them: x - o, as always
@@ -157,6 +159,15 @@ def load_lamps(path: Path, origin: np.ndarray, default_profile: str, default_spe
         position.flags.writeable = False
         _LAST[key] = (lamps := replace(lamps, position=position), origin, files)
     return lamps
+
+
+def _read(data: bytes, path: Path, default_profile: str, default_spectrum: str) -> Lamps:
+    """The lamps of a CSV file's bytes, in world coordinates: cut into cells by numpy where it can be
+    (:func:`_cut`), else (quotes, a fault) by the csv module, which names the line at fault."""
+    decode_text(data, path, "utf-8-sig")  # bytes that are not UTF-8 text: the error names their line
+    lamps = _cut(data, path, default_profile, default_spectrum)
+    return lamps if lamps is not None else _parse(decode_text(data, path, "utf-8-sig"), path, default_profile,
+                                                  default_spectrum)
 
 
 def _files_read(lamps: Lamps) -> list:
@@ -177,17 +188,9 @@ def _parse(text: str, path: Path, default_profile: str, default_spectrum: str) -
     """The lamps of a CSV's text, in world coordinates."""
     rows_of = _csv_rows(text, path)
     try:
-        header = [h.strip() for h in next(rows_of)[1]]
+        header = _header(next(rows_of)[1], path)
     except StopIteration:
         raise NightbakeError("empty file (expected a header id,x,y,z,flux_lm)", path, 1) from None
-    missing = [c for c in REQUIRED if c not in header]
-    if missing:
-        raise NightbakeError(f"header lacks column(s) {', '.join(missing)} (need {','.join(REQUIRED)})", path, 1)
-    unknown = [c for c in header if c not in REQUIRED + OPTIONAL]
-    if unknown:
-        raise NightbakeError(f"unknown column {unknown[0]!r} (known: {', '.join(REQUIRED + OPTIONAL)})", path, 1)
-    if len(set(header)) != len(header):
-        raise NightbakeError("duplicate column in header", path, 1)
     table = _LampTable(path, header, default_profile, default_spectrum)
     chunk: list[tuple[int, list[str]]] = []
     for line, cells in rows_of:
@@ -198,6 +201,75 @@ def _parse(text: str, path: Path, default_profile: str, default_spectrum: str) -
             chunk = []
     table.add(chunk)
     return table.lamps()
+
+
+def _header(cells: list[str], path: Path) -> list[str]:
+    """The column names of the first row's cells, checked."""
+    header = [h.strip() for h in cells]
+    missing = [c for c in REQUIRED if c not in header]
+    if missing:
+        raise NightbakeError(f"header lacks column(s) {', '.join(missing)} (need {','.join(REQUIRED)})", path, 1)
+    unknown = [c for c in header if c not in REQUIRED + OPTIONAL]
+    if unknown:
+        raise NightbakeError(f"unknown column {unknown[0]!r} (known: {', '.join(REQUIRED + OPTIONAL)})", path, 1)
+    if len(set(header)) != len(header):
+        raise NightbakeError("duplicate column in header", path, 1)
+    return header
+
+
+def _in_range(x, y, z, flux, dimming, azimuth, tilt) -> bool:
+    """Whether every row's values (k,) each lie where :meth:`_LampTable._row` accepts them."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        values = np.stack([x, y, z, flux * dimming, azimuth, tilt])
+        return bool((np.isfinite(values).all(axis=0) & (np.abs(x) <= MAX_COORD_M) & (np.abs(y) <= MAX_COORD_M)
+                     & (Z_RANGE_M[0] <= z) & (z <= Z_RANGE_M[1]) & (np.abs(tilt) <= 90.0)
+                     & (np.abs(azimuth) <= 360.0) & (flux >= 0) & (dimming >= 0)
+                     & (flux * dimming <= MAX_FLUX_LM)).all())
+
+
+_STRIPPED = np.zeros(256, bool)  # the ASCII bytes str.strip removes
+_STRIPPED[[9, 10, 11, 12, 13, 28, 29, 30, 31, 32]] = True
+# the other characters str.strip removes, as UTF-8: a file holding one is read by the csv module
+_WIDE_SPACES = tuple(chr(c).encode() for c in range(0x80, 0x3001) if chr(c).isspace())
+CUT_BYTES = 1 << 18  # bytes of rows cut into cells at a time (the cut's arrays: a few times this)
+
+
+def _cut(data: bytes, path: Path, default_profile: str, default_spectrum: str) -> Lamps | None:
+    """The lamps of a CSV file's bytes, cut into cells by numpy a block of rows at a time: no Python object
+    per cell (100,000 rows made 10 MB of them, and the few that outlived the parse held the allocator's
+    arenas). None where only the csv module reads the file as it means (a quote, a lone CR, a Unicode
+    space, a field over its limit), or where any row is at fault: :func:`_parse` then says which line."""
+    if b'"' in data or data.count(b"\r") != data.count(b"\r\n") or any(w in data for w in _WIDE_SPACES):
+        return None
+    at = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
+    if at == len(data):
+        return None
+    stop = data.find(b"\n", at)
+    stop = len(data) if stop < 0 else stop
+    table = _LampTable(path, _header(data[at:stop].decode("utf-8").split(","), path), default_profile,
+                       default_spectrum)
+    buf, ids = np.frombuffer(data, np.uint8), []
+    at = stop + 1
+    while at < len(data):
+        stop = len(data) if at + CUT_BYTES >= len(data) else data.find(b"\n", at + CUT_BYTES) + 1 or len(data)
+        got = table.cut(buf[at:stop])
+        if got is None:
+            return None
+        ids.append(got)
+        at = stop
+    if ids:
+        ids = np.sort(np.concatenate(ids))
+        if (ids[1:] == ids[:-1]).any():  # a duplicate id: the csv parse names both lines
+            return None
+    return table.lamps()
+
+
+def _cells(block: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """(k,) the bytes of cells [start, end) of ``block`` (uint8), as a fixed-width bytes array."""
+    size = end - start
+    w = max(int(size.max(initial=0)), 1)
+    at = np.minimum(start[:, None] + np.arange(w), len(block) - 1)
+    return np.where(np.arange(w) < size[:, None], block[at], 0).astype(np.uint8).view(f"S{w}")[:, 0]
 
 
 class _LampTable:
@@ -243,6 +315,86 @@ class _LampTable:
             c.flags.writeable = False
         spectra = () if all(sp == NEUTRAL for sp in self.spectra) else tuple(self.spectra)
         return Lamps(Strings.concat(self.ids), cols[0], cols[1], cols[2], tuple(self.profiles), cols[3], cols[4], spectra)
+
+    def cut(self, block: np.ndarray) -> np.ndarray | None:
+        """Add the rows of ``block`` (bytes,) uint8, whole lines of a CSV without quotes; their ids (k,) as
+        fixed-width bytes, for the check for duplicates across blocks. None where any row is at fault."""
+        nl = np.flatnonzero(block == 10)
+        first, last = np.concatenate([[0], nl + 1]), np.concatenate([nl, [len(block)]])
+        filled = np.zeros(len(block) + 1, np.int32)
+        np.cumsum(~(_STRIPPED[block] | (block == 44)), out=filled[1:])
+        keep = filled[last] > filled[first]  # a row of blank cells is no row, as in the csv parse
+        first, last = first[keep], last[keep]
+        if not len(first):
+            return np.zeros(0, "S1")
+        comma = np.flatnonzero(block == 44)
+        c0 = np.searchsorted(comma, first)
+        if (np.searchsorted(comma, last) - c0 != self.width - 1).any():
+            return None
+        cuts = comma[c0[:, None] + np.arange(self.width - 1)]
+        start = np.concatenate([first[:, None], cuts + 1], axis=1)
+        end = np.concatenate([cuts, last[:, None]], axis=1)
+        if (end - start).max() > csv.field_size_limit():
+            return None
+        for step, edge in ((1, start), (-1, end)):  # strip: move each edge past the spaces next to it
+            while (m := (start < end) & _STRIPPED[block[np.clip(edge - (step < 0), 0, len(block) - 1)]]).any():
+                edge += step * m
+        k, col = len(first), self.col
+
+        def cells(name: str) -> np.ndarray:
+            return _cells(block, start[:, col[name]], end[:, col[name]]) if name in col else np.zeros(k, "S1")
+
+        def number(name: str, default: float | None = None) -> np.ndarray:
+            raw = cells(name)
+            out = np.full(k, 0.0 if default is None else default)
+            given = raw != b""
+            if default is None and not given.all():
+                raise ValueError(name)
+            out[given] = raw[given].astype(np.float64)
+            return out
+
+        def each(name: str, default: str, resolve) -> tuple[list, np.ndarray]:
+            # a column's distinct cells resolved in the order of their first row, as the rows read them
+            u, at, inv = np.unique(cells(name), return_index=True, return_inverse=True)
+            got = [None] * len(u)
+            for q in np.argsort(at, kind="stable"):
+                got[q] = resolve(u[q].decode("utf-8") or default, None)
+            return got, inv.ravel()
+        try:
+            x, y, z, tilt = number("x"), number("y"), number("z"), number("tilt_deg", 0.0)
+            azimuth, dimming = number("azimuth_deg", 0.0), number("dimming", 1.0)
+            prof, inv = each("profile", self.default_profile, self._profile)
+            prof = np.asarray(prof, np.int32)[inv]
+            spectra, inv = each("spectrum", self.default_spectrum, self._spectrum)
+            raw = cells("flux_lm")
+            given = raw != b""
+            flux = np.zeros(k)
+            flux[given] = raw[given].astype(np.float64)
+            if not (np.abs(tilt) <= 90.0).all():
+                return None
+            for p in np.unique(prof[~given]).tolist():  # an empty flux: the file's output at the lamp's tilt
+                rows = np.flatnonzero(~given & (prof == p))
+                profile = self.profiles[p]
+                file_lm = profile.meta.get("integrated_lm") if profile.kind == TABLE else None
+                if file_lm is None:
+                    return None
+                tilts, t_inv = np.unique(tilt[rows], return_inverse=True)
+                flux[rows] = np.array([float(file_lm) * tilt_factor(profile, t) for t in tilts])[t_inv.ravel()]
+        except (ValueError, NightbakeError):  # the csv parse says which line, and what
+            return None
+        if not _in_range(x, y, z, flux, dimming, azimuth, tilt):
+            return None
+        j = col["id"]
+        size = end[:, j] - start[:, j]
+        if not size.all():
+            return None
+        offset = np.zeros(k + 1, np.int64)
+        np.cumsum(size, out=offset[1:])
+        self.ids.append(Strings(block[np.repeat(start[:, j] - offset[:-1], size) + np.arange(offset[-1])], offset))
+        self.values.append(np.stack([x, y, z, flux * dimming, azimuth, tilt], axis=1))
+        self.profile_rows.append(prof)
+        self.spectra += [spectra[i] for i in inv.tolist()]
+        return _cells(block, start[:, j], end[:, j])
 
     def _profile(self, spec: str, line: int) -> int:
         if spec not in self.profile_ids:
@@ -297,12 +449,9 @@ class _LampTable:
             if key not in lumens:
                 lumens[key] = float(file_lm) * tilt_factor(p, tilt[k])
             flux[k] = lumens[key]
-        values = np.stack([x, y, z, flux * dimming, azimuth, tilt], axis=1)
-        with np.errstate(invalid="ignore", over="ignore"):
-            ok = (np.isfinite(values).all(axis=1) & (np.abs(x) <= MAX_COORD_M) & (np.abs(y) <= MAX_COORD_M)
-                  & (Z_RANGE_M[0] <= z) & (z <= Z_RANGE_M[1]) & (np.abs(tilt) <= 90.0)
-                  & (np.abs(azimuth) <= 360.0) & (flux >= 0) & (dimming >= 0) & (flux * dimming <= MAX_FLUX_LM))
-        return (values, prof, ids, spectra) if ok.all() else None
+        if not _in_range(x, y, z, flux, dimming, azimuth, tilt):
+            return None
+        return np.stack([x, y, z, flux * dimming, azimuth, tilt], axis=1), prof, ids, spectra
 
     def _row(self, line: int, cells: list[str]) -> tuple[tuple[float, ...], int, str, str]:
         """One row, checked in full: (x, y, z, flux × dimming, azimuth, tilt), profile index, id, spectrum."""
