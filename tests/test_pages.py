@@ -1,4 +1,4 @@
-"""Facade maps stored as pages: one multi-part EXR per run of atlases, one manifest entry per page."""
+"""Facade maps stored as pages: one EXR per run of atlases, one manifest entry per page."""
 
 from __future__ import annotations
 
@@ -73,3 +73,43 @@ def test_a_facade_map_is_one_record_of_its_pages(tmp_path):
     assert list(pages) == [page_key(a0, a1) for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist())]
     assert {p.name for p in (ws.out / "aerial_facades").iterdir()} == {
         page_file(p) for p, (_, sha) in pages.items() if sha is not None}
+
+
+HEAP_AFTER_PAGES = """
+import ctypes, sys
+from pathlib import Path
+import numpy as np
+from nightbake.store.pages import read_page, write_page
+
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                               "fsmblks", "uordblks", "fordblks", "keepcost")]
+info = ctypes.CDLL(None).mallinfo2
+info.restype = Info
+folder, images = Path(sys.argv[1]), [np.ones((4, 4), np.float32)] * 600
+def page(p):  # a page's layout of 600 atlases, its own block names: about 30 kB of text
+    path = folder / f"page_{p}.exr"
+    write_page(path, 600 * p, images, [{"block": f"way/{p}-{k}", "side": "exterior"} for k in range(600)], "lux")
+    assert len(read_page(path)) == 600
+page(0)
+before = info().uordblks
+for p in range(1, 61):
+    page(p)
+print((info().uordblks - before) / 2**20)
+"""
+
+
+def test_pages_written_and_read_leave_no_text_behind_in_the_process(tmp_path):
+    """A page's layout is text of tens of kB, each page's its own: writing and reading 60 pages may not
+    leave it in the process (OpenImageIO keeps every distinct string attribute: 2.9 MB here)."""
+    import ctypes
+    import subprocess
+    import sys
+
+    import pytest
+
+    if not hasattr(ctypes.CDLL(None), "mallinfo2"):
+        pytest.skip("not glibc ≥ 2.33: no mallinfo2 to count the heap's bytes in use")
+    run = subprocess.run([sys.executable, "-c", HEAP_AFTER_PAGES, str(tmp_path)], capture_output=True, text=True,
+                         check=True)
+    assert float(run.stdout) < 0.5, run.stdout

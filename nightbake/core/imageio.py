@@ -1,4 +1,7 @@
-"""Image files through OpenImageIO: EXR light maps, PNG previews, input photos.
+"""Image files: EXR light maps through OpenEXR; PNG previews and input photos (any format) through
+OpenImageIO. (OpenImageIO's first EXR costs a process 35 MB, its plugins and thread pool, against
+OpenEXR's 4 MB, and it keeps every distinct string attribute it writes or reads for the life of the
+process: a facade page's layout, some 80 kB, each page.)
 
 Every write goes to a temporary name in the same folder and is renamed into
 place, so an interrupted run never leaves a half-written file; the temporary
@@ -269,46 +272,47 @@ def save_figure(fig, path: Path) -> None:
 
 def write_exr(path: Path, pixels: np.ndarray, channels: tuple[str, ...] | None = None,
               attributes: dict[str, str | float | int] | None = None, allow_nan: bool = False) -> None:
-    """Write (H, W) or (H, W, C) float32 pixels as an RLE-compressed float EXR; NaN only where
-    ``allow_nan`` (a measurement's texels under buildings)."""
-    import OpenImageIO as oiio
+    """Write (H, W) or (H, W, C) float32 pixels as an RLE-compressed float EXR, with ``nightbake:``
+    ``attributes``; NaN only where ``allow_nan`` (a measurement's texels under buildings)."""
+    import OpenEXR
 
     a = np.asarray(pixels, np.float32)
     if a.ndim == 2:
         a = a[:, :, None]
-    a = np.ascontiguousarray(a)
     bad = np.isinf(a) if allow_nan else ~np.isfinite(a)
     if bad.any():  # garbage is an error, never a product
         raise NightbakeError(f"refusing to write {int(bad.sum())} non-finite values (an input out of range?)", path)
-    h, w, c = a.shape
-    spec = oiio.ImageSpec(w, h, c, oiio.FLOAT)
-    spec.attribute("DateTime", "")  # OpenEXR would stamp the clock: identical maps must be identical files
-    names = channels or {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or tuple(
-        f"c{i}" for i in range(c))
-    spec.channelnames = tuple(names)
+    c = a.shape[2]
+    names = tuple(channels or {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or (
+        f"c{i}" for i in range(c)))
+    planes = {n: np.ascontiguousarray(a[:, :, i]) for i, n in enumerate(names)}
     # RLE: lit maps of float noise hardly compress (zip saves 9 % of L), zeros do; it writes L 1.6× and
-    # reads it 2.2× as fast as zip
-    spec.attribute("compression", "rle")
+    # reads it 2.2× as fast as zip. No time stamp: identical maps are identical files
+    header = {"compression": OpenEXR.RLE_COMPRESSION}
     for k, v in (attributes or {}).items():
-        spec.attribute(f"nightbake:{k}", v)
+        header[f"nightbake:{k}"] = v if isinstance(v, str) else int(v) if isinstance(v, (int, np.integer)) \
+            else float(v)
     with atomic_path(path) as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None or not out.open(str(tmp), spec) or not out.write_image(a):
-            raise NightbakeError(f"cannot write EXR: {oiio.geterror()}", path)
-        out.close()
+        try:
+            OpenEXR.File(header, planes).write(str(tmp))
+        except RuntimeError as e:
+            raise NightbakeError(f"cannot write EXR: {e}", path) from None
+
+
+def _open_exr(path: Path, header_only: bool = False):
+    import OpenEXR
+
+    check_file(Path(path), what="image")
+    try:
+        return OpenEXR.File(str(path), separate_channels=True, header_only=header_only)
+    except RuntimeError as e:
+        raise NightbakeError(f"cannot read EXR: {e}", path) from None
 
 
 def read_exr_attributes(path: Path) -> dict[str, str | float | int]:
     """The ``nightbake:`` attributes of an EXR's header (without the prefix), its pixels unread."""
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise NightbakeError(f"cannot read EXR: {oiio.geterror()}", path)
-    try:
-        return {a.name.partition(":")[2]: a.value for a in inp.spec().extra_attribs if a.name.startswith("nightbake:")}
-    finally:
-        inp.close()
+    return {k.partition(":")[2]: v for k, v in _open_exr(path, header_only=True).header().items()
+            if k.startswith("nightbake:")}
 
 
 def write_png(path: Path, rgb8: np.ndarray) -> None:
@@ -353,9 +357,20 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def read_exr(path: Path) -> np.ndarray:
-    """Read an EXR written by :func:`write_exr`: (H, W) for one channel, else (H, W, C)."""
-    a = read_image(path)
-    return a[:, :, 0] if a.shape[2] == 1 else a
+    """Read a float EXR (one :func:`write_exr` wrote, or any other): (H, W) float32 for one channel, else
+    (H, W, C): R, G, B and A first, in that order, then the others in the file's."""
+    head = _open_exr(path, header_only=True).header()
+    (x0, y0), (x1, y1) = head["dataWindow"]
+    w, h, c = int(x1) - int(x0) + 1, int(y1) - int(y0) + 1, len(head["channels"])
+    budget.require(float(w) * h * c, "values", f"an image of {w} × {h} pixels, {c} channels", 48, "make it smaller",
+                   path)
+    planes = _open_exr(path).channels()
+    names = sorted(planes, key=lambda n: ("RGBA".index(n), "") if n in ("R", "G", "B", "A") else (4, n))
+    a = np.stack([np.asarray(planes[n].pixels, np.float32) for n in names], axis=-1)
+    if not np.isfinite(a).all():
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise NightbakeError(f"non-finite pixel value at row {bad[0]}, column {bad[1]}", path)
+    return a[:, :, 0] if c == 1 else a
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
