@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from functools import cached_property
 from pathlib import Path
 
@@ -504,10 +504,12 @@ class Workspace:
             path.unlink(missing_ok=True)
         m.forget_output(name)
 
-    def save_json(self, name: str, rel: str, data: dict, **info) -> None:
+    def save_json(self, name: str, rel: str, data: dict | Iterable[str], **info) -> None:
+        """Write and record a JSON output: a document, or its text in pieces (written as they come)."""
         path = self.out / rel
+        pieces = json.JSONEncoder(indent=1).iterencode(data) if isinstance(data, dict) else data
         with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=1)  # a piece at a time: a city's lamp grid as one string is tens of MB
+            f.writelines(pieces)
             f.write("\n")
         self.manifest.record_output(name, path, kind="json", **info)
 

@@ -145,3 +145,28 @@ def test_a_city_prepared_tile_by_tile_is_the_city_prepared_whole(tmp_path):
     assert hit.sum() > 300
     np.testing.assert_allclose(t[hit], t_bf[hit], rtol=1e-4, atol=1e-4)
     assert (prim[np.isfinite(t_bf)] >= 0).mean() > 0.99
+
+
+@pytest.mark.parametrize("n", [0, 1, 9, 400])
+def test_the_lamp_grid_written_a_cell_at_a_time_is_the_json_of_the_grid(n):
+    """The grid's text, made a cell at a time, is what ``json.dump(indent=1)`` writes of the grid built
+    lamp by lamp: cells in the order of their first lamp, ids (quotes, accents) escaped as JSON escapes."""
+    import json
+    import math
+
+    from nightbake.core.lamps import Lamps
+    from nightbake.stages.preprocess import lamp_grid
+
+    rng = np.random.default_rng(n)
+    position = np.c_[rng.uniform(-100, 300, (n, 2)), np.full(n, 8.0)]
+    ids = [f'L{k}é"' if k % 3 else f"n/{k}" for k in range(n)]
+    z = np.zeros(n)
+    lamps = Lamps(tuple(ids), position, z + 1, np.zeros(n, np.int32), (), z, z)
+    domain, cell = (-120.0, -110.5, 320.0, 330.0), 40.0
+    cells: dict[str, list[str]] = {}
+    for (x, y, _), lamp_id in zip(position, ids):
+        cells.setdefault(f"{math.floor((x - domain[0]) / cell)},{math.floor((y - domain[1]) / cell)}", []).append(lamp_id)
+    grid = {"cell_m": cell, "min_local": [domain[0], domain[1]], "domain_local": list(domain), "cols": 11, "rows": 12,
+            "cells": cells}
+    assert "".join(lamp_grid(lamps, cell, domain)) == json.dumps(grid, indent=1)
+    assert n < 400 or len(cells) > 50  # many cells, each with several lamps

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -170,7 +171,8 @@ COLUMNS = {"tri": (np.float32, (3, 3)), "normals": (np.float32, (3,)), "material
            "tri_chart": (np.int32, ()), "tri_texel_area": (np.float32, ()), "atlas_tri": (np.int64, ()),
            "bvh_lo": (np.float32, (3,)), "bvh_hi": (np.float32, (3,)), "bvh_child": (np.int32, ()),
            "bvh_count": (np.int32, ()), "bvh_order": (np.int32, ()), "wkb": (np.uint8, ()),
-           "wkb_offset": (np.int64, ()), "block_first": (np.int64, ()), "block_count": (np.int64, ()),
+           "wkb_offset": (np.int64, ()), "block_name": (np.uint8, ()), "block_name_offset": (np.int64, ()),
+           "block_first": (np.int64, ()), "block_count": (np.int64, ()),
            "block_box": (np.float32, (6,)), "atlas_block": (np.int32, ()), "atlas_side": (np.uint8, ()),
            "atlas_width": (np.int32, ()), "atlas_height": (np.int32, ()), "atlas_offset": (np.int64, ()),
            "atlas_tri_start": (np.int64, ()), "chart_rect": (np.int32, (5,)), "chart_box": (np.float32, (4,))}
@@ -213,14 +215,13 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
     """Prepare the buildings (if any) a tile at a time into ``path`` (an open temporary .npz; no pickles):
     each tile's triangles, blocks, BVH and facade atlases are made and written to ``scratch`` before the
     next tiles are read, and the tiles' BVHs joined under a top tree over their boxes — preprocess holds
-    a few tiles' work, the mesh as read (left in the file, for a binary PLY) and the blocks' names, not a
-    city's arrays. ``progress`` is told the tiles done and their number as each is. Returns what the
+    a few tiles' work, the mesh as read (left in the file, for a binary PLY) and each tile's BVH root, not
+    a city's arrays. ``progress`` is told the tiles done and their number as each is. Returns what the
     manifest records of it."""
     texel_m = scene.photons.facade_texel_m
     cols, texels = _Columns(scratch), TexelWriter(scratch)
-    names: list[Strings] = []  # per tile, its blocks' names
     roots: list[tuple] = []  # per tile: its BVH root's box, child and count, and the tree's depth
-    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "wkb",
+    n = dict.fromkeys(("triangles", "blocks", "nodes", "atlases", "charts", "texels", "by_atlas", "wkb", "names",
                        "dropped", "tiles", "tiles_done"), 0)
 
     def done() -> None:
@@ -246,12 +247,15 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
             first, index, tree = n["triangles"], BlockIndex.of(b), bvh_mod.build(b.triangles)
             cols.append(tri=b.triangles, normals=b.normals, material=b.material, block=b.block + np.int32(n["blocks"]),
                         side=b.side)
-            names.append(Strings.of(b.block_names))
-            cols.append(wkb=b.footprints.data, wkb_offset=b.footprints.offset[1:] + n["wkb"],
-                        block_first=index.first + first, block_count=index.count, block_box=index.box)
+            names = Strings.of(b.block_names)
+            cols.append(wkb=b.footprints.data, wkb_offset=b.footprints.offset[1:] + n["wkb"], block_name=names.data,
+                        block_name_offset=names.offset[1:] + n["names"], block_first=index.first + first,
+                        block_count=index.count, block_box=index.box)
             n["wkb"] += len(b.footprints.data)
+            n["names"] += len(names.data)
             child = bvh_mod.tile_nodes(tree, first, n["nodes"])
-            roots.append((tree.lo[0], tree.hi[0], child[0], tree.count[0], tree.depth))
+            # copies: a view of the root would hold the tile's whole tree (a city's: 20 MB) to the end
+            roots.append((tree.lo[0].copy(), tree.hi[0].copy(), child[0], tree.count[0], tree.depth))
             cols.append(bvh_lo=tree.lo[1:], bvh_hi=tree.hi[1:], bvh_child=child[1:], bvh_count=tree.count[1:],
                         bvh_order=tree.order + np.int32(first))
             queue.append((k, b, AtlasParts(len(b)), first, n["blocks"]))
@@ -285,11 +289,10 @@ def write_prepared(scene: Scene, path: Path, scratch: Path, progress: Callable[[
         while queue:
             finish()
 
-        starts = {"wkb_offset": [0], "atlas_offset": [0], "atlas_tri_start": [0]}  # offsets open with a 0
+        starts = dict.fromkeys(("wkb_offset", "block_name_offset", "atlas_offset", "atlas_tri_start"), [0])  # from 0
         arrays = {k: cols.chunked(k, starts.get(k, ())) for k in COLUMNS if not k.startswith("bvh_")}
         stored = texels.arrays()
-        packed = Strings.concat(names)
-        arrays.update(block_name=packed.data, block_name_offset=packed.offset, dropped=np.array(n["dropped"]),
+        arrays.update(dropped=np.array(n["dropped"]),
                       atlas_texel=np.array(texel_m), owner=stored.chunked("owner"), chart=stored.chunked("chart"),
                       version=np.array(PREPARED_VERSION))
         if roots:
@@ -383,18 +386,29 @@ def check_atlases(scene: Scene, b: Buildings, out: Path | None = None, before: f
 
 # ----------------------------------------------------------------------------- lamp grid
 
-def lamp_grid(lamps: Lamps, cell_m: float, domain: tuple[float, float, float, float]) -> dict:
-    """Regular grid of ``cell_m`` cells over the domain: ``"col,row"`` → lamp ids (JSON-able)."""
+def lamp_grid(lamps: Lamps, cell_m: float, domain: tuple[float, float, float, float]) -> Iterator[str]:
+    """Regular grid of ``cell_m`` cells over the domain, ``"col,row"`` → lamp ids, as the text of its JSON
+    (what ``json.dump(grid, indent=1)`` writes; cells in the order of their first lamp, a cell's lamps in
+    theirs) a cell at a time: a city's 100,000 ids as Python strings at once are 6 MB."""
     x0, y0 = domain[0], domain[1]
-    cells: dict[str, list[str]] = {}
-    if len(lamps):
-        col = np.floor((lamps.position[:, 0] - x0) / cell_m).astype(int)
-        row = np.floor((lamps.position[:, 1] - y0) / cell_m).astype(int)
-        for i, lamp_id in enumerate(lamps.ids):
-            cells.setdefault(f"{col[i]},{row[i]}", []).append(lamp_id)
-    return {"cell_m": cell_m, "min_local": [x0, y0], "domain_local": list(domain),
-            "cols": max(1, math.ceil((domain[2] - x0) / cell_m)),
-            "rows": max(1, math.ceil((domain[3] - y0) / cell_m)), "cells": cells}
+    head = json.dumps({"cell_m": cell_m, "min_local": [x0, y0], "domain_local": list(domain),
+                       "cols": max(1, math.ceil((domain[2] - x0) / cell_m)),
+                       "rows": max(1, math.ceil((domain[3] - y0) / cell_m)), "cells": {}}, indent=1)
+    yield head.removesuffix("{}\n}")
+    if not len(lamps):
+        yield "{}\n}"
+        return
+    cell = np.stack([np.floor((lamps.position[:, 0] - x0) / cell_m), np.floor((lamps.position[:, 1] - y0) / cell_m)],
+                    axis=1).astype(np.int64)
+    _, first, which = np.unique(cell, axis=0, return_index=True, return_inverse=True)
+    first_of = first[which.ravel()]  # per lamp, the first lamp of its cell
+    order = np.argsort(first_of, kind="stable")
+    sep = "{\n"
+    for rows in np.split(order, np.flatnonzero(np.diff(first_of[order])) + 1):
+        ids = ",\n   ".join(map(json.dumps, lamps.ids.take(rows)))
+        yield f'{sep}  "{cell[rows[0], 0]},{cell[rows[0], 1]}": [\n   {ids}\n  ]'
+        sep = ",\n"
+    yield "\n }\n}"
 
 
 def lamps_near(grid: dict, x: float, y: float, radius: float) -> list[str]:
