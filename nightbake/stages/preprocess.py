@@ -15,6 +15,8 @@ import math
 import os
 import warnings
 from collections import deque
+from itertools import islice
+from json.encoder import encode_basestring_ascii
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -403,10 +405,11 @@ def lamp_grid(lamps: Lamps, cell_m: float, domain: tuple[float, float, float, fl
     _, first, which = np.unique(cell, axis=0, return_index=True, return_inverse=True)
     first_of = first[which.ravel()]  # per lamp, the first lamp of its cell
     order = np.argsort(first_of, kind="stable")
-    sep = "{\n"
-    for rows in np.split(order, np.flatnonzero(np.diff(first_of[order])) + 1):
-        ids = ",\n   ".join(map(json.dumps, lamps.ids.take(rows)))
-        yield f'{sep}  "{cell[rows[0], 0]},{cell[rows[0], 1]}": [\n   {ids}\n  ]'
+    starts = np.flatnonzero(np.r_[True, np.diff(first_of[order]) != 0])
+    ids = map(encode_basestring_ascii, lamps.ids.take(order))  # decoded a few thousand at a time
+    sep, between = "{\n", ",\n   "
+    for (col, row), size in zip(cell[order[starts]].tolist(), np.diff(np.r_[starts, len(order)]).tolist()):
+        yield f'{sep}  "{col},{row}": [\n   {between.join(islice(ids, size))}\n  ]'
         sep = ",\n"
     yield "\n }\n}"
 
