@@ -239,6 +239,23 @@ def test_tiles_find_the_blocks_and_courtyards_of_the_whole_city(tmp_path, named)
     assert sorted(p.area for p in tiled.footprints) == pytest.approx(sorted(p.area for p in whole.footprints))
 
 
+@pytest.mark.parametrize("cols, rows", [(1, 1), (1, 7), (2, 2), (8, 8), (24, 24), (13, 5), (3, 40), (7, 9)])
+def test_tiles_follow_a_curve_of_neighbours_in_compact_runs(cols, rows):
+    """The tiles' order (:func:`curve_ranks`): every cell once; cells one after the other side by side
+    (one diagonal step at most, where both sides are odd); a run of 16 within a box of 8 × 8 cells at
+    most, where a run of a row numbered row by row spans the grid's width."""
+    from nightbake.core.geometry import curve_ranks
+
+    rank = curve_ranks(cols, rows)
+    assert rank.shape == (rows, cols) and sorted(rank.ravel().tolist()) == list(range(cols * rows))
+    path = np.argwhere(rank >= 0)[np.argsort(rank.ravel())]  # (row, col) in the curve's order
+    step = np.abs(np.diff(path, axis=0))
+    assert (step.max(axis=1, initial=0) == 1).all() and (step.sum(axis=1) == 2).sum() <= (cols % 2) * (rows % 2)
+    if min(cols, rows) >= 8:
+        for k in range(len(path) - 15):
+            assert (np.ptp(path[k:k + 16], axis=0) < 8).all()
+
+
 def test_a_block_crossing_a_tile_edge_is_cut_there(tmp_path):
     from nightbake.core.geometry import load_building_tiles
 

@@ -336,20 +336,56 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
     return (tris[0] if len(tris) == 1 else np.concatenate(tris)), m.names, part, m.glass
 
 
+def curve_ranks(cols: int, rows: int) -> np.ndarray:
+    """(rows, cols) int64: each cell's place along a generalised Hilbert curve over the grid (Červený's
+    "gilbert", for any width and height): cells one after the other are side by side (at most one step
+    is diagonal, where both sides are odd), and a run of them is a compact patch, where a run of cells
+    numbered row by row jumps across the grid at each row's end."""
+    rank = np.zeros((rows, cols), np.int64)
+    stack = [(0, 0, cols, 0, 0, rows) if cols >= rows else (0, 0, 0, rows, cols, 0)]
+    k = 0
+    while stack:  # (x, y) a corner, (ax, ay) the long side, (bx, by) the other: split until a line
+        x, y, ax, ay, bx, by = stack.pop()
+        w, h = abs(ax + ay), abs(bx + by)
+        da, db = (int(np.sign(ax)), int(np.sign(ay))), (int(np.sign(bx)), int(np.sign(by)))
+        if h == 1 or w == 1:
+            step, n = (da, w) if h == 1 else (db, h)
+            for i in range(n):
+                rank[y + i * step[1], x + i * step[0]] = k
+                k += 1
+            continue
+        ax2, ay2, bx2, by2 = ax // 2, ay // 2, bx // 2, by // 2
+        if 2 * w > 3 * h:  # long: two halves along it
+            if abs(ax2 + ay2) % 2 and w > 2:
+                ax2, ay2 = ax2 + da[0], ay2 + da[1]
+            stack += [(x + ax2, y + ay2, ax - ax2, ay - ay2, bx, by), (x, y, ax2, ay2, bx, by)]
+        else:  # up the short side, along the long one, back down
+            if abs(bx2 + by2) % 2 and h > 2:
+                bx2, by2 = bx2 + db[0], by2 + db[1]
+            stack += [(x + (ax - da[0]) + (bx2 - db[0]), y + (ay - da[1]) + (by2 - db[1]), -bx2, -by2,
+                       -(ax - ax2), -(ay - ay2)), (x + bx2, y + by2, ax, ay, bx - bx2, by - by2),
+                      (x, y, bx2, by2, ax2, ay2)]
+    return rank
+
+
 def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray | None]]]:
-    """The mesh cut into square tiles of ``tile_m`` from its south-west corner, in rows: per tile its
-    pieces, (part, faces or None for all). A named block goes whole to the tile of its centre; a mesh of
-    one part is cut into its connected parts (faces sharing vertices), each going whole to the tile of
-    its centre. A city smaller than a tile is one tile, its parts in their order."""
+    """The mesh cut into square tiles of ``tile_m`` from its south-west corner, along a curve of neighbours
+    (:func:`curve_ranks`: the blocks, and so the facade atlases and their pages, go tile by tile, and a
+    page of a few tiles is a patch of the city): per tile its pieces, (part, faces or None for all). A
+    named block goes whole to the tile of its centre; a mesh of one part is cut into its connected parts
+    (faces sharing vertices), each going whole to the tile of its centre. A city smaller than a tile is
+    one tile, its parts in their order."""
     whole = [[(p, None) for p in range(len(m.names))]]
     lo, hi = np.split(m.bounds_xy(), 2)
     if np.all(hi - lo < tile_m):
         return whole
-    cols = int((hi[0] - lo[0]) // tile_m) + 1
 
-    def tile_of(centre: np.ndarray) -> np.ndarray:  # (k, 2) world xy → (k,) tile, row by row
+    cols, rows = (int(n) for n in (hi - lo) // tile_m + 1)
+    rank = curve_ranks(cols, rows)
+
+    def tile_of(centre: np.ndarray) -> np.ndarray:  # (k, 2) world xy → (k,) the tile's place on the curve
         cell = np.floor((centre - lo) / tile_m).astype(np.int64)
-        return cell[:, 1] * cols + cell[:, 0]
+        return rank[cell[:, 1], cell[:, 0]]
 
     if len(m.names) > 1:  # named blocks: the centre of a block is its parts' box centres, averaged
         block = np.unique([nm.split("/")[0] for nm in m.names], return_inverse=True)[1].ravel()

@@ -37,7 +37,7 @@ from nightbake.core.packed import Strings
 from nightbake.core.raster import Grid
 from nightbake.core.region import BlockIndex, NearTriangles, in_block_order
 
-PREPARED_VERSION = 6  # bump when prepared.npz changes shape: older folders are preprocessed again
+PREPARED_VERSION = 7  # bump when prepared.npz changes shape or order: older folders are preprocessed again
 # the arrays per triangle, per chart and per BVH node stay in the prepared file, read as a stage asks
 IN_FILE = ("tri", "normals", "material", "block", "side", "tri_atlas", "tri_uv", "tri_chart", "tri_texel_area",
            "chart_rect", "chart_box", "atlas_tri", "wkb", "wkb_offset", "block_name", "block_name_offset", "bvh_lo",

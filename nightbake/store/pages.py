@@ -1,8 +1,11 @@
 """Facade maps stored as pages: one EXR per run of facade atlases.
 
 A page is a run of consecutive atlases (:meth:`AtlasSet.pages`: at most ``[tiles]
-texels``² texels; as atlases go in Morton order of their blocks, a compact patch of
-the city). Its file ``FOLDER/page_A0_A1.exr`` is one image holding atlases A0 … A1 - 1
+texels``² texels). Atlases go in Morton order of their blocks within a preprocess tile, and
+tile after tile along a curve of neighbours (:func:`nightbake.core.geometry.curve_ranks`), so
+a page is a compact patch of the city, whatever its size: in the 100,000-lamp bench city at
+most 2.0 × 3.0 km with 1,752 lamps in reach, in the 10,000-lamp one 2.0 × 2.5 km with 1,460
+(with the tiles row by row, a page across a row's end spanned the city: 12 × 1 km, 8,650). Its file ``FOLDER/page_A0_A1.exr`` is one image holding atlases A0 … A1 - 1
 side by side (:func:`pack`: rows of atlases, tallest first); its ``nightbake:layout``
 attribute lists, per atlas, [atlas, x, y, width, height, block, side], so any EXR
 reader can cut an atlas out. A page that would hold only zeros has no file. The
