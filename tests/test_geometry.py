@@ -256,6 +256,17 @@ def test_tiles_follow_a_curve_of_neighbours_in_compact_runs(cols, rows):
             assert (np.ptp(path[k:k + 16], axis=0) < 8).all()
 
 
+def test_a_grid_too_large_for_the_curve_is_cut_into_the_same_tiles_row_by_row(tmp_path, monkeypatch):
+    from nightbake.core.geometry import load_building_tiles
+
+    path = write_boxes(tmp_path / "city.ply", spread_city())
+    curve = [blocks_as_sets(b) for b in load_building_tiles(path, np.zeros(2), 50.0)]
+    monkeypatch.setattr(geometry, "CURVE_TILES", 4)  # fewer than the city's 7 × 4 tiles
+    rows = [blocks_as_sets(b) for b in load_building_tiles(path, np.zeros(2), 50.0)]
+    assert len(curve) == len(rows) == 12 and curve != rows  # the same tiles in another order
+    assert set(map(frozenset, curve)) == set(map(frozenset, rows))  # each tile with the same blocks
+
+
 def test_a_block_crossing_a_tile_edge_is_cut_there(tmp_path):
     from nightbake.core.geometry import load_building_tiles
 

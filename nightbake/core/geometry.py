@@ -336,6 +336,9 @@ def load_mesh_triangles(path: Path) -> tuple[np.ndarray, list[str], np.ndarray, 
     return (tris[0] if len(tris) == 1 else np.concatenate(tris)), m.names, part, m.glass
 
 
+CURVE_TILES = 1 << 16  # tiles ordered along the curve at most (its ranks are made in Python: under a second)
+
+
 def curve_ranks(cols: int, rows: int) -> np.ndarray:
     """(rows, cols) int64: each cell's place along a generalised Hilbert curve over the grid (Červený's
     "gilbert", for any width and height): cells one after the other are side by side (at most one step
@@ -350,9 +353,9 @@ def curve_ranks(cols: int, rows: int) -> np.ndarray:
         da, db = (int(np.sign(ax)), int(np.sign(ay))), (int(np.sign(bx)), int(np.sign(by)))
         if h == 1 or w == 1:
             step, n = (da, w) if h == 1 else (db, h)
-            for i in range(n):
-                rank[y + i * step[1], x + i * step[0]] = k
-                k += 1
+            i = np.arange(n)
+            rank[y + i * step[1], x + i * step[0]] = k + i
+            k += n
             continue
         ax2, ay2, bx2, by2 = ax // 2, ay // 2, bx // 2, by // 2
         if 2 * w > 3 * h:  # long: two halves along it
@@ -381,11 +384,12 @@ def tile_pieces(m: MeshParts, tile_m: float) -> list[list[tuple[int, np.ndarray 
         return whole
 
     cols, rows = (int(n) for n in (hi - lo) // tile_m + 1)
-    rank = curve_ranks(cols, rows)
+    # a grid of more tiles (a city 128 km across in tiles of 500 m) is numbered row by row instead
+    rank = curve_ranks(cols, rows) if cols * rows <= CURVE_TILES else None
 
     def tile_of(centre: np.ndarray) -> np.ndarray:  # (k, 2) world xy → (k,) the tile's place on the curve
         cell = np.floor((centre - lo) / tile_m).astype(np.int64)
-        return rank[cell[:, 1], cell[:, 0]]
+        return cell[:, 1] * cols + cell[:, 0] if rank is None else rank[cell[:, 1], cell[:, 0]]
 
     if len(m.names) > 1:  # named blocks: the centre of a block is its parts' box centres, averaged
         block = np.unique([nm.split("/")[0] for nm in m.names], return_inverse=True)[1].ravel()
