@@ -107,7 +107,8 @@ def map_large_arrays() -> None:
     threshold to the largest block freed (up to 32 MB), after which a tile's or page's arrays are cut from
     the heap, and what they leave between longer-lived blocks stays resident (RssAnon between facade
     pages: 36 MB more for a 10,000-lamp city, 43 MB for a 100,000-lamp one). The price is a fresh
-    page-fault per page of each such array: the 100,000-lamp city's facade bake takes 4 s more."""
+    page-fault per page of each such array: the 100,000-lamp city's facade bake takes about 6 s more
+    (22–23 s against 17 s, peaking at 143 MB against 167–171 MB)."""
     mallopt = _glibc("mallopt")
     if mallopt is not None:
         mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)

@@ -311,8 +311,11 @@ def _open_exr(path: Path, header_only: bool = False):
 
 def read_exr_attributes(path: Path) -> dict[str, str | float | int]:
     """The ``nightbake:`` attributes of an EXR's header (without the prefix), its pixels unread."""
-    return {k.partition(":")[2]: v for k, v in _open_exr(path, header_only=True).header().items()
-            if k.startswith("nightbake:")}
+    return _attributes(_open_exr(path, header_only=True).header())
+
+
+def _attributes(header: dict) -> dict[str, str | float | int]:
+    return {k.partition(":")[2]: v for k, v in header.items() if k.startswith("nightbake:")}
 
 
 def write_png(path: Path, rgb8: np.ndarray) -> None:
@@ -359,6 +362,11 @@ def read_image(path: Path) -> np.ndarray:
 def read_exr(path: Path) -> np.ndarray:
     """Read a float EXR (one :func:`write_exr` wrote, or any other): (H, W) float32 for one channel, else
     (H, W, C): R, G, B and A first, in that order, then the others in the file's."""
+    return read_exr_and_attributes(path)[0]
+
+
+def read_exr_and_attributes(path: Path) -> tuple[np.ndarray, dict[str, str | float | int]]:
+    """:func:`read_exr`'s pixels and :func:`read_exr_attributes`' attributes, from one read of the header."""
     head = _open_exr(path, header_only=True).header()
     (x0, y0), (x1, y1) = head["dataWindow"]
     w, h, c = int(x1) - int(x0) + 1, int(y1) - int(y0) + 1, len(head["channels"])
@@ -370,7 +378,7 @@ def read_exr(path: Path) -> np.ndarray:
     if not np.isfinite(a).all():
         bad = np.argwhere(~np.isfinite(a))[0]
         raise NightbakeError(f"non-finite pixel value at row {bad[0]}, column {bad[1]}", path)
-    return a[:, :, 0] if c == 1 else a
+    return a[:, :, 0] if c == 1 else a, _attributes(head)
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:

@@ -5,12 +5,12 @@ texels``² texels). Atlases go in Morton order of their blocks within a preproce
 tile after tile along a curve of neighbours (:func:`nightbake.core.geometry.curve_ranks`), so
 a page is a compact patch of the city, whatever its size: in the 100,000-lamp bench city at
 most 2.0 × 3.0 km with 1,752 lamps in reach, in the 10,000-lamp one 2.0 × 2.5 km with 1,460
-(with the tiles row by row, a page across a row's end spanned the city: 12 × 1 km, 8,650). Its file ``FOLDER/page_A0_A1.exr`` is one image holding atlases A0 … A1 - 1
-side by side (:func:`pack`: rows of atlases, tallest first); its ``nightbake:layout``
-attribute lists, per atlas, [atlas, x, y, width, height, block, side], so any EXR
-reader can cut an atlas out. A page that would hold only zeros has no file. The
-manifest keeps one record per map with each page's key and file hash, as it does the
-tiles of a floor map (:mod:`nightbake.store.tiles`): a stage remakes the pages whose
+(with the tiles row by row, a page across a row's end spanned the city: 12 × 1 km, 8,650).
+Its file ``FOLDER/page_A0_A1.exr`` is one image holding atlases A0 … A1 - 1 side by side
+(:func:`pack`: rows of atlases, tallest first); its ``nightbake:layout`` attribute lists, per
+atlas, [atlas, x, y, width, height, block, side], so any EXR reader can cut an atlas out. A
+page that would hold only zeros has no file. The manifest keeps one record per map with each
+page's key and file hash, as it does the tiles of a floor map (:mod:`nightbake.store.tiles`): a stage remakes the pages whose
 key changed and links those another map holds, and the record grows with the pages,
 not with the atlases. (One image, not a multi-part file of an atlas each: OpenEXR
 holds every part's buffers open until the file closes, about 100 kB a part.)
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nightbake.core.imageio import read_exr, read_exr_attributes, write_exr
+from nightbake.core.imageio import read_exr_and_attributes, write_exr
 from nightbake.core.recent import Recent
 from nightbake.store.manifest import page_file
 
@@ -71,8 +71,8 @@ def write_page(path: Path, a0: int, images: list[np.ndarray], about: list[dict],
 
 def read_page(path: Path) -> dict[int, np.ndarray]:
     """Atlas → its (h, w) float32 image, of a page file :func:`write_page` wrote."""
-    page = read_exr(path)
-    layout = json.loads(read_exr_attributes(path)["layout"])
+    page, attributes = read_exr_and_attributes(path)
+    layout = json.loads(attributes["layout"])
     return {a: page[y:y + h, x:x + w].copy() for a, x, y, w, h, *_ in layout}  # copies: a kept atlas keeps no page
 
 
