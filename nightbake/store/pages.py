@@ -10,10 +10,10 @@ Its file ``FOLDER/page_A0_A1.exr`` is one image holding atlases A0 … A1 - 1 si
 (:func:`pack`: rows of atlases, tallest first); its ``nightbake:layout`` attribute lists, per
 atlas, [atlas, x, y, width, height, block, side], so any EXR reader can cut an atlas out. A
 page that would hold only zeros has no file. The manifest keeps one record per map with each
-page's key and file hash, as it does the tiles of a floor map (:mod:`nightbake.store.tiles`): a stage remakes the pages whose
-key changed and links those another map holds, and the record grows with the pages,
-not with the atlases. (One image, not a multi-part file of an atlas each: OpenEXR
-holds every part's buffers open until the file closes, about 100 kB a part.)
+page's key and file hash, as it does the tiles of a floor map (:mod:`nightbake.store.tiles`): a
+stage remakes the pages whose key changed and links those another map holds, and the record
+grows with the pages, not with the atlases. (One image, not a multi-part file of an atlas each:
+OpenEXR holds every part's buffers open until the file closes, about 100 kB a part.)
 """
 
 from __future__ import annotations
