@@ -38,7 +38,9 @@ def test_lru_eviction_and_state(tmp_path):
     assert (c["hits"], c["misses"], c["evictions"], c["capacity"]) == (1, 4, 1, 3)
     states = manifest(tmp_path)["lamps"]
     assert states["improved"]["L1"] == ws.light.keys["L1"] and states["cached"]["L3"] == ws.light.keys["L3"]
-    assert "L4" in states["aerial"] and len(states["aerial"]) + len(states["improved"]) + len(states["cached"]) == 5
+    lamps_file = manifest(tmp_path)["inputs"]["lamps.csv"]
+    assert states["lamps_sha256"] == lamps_file["sha256"] and "lamps" in lamps_file["roles"]
+    assert (states["count"], states["aerial"], len(states["improved"]), len(states["cached"])) == (5, 1, 1, 3)
     assert ws.manifest.lamps["L4"].state == "aerial" and ws.manifest.lamps["L0"].state == "cached"
     slots = [rec["slot"] for rec in c["entries"].values()]
     assert len(set(slots)) == 3 and max(slots) < 3   # the freed slot was reused
@@ -107,17 +109,42 @@ def test_a_torn_page_drops_its_entries(tmp_path):
     np.testing.assert_array_equal(again.light.floor_map("L1")[0], ws.light.floor_map("L1")[0])
 
 
-def test_a_folder_of_schema_2_keeps_its_lamp_states_and_is_rewritten_in_the_present_schema(tmp_path):
+def test_folders_of_schemas_2_and_3_keep_their_lamp_states_and_are_rewritten_in_the_present_schema(tmp_path):
     ws = ws_for(tmp_path, capacity=1)
     ws.light.ensure_traced(["L0", "L1"])  # L0 improved, L1 cached, the others aerial
     path = tmp_path / "out" / "manifest.json"
     now = json.loads(path.read_text())
-    per_lamp = {i: {"state": "aerial", "key": None} for i in now["lamps"]["aerial"]}
+    assert {k: now["lamps"][k] for k in ("count", "aerial")} == {"count": 5, "aerial": 3}
+    per_lamp = {i: {"state": "aerial", "key": None} for i in ws.lamps.ids}
     per_lamp.update({i: {"state": st, "key": k} for st in ("improved", "cached") for i, k in now["lamps"][st].items()})
-    assert sorted(per_lamp) == [f"L{i}" for i in range(5)] and per_lamp["L0"]["state"] == "improved"
-    path.write_text(json.dumps({**now, "schema": "nightbake-manifest/2", "lamps": per_lamp}))
-    m = Manifest(tmp_path / "out")
-    assert [m.lamps[i] for i in per_lamp] == [LampState(v["state"], v["key"]) for v in per_lamp.values()]
-    m.save()
-    again = json.loads(path.read_text())
-    assert again["schema"] == SCHEMA and again["lamps"] == now["lamps"]
+    assert per_lamp["L0"]["state"] == "improved" and per_lamp["L1"]["state"] == "cached"
+    aerial_ids = [i for i, v in per_lamp.items() if v["state"] == "aerial"]
+    for schema, lamps in (("nightbake-manifest/2", per_lamp),
+                          ("nightbake-manifest/3", {"aerial": aerial_ids, "improved": now["lamps"]["improved"],
+                                                    "cached": now["lamps"]["cached"]})):
+        path.write_text(json.dumps({**now, "schema": schema, "lamps": lamps}))
+        m = Manifest(tmp_path / "out")
+        assert [m.lamps[i] for i in per_lamp] == [LampState(v["state"], v["key"]) for v in per_lamp.values()]
+        assert len(m.lamps) == 5 and sorted(v.state for v in m.lamps.values()) == ["aerial"] * 3 + ["cached", "improved"]
+        m.save()
+        again = json.loads(path.read_text())
+        assert again["schema"] == SCHEMA and again["lamps"] == {**now["lamps"], "lamps_sha256": None}
+        pipeline.run_improve(pipeline.Workspace(load_scene(tmp_path / "s"), tmp_path / "out"))
+        assert json.loads(path.read_text())["lamps"] == now["lamps"]  # the next stage records the lamps file again
+
+
+def test_the_lamp_states_do_not_grow_with_the_aerial_lamps(tmp_path):
+    """A city's aerial lamps are a count: the manifest's lamp states hold only the computed lamps."""
+    ws = ws_for(tmp_path, capacity=1)
+    ws.light.ensure_traced(["L0"])
+    few = (tmp_path / "out" / "manifest.json").read_text()
+    many = write_scene(tmp_path / "s", LAMPS + [dict(LAMPS[4], id=f"M{i:05d}", x=60.0 + 0.01 * i) for i in range(2000)],
+                       boxes=[(12, 4, 30, 12, 10)], names=["b/0"],
+                       extra="[cache]\ncapacity_lamps = 1\n[photons]\nper_lamp = 20000\n")
+    ws = pipeline.Workspace(load_scene(many), tmp_path / "out")
+    pipeline.run_preprocess(ws)
+    pipeline.run_bake(ws)
+    ws.light.ensure_traced(["L0"])
+    states = json.loads((tmp_path / "out" / "manifest.json").read_text())["lamps"]
+    assert (states["count"], states["aerial"], list(states["cached"])) == (2005, 2004, ["L0"])
+    assert len(json.dumps(states)) - len(json.dumps(json.loads(few)["lamps"])) == 6  # "5" → "2005", "4" → "2004"

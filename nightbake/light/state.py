@@ -321,7 +321,7 @@ class LightState:
         pages = K.digest([[k, s] for k, s in scales])
         self.cache.flush(self.cache.facade_parts(scales) if self.cache.record.facade_key != pages else None)
         self.cache.record.facade_key = pages
-        m.lamps = LampStates.of(lamps.ids, computed, set(cached))
+        m.lamps = LampStates.of(len(lamps), ws.files.sha256(ws.scene.lamps.file, "lamps"), computed, set(cached))
         m.photons = {i: {**self.record.entries[k].stats, "flux_lm": float(lamps.flux[lamps.index_of(i)]),
                          "computed_with_lm": self.record.entries[k].flux_lm} for i, k in computed.items()}
         m.save()

@@ -25,13 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from nightbake.core.imageio import atomic_path
-from nightbake.core.packed import Strings
 from nightbake.errors import NightbakeError
 
-SCHEMA = "nightbake-manifest/3"
+SCHEMA = "nightbake-manifest/4"
 
 
 def sha256_file(path: Path) -> str:
@@ -215,58 +212,56 @@ class LampState(Record):
 
 @dataclass
 class LampStates(Record):
-    """Every lamp's state, stored by state: the ids of the ``aerial`` lamps (in lamp order) and, for the
-    ``improved`` and ``cached`` ones, their keys — a city's 100,000 lamps are a list of ids, not 100,000
-    records, and in memory one buffer (:class:`Strings`). Reads as a mapping id → :class:`LampState`."""
+    """Every lamp's state: the keys of the ``improved`` and ``cached`` lamps, and how many of the lamps
+    file's lamps (``count``, the file's ``lamps_sha256``) are ``aerial`` — every lamp not listed. A
+    city's states are as small as its traced lamps, not a record or an id per lamp. Reads as a mapping
+    id → :class:`LampState` of the scene's lamps."""
 
-    aerial: Strings = field(default_factory=lambda: Strings.of(()))
+    count: int = 0
+    aerial: int = 0
+    lamps_sha256: str | None = None
     improved: dict[str, str] = field(default_factory=dict)
     cached: dict[str, str] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self.aerial = Strings.of(self.aerial)
+    @classmethod
+    def of(cls, count: int, lamps_sha256: str | None, computed: dict[str, str], cached: set[str]) -> LampStates:
+        """The states of a scene's ``count`` lamps: cached (in ``cached``), else improved (in ``computed``,
+        lamp id → key, all of them the scene's), else aerial."""
+        return cls(count, count - len(computed), lamps_sha256, {i: k for i, k in computed.items() if i not in cached},
+                   {i: k for i, k in computed.items() if i in cached})
 
     @classmethod
-    def of(cls, ids, computed: dict[str, str], cached: set[str]) -> LampStates:
-        """The states of lamps ``ids``: cached (in ``cached``), else improved (in ``computed``: their keys),
-        else aerial."""
-        ids = Strings.of(ids)
-        aerial = np.ones(len(ids), bool)
-        rows = ids.rows_of(computed)
-        aerial[rows[rows >= 0]] = False
-        return cls(ids.take(aerial), {i: k for i, k in computed.items() if i not in cached},
-                   {i: k for i, k in computed.items() if i in cached})
+    def from_json(cls, data: dict) -> LampStates:
+        if isinstance(data.get("aerial"), list):  # nightbake-manifest/3: the aerial lamps' ids
+            data = {**data, "aerial": len(data["aerial"])}
+            data["count"] = data["aerial"] + len(data.get("improved", {})) + len(data.get("cached", {}))
+        return super().from_json(data)
 
     @classmethod
     def from_records(cls, data: dict) -> LampStates:
         """The states as nightbake-manifest/2 kept them: a record per lamp."""
-        aerial, out = [], cls()
+        out = cls(count=len(data))
         for i, v in data.items():
             if v["state"] == "aerial":
-                aerial.append(i)
+                out.aerial += 1
             else:
                 getattr(out, v["state"])[i] = v["key"]
-        out.aerial = Strings.of(aerial)
         return out
 
-    def to_json(self) -> dict:
-        return {"aerial": list(self.aerial), "improved": self.improved, "cached": self.cached}
-
     def __getitem__(self, lamp_id: str) -> LampState:
+        """The state of the scene's lamp ``lamp_id``: aerial unless it is listed."""
         for state in ("cached", "improved"):
             key = getattr(self, state).get(lamp_id)
             if key is not None:
                 return LampState(state, key)
-        if lamp_id in self.aerial:
-            return LampState("aerial")
-        raise KeyError(lamp_id)
+        return LampState("aerial")
 
     def __len__(self) -> int:
-        return len(self.aerial) + len(self.improved) + len(self.cached)
+        return self.count
 
     def values(self) -> list[LampState]:
-        return [LampState("aerial")] * len(self.aerial) + [LampState(st, k) for st in ("improved", "cached")
-                                                           for k in getattr(self, st).values()]
+        return [LampState("aerial")] * self.aerial + [LampState(st, k) for st in ("improved", "cached")
+                                                      for k in getattr(self, st).values()]
 
 
 @dataclass
@@ -279,7 +274,7 @@ class ViewRecord(Record):
 
 SECTIONS: dict[str, type] = {"inputs": InputRecord, "outputs": OutputRecord, "stages": StageRecord,
                              "aerial": AerialRecord, "views": ViewRecord}
-READABLE = ("nightbake-manifest/2", SCHEMA)  # /2 differs only in its lamp states (LampStates.from_records)
+READABLE = ("nightbake-manifest/2", "nightbake-manifest/3", SCHEMA)  # they differ only in their lamp states
 
 
 class Manifest:
@@ -300,12 +295,9 @@ class Manifest:
                 raise NightbakeError(f"manifest schema {got!r} is not {SCHEMA!r} (another nightbake version "
                                      "made this folder); use a fresh output folder", self.path)
         try:
-            # the lamp states first, their ids as read let go before the other records are made: records
-            # made among them would hold the heap's pages they leave (100,000 lamps' ids are 6 MB)
-            lamps = data.pop("lamps", None) or {}
+            lamps = data.get("lamps") or {}
             self.lamps = (LampStates.from_records(lamps) if data.get("schema") == "nightbake-manifest/2"
                           else LampStates.from_json(lamps))
-            del lamps
             self.scene: dict = data.get("scene", {})
             self.parameters: dict = data.get("parameters", {})
             self.products: dict[str, str] = data.get("products", {})
