@@ -27,3 +27,17 @@ def test_a_lamps_keys_are_the_digest_of_its_id_profile_and_placement_in_lamp_ord
     brighter = lamps.subset([0, 1])
     brighter.flux[1] *= 2  # flux moves the aerial signature, not the photon maps' key
     assert K.lamp_keys(brighter, "context")["A"] == keys["A"] and K.aerial_signatures(brighter).at(1) != sigs.at(1)
+
+
+def test_keys_are_made_as_asked_for_and_the_same_made_one_at_a_time_or_at_once(tmp_path):
+    rows = ["id,x,y,z,flux_lm,profile,azimuth_deg"] + [f"L{i},{i * 3.5},{i % 7},{6 + i % 4},{900 + i},cosine:{1 + i % 3},"
+                                                        f"{i * 37 % 360}" for i in range(300)]
+    (tmp_path / "l.csv").write_text("\n".join(rows) + "\n")
+    lamps = load_lamps(tmp_path / "l.csv", np.zeros(2), "isotropic")
+    lazy = K.lamp_keys(lamps, "context")
+    assert lazy["L250"] and int(lazy._made.sum()) == 1  # a trace of one lamp of a city makes its key only
+    order = np.random.default_rng(3).permutation(300)
+    by_one = [lazy.at(int(k)) for k in order]
+    at_once = K.lamp_keys(lamps, "context").make(order[::-1])
+    assert by_one == [at_once.at(int(k)) for k in order] and int(at_once._made.sum()) == 300
+    assert len(set(by_one)) == 300 and K.aerial_signatures(lamps).at(5) != lazy.at(5)

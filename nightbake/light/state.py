@@ -50,8 +50,8 @@ class LightState:
 
     # ------------------------------------------------------------------ keys
     @cached_property
-    def keys(self) -> dict[str, str]:
-        """Each lamp's photon-map key."""
+    def keys(self) -> K.LampDigests:
+        """Each lamp's photon-map key (made as asked for)."""
         ws, st = self.ws, self.settings
         m = ws.materials()
         floor = ws.albedo_key if m.floor_image is not None else m.floor_albedo
@@ -66,8 +66,10 @@ class LightState:
 
     def computed(self) -> dict[str, str]:
         """Lamp id → key of the lamps whose share holds, in lamp order."""
-        lamps, keys = self.ws.lamps, self.keys
-        held = [(lamps.index_of(e.lamp), e.lamp, k) for k, e in self.record.entries.items() if keys.get(e.lamp) == k]
+        lamps, keys, entries = self.ws.lamps, self.keys, self.record.entries
+        rows = lamps.ids.rows_of([e.lamp for e in entries.values()])
+        keys.make(rows[rows >= 0])  # at once: a city's record may hold every lamp
+        held = [(r, e.lamp, k) for r, (k, e) in zip(rows.tolist(), entries.items()) if r >= 0 and keys.at(r) == k]
         return {i: k for _, i, k in sorted(held)}
 
     def cached_lamps(self) -> list[str]:
@@ -88,6 +90,7 @@ class LightState:
         so eviction loses nothing), then bring I, L_remaining and the lamp states up to date."""
         ws, lamps = self.ws, self.ws.lamps
         ids = list(dict.fromkeys(lamp_ids))
+        self.keys.make(lamps.rows_of(ids))  # at once, not one lamp at a time
         hits, misses = [], []
         for i in ids:
             e = self.cache.record.entries.get(self.keys[i])

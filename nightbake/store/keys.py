@@ -96,15 +96,40 @@ def profile_digest(p: Profile) -> str:
 
 
 class LampDigests(Mapping[str, str]):
-    """Lamp id → its key of KEY_CHARS hex digits, held as KEY_CHARS / 2 bytes a lamp in the lamps' order
-    (a dict of strings takes 110 bytes a lamp: 11 MB in a city of 100,000)."""
+    """Lamp id → its key of KEY_CHARS hex digits: the digest of ``context`` and the lamp's id, profile
+    content, position and orientation (and ``with_flux``, its flux), made when a lamp's is first asked
+    for (a trace of 32 lamps of a city of 100,000 makes 32, where all took 0.32 s) and held as
+    KEY_CHARS / 2 bytes a lamp in the lamps' order (a dict of strings takes 110 bytes a lamp)."""
 
-    def __init__(self, lamps: Lamps, raw: np.ndarray):
-        self.lamps, self.raw = lamps, raw  # (n, KEY_CHARS // 2) uint8
+    def __init__(self, lamps: Lamps, context: str, with_flux: bool):
+        self.lamps, self._context, self._with_flux = lamps, context.encode(), with_flux
+        self._profiles = [profile_digest(p).encode() for p in lamps.profiles]
+        # zeroed pages are mapped when first written: a city's rows take memory as their keys are made
+        self._raw = np.zeros((len(lamps), KEY_CHARS // 2), np.uint8)
+        self._made = np.zeros(len(lamps), bool)
+
+    def make(self, rows) -> LampDigests:
+        """Make the keys of rows ``rows`` (k,) not made yet, at once (one lamp at a time costs 3 times more)."""
+        rows = np.asarray(rows, np.int64).ravel()
+        rows = rows[~self._made[rows]]
+        if len(rows):
+            lamps = self.lamps
+            cols = [lamps.position[rows], lamps.azimuth_deg[rows, None], lamps.tilt_deg[rows, None]]
+            data = np.ascontiguousarray(np.concatenate(cols + [lamps.flux[rows, None]] * self._with_flux, 1), np.float64)
+            made = []
+            for lamp_id, prof, row in zip(lamps.ids.take(rows), lamps.profile_index[rows].tolist(), data):
+                h = hashlib.sha256(self._context)
+                h.update(lamp_id.encode("utf-8") + b"\0" + self._profiles[prof] + row.tobytes())
+                made.append(h.digest()[:KEY_CHARS // 2])
+            self._raw[rows] = np.frombuffer(b"".join(made), np.uint8).reshape(len(rows), -1)
+            self._made[rows] = True
+        return self
 
     def at(self, k: int) -> str:
         """The key of row ``k``."""
-        return self.raw[k].tobytes().hex()
+        if not self._made[k]:
+            self.make([k])
+        return self._raw[k].tobytes().hex()
 
     def __getitem__(self, lamp_id: str) -> str:
         try:
@@ -119,29 +144,16 @@ class LampDigests(Mapping[str, str]):
         return len(self.lamps)
 
 
-def _per_lamp(lamps: Lamps, context: str, with_flux: bool) -> LampDigests:
-    prof = [profile_digest(p).encode() for p in lamps.profiles]
-    cols = [lamps.position, lamps.azimuth_deg[:, None], lamps.tilt_deg[:, None]]
-    if with_flux:
-        cols.append(lamps.flux[:, None])
-    rows = np.ascontiguousarray(np.concatenate(cols, axis=1), np.float64) if len(lamps) else np.zeros((0, 5))
-    out = np.empty((len(lamps), KEY_CHARS // 2), np.uint8)
-    for i, lamp_id in enumerate(lamps.ids):
-        h = hashlib.sha256(context.encode())
-        h.update(lamp_id.encode("utf-8") + b"\0" + prof[lamps.profile_index[i]] + rows[i].tobytes())
-        out[i] = np.frombuffer(h.digest(), np.uint8, KEY_CHARS // 2)
-    return LampDigests(lamps, out)
-
-
 def lamp_keys(lamps: Lamps, trace_context: str) -> LampDigests:
     """Per lamp, the key of its photon maps: ``trace_context`` (see :func:`trace_context`) and the lamp's
     id (its random key), position, orientation and profile content — not its flux."""
-    return _per_lamp(lamps, trace_context, with_flux=False)
+    return LampDigests(lamps, trace_context, with_flux=False)
 
 
 def aerial_signatures(lamps: Lamps) -> LampDigests:
-    """Per lamp, everything its aerial pattern depends on: position, flux, orientation, profile content."""
-    return _per_lamp(lamps, "aerial", with_flux=True)
+    """Per lamp, everything its aerial pattern depends on: position, flux, orientation, profile content
+    (all made at once: the tiles' keys ask for every lamp's)."""
+    return LampDigests(lamps, "aerial", with_flux=True).make(np.arange(len(lamps)))  # every tile asks for its lamps'
 
 
 def trace_context(settings: dict, geometry: str, materials: dict, device: str) -> str:
