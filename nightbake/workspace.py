@@ -33,8 +33,8 @@ from nightbake.photometry import TABLE
 from nightbake.progress import Reporter
 from nightbake.stages import bake, compose, preprocess
 from nightbake.store import keys as K
-from nightbake.store.manifest import (PART_FILES, AerialRecord, Manifest, OutputRecord, file_intact, sha256_file,
-                                      sha256_json, stored_parts, tile_file)
+from nightbake.store.manifest import (PART_FILES, AerialRecord, Manifest, OutputRecord, sha256_json, stored_parts,
+                                      tile_file)
 from nightbake.store.pages import FacadePages, page_atlases, page_key, write_page
 from nightbake.store.tiles import TiledMap, TileId, Tiling, tile_key
 
@@ -464,7 +464,8 @@ class Workspace:
         for done, (part, key) in enumerate(keys.items(), 1):
             path = folder / file_of(part)
             hit = next(((src, e) for src, e in ((f, d.get(part)) for f, d in [(folder, old), *sources])
-                        if e is not None and e[0] == key and (e[1] is None or file_intact(src / file_of(part), e[1]))),
+                        if e is not None and e[0] == key
+                        and (e[1] is None or m.hashes.intact(src / file_of(part), e[1]))),
                        None)
             if hit is not None:
                 src, entry = hit
@@ -472,9 +473,11 @@ class Workspace:
                     path.unlink(missing_ok=True)
                     if entry[1] is not None:
                         link_or_copy(src / file_of(part), path)
+                        m.hashes.known_as(src / file_of(part), entry[1])  # a link moves both files' ctime
+                        m.hashes.known_as(path, entry[1])
                 new[part] = list(entry)
             elif write(part, path):
-                new[part] = [key, sha256_file(path)]
+                new[part] = [key, m.hashes.sha256(path)]
             else:
                 path.unlink(missing_ok=True)
                 new[part] = [key, None]

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -94,6 +95,25 @@ def test_unchanged_stages_are_skipped(scene, tmp_path):
     assert third["stages"]["preprocess"]["status"] == "skipped"
     assert third["stages"]["bake"]["status"] == "done" and third["stages"]["compose:down"]["status"] == "done"
     assert third["outputs"]["L"]["transform"]["texel_m"] == 0.25
+
+
+def test_a_run_with_nothing_to_do_reads_no_output_to_check_it(scene, tmp_path, monkeypatch):
+    """Every output's hash is checked by a stat of its file (FileHashes), not by reading it again."""
+    from nightbake.store import manifest as M
+
+    out = tmp_path / "out"
+    pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
+    read, real = [], M.sha256_file
+    monkeypatch.setattr(M, "sha256_file", lambda p: read.append(p) or real(p))
+    pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
+    again = json.loads((out / "manifest.json").read_text())
+    assert set(v["status"] for v in again["stages"].values()) == {"skipped"} and read == []
+    tile = next((out / "aerial_L").glob("r*_c*.exr"))
+    links = {p for p in out.rglob("*.exr") if p.stat().st_ino == tile.stat().st_ino}  # L_remaining's tile too
+    (out / "copy").write_bytes(tile.read_bytes())
+    os.replace(out / "copy", tile)  # another file of the same bytes in its place (the links' ctime moves)
+    pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
+    assert len(links) == 2 and sorted(read) == sorted(links)  # each read once to learn it is unchanged
 
 
 def test_interrupted_write_leaves_previous_file(scene, tmp_path, monkeypatch):

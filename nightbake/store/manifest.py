@@ -62,8 +62,50 @@ def stored_parts(info: dict) -> tuple[dict, Callable[[str], str]] | None:
     return None
 
 
-def file_intact(path: Path, sha: str) -> bool:
-    return path.is_file() and sha256_file(path) == sha
+HASHES = ".hashes.json"  # beside the manifest: the folder's own files' sha256 by their stat (FileHashes)
+
+
+class FileHashes:
+    """sha256 of an output folder's own files, each trusted while the file's size, mtime, ctime, inode and
+    device are those it was hashed with (git's index does the same; ctime cannot be set back, so a file
+    written over keeps none of them), so that a stage checks a city's tiles with a stat each, not by
+    reading them all. Kept in HASHES, written with the manifest; a file missing or unreadable is no
+    more than an empty one: every file is hashed again."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.path = folder, folder / HASHES
+        try:
+            known = json.loads(self.path.read_text(encoding="utf-8"))
+            self.known: dict[str, list] = known if isinstance(known, dict) else {}
+        except (OSError, ValueError):
+            self.known = {}
+
+    def sha256(self, path: Path) -> str:
+        hit = self.known.get(os.path.relpath(path, self.folder))
+        if isinstance(hit, list) and hit[:-1] == self._stat(path):
+            return hit[-1]
+        digest = sha256_file(path)
+        self.known_as(path, digest)
+        return digest
+
+    def known_as(self, path: Path, sha: str) -> None:
+        """Record that the file at ``path`` holds, as it is now, what hashes to ``sha`` (it was just hashed,
+        or linked from a file that was)."""
+        self.known[os.path.relpath(path, self.folder)] = [*self._stat(path), sha]
+
+    @staticmethod
+    def _stat(path: Path) -> list[int]:
+        st = os.stat(path)
+        return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev]
+
+    def intact(self, path: Path, sha: str) -> bool:
+        return path.is_file() and self.sha256(path) == sha
+
+    def save(self) -> None:
+        """Write the hashes of the files still there (a stat each)."""
+        self.known = {rel: v for rel, v in self.known.items() if (self.folder / rel).is_file()}
+        with atomic_path(self.path) as tmp:
+            tmp.write_text(json.dumps(self.known, separators=(",", ":")), encoding="utf-8")
 
 
 def sha256_json(data: Any) -> str:
@@ -283,6 +325,7 @@ class Manifest:
     def __init__(self, out_dir: Path):
         self.dir = out_dir
         self.path = out_dir / "manifest.json"
+        self.hashes = FileHashes(out_dir)
         data: dict = {}
         if self.path.is_file():
             try:
@@ -328,10 +371,11 @@ class Manifest:
         with atomic_path(self.path) as tmp, open(tmp, "w", encoding="utf-8") as f:
             json.dump(self._sections(), f, indent=1, default=_default)  # streamed: a city's is large
             f.write("\n")
+        self.hashes.save()
 
     # ------------------------------------------------------------------ outputs
     def record_output(self, name: str, path: Path, **info: Any) -> str:
-        digest = sha256_file(path)
+        digest = self.hashes.sha256(path)
         self.outputs[name] = OutputRecord(os.path.relpath(path, self.dir), digest, json.loads(
             json.dumps(info, default=_default)))
         return digest
@@ -352,10 +396,11 @@ class Manifest:
             stored = stored_parts(rec.info)
             if stored is not None:  # a map in parts: every part that has a file
                 folder, (parts, file_of) = self.dir / rec.path, stored
-                if any(sha is not None and not file_intact(folder / file_of(t), sha) for t, (_, sha) in parts.items()):
+                if any(sha is not None and not self.hashes.intact(folder / file_of(t), sha)
+                       for t, (_, sha) in parts.items()):
                     return False
                 continue
-            if not file_intact(self.dir / rec.path, rec.sha256):
+            if not self.hashes.intact(self.dir / rec.path, rec.sha256):
                 return False
         return True
 
