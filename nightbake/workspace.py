@@ -313,8 +313,7 @@ class Workspace:
                          "device": self.kernel_device, **s.aerial.lookup_key})
         members = tiling.members(lamps.position[:, :2], s.aerial.r_max_m * (1 + 1e-6) + 1e-3 * grid.texel)
         sig = K.aerial_signatures(lamps)
-        keys = {t: K.digest([base, [[lamps.ids[k], *lamps.position[k, :2].tolist(), sig.at(k)]
-                                    for k in members.get(t, ())]]) for t in tiling}
+        keys = {t: sig.of_rows(base, members.get(t, ())) for t in tiling}
         old = m.outputs.get(name)
         with self.report.bar(f"aerial map {name}, {len(lamps)} lamps, {grid.width}×{grid.height} in {len(tiling)} "
                              "tiles", len(tiling)) as up:
@@ -346,8 +345,7 @@ class Workspace:
         def near(a0: int, a1: int) -> np.ndarray:  # found again when baked: a city's lists are megabytes
             # a hair wider than r_max: the kernel decides per texel in float32
             return bake.lamps_near_box(lamps, a.page_box(a0, a1), r_max * (1 + 1e-6) + 1e-3 * a.texel_m)
-        keys = {page_key(a0, a1): K.digest([base, a0, a1, [[lamps.ids[k], *lamps.position[k, :2].tolist(),
-                                                             sig.at(k)] for k in near(a0, a1)]])
+        keys = {page_key(a0, a1): sig.of_rows(K.digest([base, a0, a1]), near(a0, a1))
                 for a0, a1 in zip(starts[:-1].tolist(), starts[1:].tolist())}
 
         def produce(a0: int, a1: int) -> list[np.ndarray]:

@@ -41,3 +41,17 @@ def test_keys_are_made_as_asked_for_and_the_same_made_one_at_a_time_or_at_once(t
     at_once = K.lamp_keys(lamps, "context").make(order[::-1])
     assert by_one == [at_once.at(int(k)) for k in order] and int(at_once._made.sum()) == 300
     assert len(set(by_one)) == 300 and K.aerial_signatures(lamps).at(5) != lazy.at(5)
+
+
+def test_the_key_of_a_tiles_lamps_is_the_digest_of_their_keys_in_order(tmp_path):
+    (tmp_path / "l.csv").write_text("id,x,y,z,flux_lm\nA,0,0,8,1000\nB,5,0,8,1000\nC,9,0,8,1000\n")
+    lamps = load_lamps(tmp_path / "l.csv", np.zeros(2), "isotropic")
+    sig = K.aerial_signatures(lamps)
+    spelt = hashlib.sha256(b"base" + bytes.fromhex(sig.at(2)) + bytes.fromhex(sig.at(0))).hexdigest()
+    assert sig.of_rows("base", [2, 0]) == spelt
+    assert len({sig.of_rows("base", [2, 0]), sig.of_rows("base", [0, 2]), sig.of_rows("other", [2, 0]),
+                sig.of_rows("base", [2]), sig.of_rows("base", [])}) == 5
+    dimmer = lamps.subset([0, 1, 2])
+    dimmer.flux[0] /= 2
+    assert K.aerial_signatures(dimmer).of_rows("base", [2, 0]) != spelt
+    assert K.aerial_signatures(dimmer).of_rows("base", [2, 1]) == sig.of_rows("base", [2, 1])

@@ -125,6 +125,15 @@ class LampDigests(Mapping[str, str]):
             self._made[rows] = True
         return self
 
+    def of_rows(self, base: str, rows) -> str:
+        """The key of ``base`` and the lamps of rows ``rows`` (k,), in that order: a digest of their keys'
+        bytes, one call for a tile's lamps (each lamp's key already holds its id)."""
+        rows = np.asarray(rows, np.int64).ravel()
+        self.make(rows)
+        h = hashlib.sha256(base.encode())
+        h.update(self._raw[rows].tobytes())
+        return h.hexdigest()
+
     def at(self, k: int) -> str:
         """The key of row ``k``."""
         if not self._made[k]:

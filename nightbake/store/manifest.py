@@ -186,7 +186,8 @@ class StageRecord(Record):
 @dataclass
 class AerialRecord(Record):
     """An aerial map (L, its facade twin, or either of the remaining lamps): its ``base`` key (grid,
-    reach) and, per lamp it holds, [x, y, signature] (where it was and what it was when baked)."""
+    reach). ``lamps`` is empty: each tile's or page's key holds the signatures of the lamps it was baked
+    with (the map record's parts), where maps in one file kept [x, y, signature] per lamp here."""
 
     base: str
     lamps: dict[str, list] = field(default_factory=dict)
