@@ -98,21 +98,30 @@ def test_unchanged_stages_are_skipped(scene, tmp_path):
 
 
 def test_a_run_with_nothing_to_do_reads_no_output_to_check_it(scene, tmp_path, monkeypatch):
-    """Every output's hash is checked by a stat of its file (FileHashes), not by reading it again."""
+    """Every output's hash is checked by a stat of its file (FileHashes), not by reading it again, once a
+    command has hashed it after it was written."""
+    import time
+
     from nightbake.store import manifest as M
+
+    def run_later(seconds: float) -> None:  # a command run that much later
+        monkeypatch.setattr(M.FileHashes, "clock", staticmethod(lambda: time.time_ns() + int(seconds * 1e9)))
+        pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
 
     out = tmp_path / "out"
     pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
     read, real = [], M.sha256_file
     monkeypatch.setattr(M, "sha256_file", lambda p: read.append(p) or real(p))
-    pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
+    run_later(10)  # the files hashed as they were written are hashed again, once
+    read.clear()
+    run_later(20)
     again = json.loads((out / "manifest.json").read_text())
     assert set(v["status"] for v in again["stages"].values()) == {"skipped"} and read == []
     tile = next((out / "aerial_L").glob("r*_c*.exr"))
     links = {p for p in out.rglob("*.exr") if p.stat().st_ino == tile.stat().st_ino}  # L_remaining's tile too
     (out / "copy").write_bytes(tile.read_bytes())
     os.replace(out / "copy", tile)  # another file of the same bytes in its place (the links' ctime moves)
-    pipeline.run_all(pipeline.Workspace(load_scene(scene), out))
+    run_later(30)
     assert len(links) == 2 and sorted(read) == sorted(links)  # each read once to learn it is unchanged
 
 

@@ -109,7 +109,7 @@ class LampDigests(Mapping[str, str]):
         self._made = np.zeros(len(lamps), bool)
 
     def make(self, rows) -> LampDigests:
-        """Make the keys of rows ``rows`` (k,) not made yet, at once (one lamp at a time costs 3 times more)."""
+        """Make the keys of rows ``rows`` (k,) not made yet, at once (a lamp at a time costs twice as much)."""
         rows = np.asarray(rows, np.int64).ravel()
         rows = rows[~self._made[rows]]
         if len(rows):
@@ -162,7 +162,7 @@ def lamp_keys(lamps: Lamps, trace_context: str) -> LampDigests:
 def aerial_signatures(lamps: Lamps) -> LampDigests:
     """Per lamp, everything its aerial pattern depends on: position, flux, orientation, profile content
     (all made at once: the tiles' keys ask for every lamp's)."""
-    return LampDigests(lamps, "aerial", with_flux=True).make(np.arange(len(lamps)))  # every tile asks for its lamps'
+    return LampDigests(lamps, "aerial", with_flux=True).make(np.arange(len(lamps)))
 
 
 def trace_context(settings: dict, geometry: str, materials: dict, device: str) -> str:

@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import platform
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,14 +64,18 @@ def stored_parts(info: dict) -> tuple[dict, Callable[[str], str]] | None:
 
 
 HASHES = ".hashes.json"  # beside the manifest: the folder's own files' sha256 by their stat (FileHashes)
+RACY_NS = 2_000_000_000  # a file changed this close to its hashing may change again unseen: file times are coarse
 
 
 class FileHashes:
     """sha256 of an output folder's own files, each trusted while the file's size, mtime, ctime, inode and
-    device are those it was hashed with (git's index does the same; ctime cannot be set back, so a file
-    written over keeps none of them), so that a stage checks a city's tiles with a stat each, not by
-    reading them all. Kept in HASHES, written with the manifest; a file missing or unreadable is no
-    more than an empty one: every file is hashed again."""
+    device are those it was hashed with, as git's index does: ctime cannot be set back, so a file written
+    over keeps none of them. A file whose times lay within RACY_NS of its hashing is hashed again (the
+    clock that stamps files is coarse: a change in the same tick leaves them as they were). A stage so
+    checks a city's tiles with a stat each, not by reading them all. Kept in HASHES, written with the
+    manifest; a file missing or unreadable is no more than an empty one: every file is hashed again."""
+
+    clock = staticmethod(time.time_ns)  # what a file's times are compared with, ns
 
     def __init__(self, folder: Path):
         self.folder, self.path = folder, folder / HASHES
@@ -81,17 +86,19 @@ class FileHashes:
             self.known = {}
 
     def sha256(self, path: Path) -> str:
+        stat = self._stat(path)
         hit = self.known.get(os.path.relpath(path, self.folder))
-        if isinstance(hit, list) and hit[:-1] == self._stat(path):
-            return hit[-1]
+        if isinstance(hit, list) and len(hit) == 7 and hit[:5] == stat and hit[5] - max(stat[1:3]) > RACY_NS:
+            return hit[6]
+        at = self.clock()
         digest = sha256_file(path)
-        self.known_as(path, digest)
+        self.known_as(path, digest, at)
         return digest
 
-    def known_as(self, path: Path, sha: str) -> None:
-        """Record that the file at ``path`` holds, as it is now, what hashes to ``sha`` (it was just hashed,
-        or linked from a file that was)."""
-        self.known[os.path.relpath(path, self.folder)] = [*self._stat(path), sha]
+    def known_as(self, path: Path, sha: str, at: int | None = None) -> None:
+        """Record that the file at ``path`` holds what hashes to ``sha`` (hashed from time ``at`` on, ns;
+        default now: linked from a file that was)."""
+        self.known[os.path.relpath(path, self.folder)] = [*self._stat(path), self.clock() if at is None else at, sha]
 
     @staticmethod
     def _stat(path: Path) -> list[int]:
