@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from nightbake import pipeline
 from nightbake.stages.bake import aerial_map
 from nightbake.config import load_scene
 from nightbake.core.imageio import read_exr, write_png
+from nightbake.store import manifest as M
 from nightbake.store.manifest import SCHEMA, sha256_file, stored_parts
 from nightbake.core.raster import Grid
 
@@ -100,10 +102,6 @@ def test_unchanged_stages_are_skipped(scene, tmp_path):
 def test_a_run_with_nothing_to_do_reads_no_output_to_check_it(scene, tmp_path, monkeypatch):
     """Every output's hash is checked by a stat of its file (FileHashes), not by reading it again, once a
     command has hashed it after it was written."""
-    import time
-
-    from nightbake.store import manifest as M
-
     def run_later(seconds: float) -> None:  # a command run that much later
         monkeypatch.setattr(M.FileHashes, "clock", staticmethod(lambda: time.time_ns() + int(seconds * 1e9)))
         pipeline.run_all(pipeline.Workspace(load_scene(scene), out))

@@ -268,23 +268,26 @@ class LampStates(Record):
     id → :class:`LampState` of the scene's lamps."""
 
     count: int = 0
-    aerial: int = 0
     lamps_sha256: str | None = None
     improved: dict[str, str] = field(default_factory=dict)
     cached: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def aerial(self) -> int:
+        """How many lamps are aerial: the lamps not listed (written for the reader, read back from count)."""
+        return self.count - len(self.improved) - len(self.cached)
 
     @classmethod
     def of(cls, count: int, lamps_sha256: str | None, computed: dict[str, str], cached: set[str]) -> LampStates:
         """The states of a scene's ``count`` lamps: cached (in ``cached``), else improved (in ``computed``,
         lamp id → key, all of them the scene's), else aerial."""
-        return cls(count, count - len(computed), lamps_sha256, {i: k for i, k in computed.items() if i not in cached},
+        return cls(count, lamps_sha256, {i: k for i, k in computed.items() if i not in cached},
                    {i: k for i, k in computed.items() if i in cached})
 
     @classmethod
     def from_json(cls, data: dict) -> LampStates:
-        if isinstance(data.get("aerial"), list):  # nightbake-manifest/3: the aerial lamps' ids
-            data = {**data, "aerial": len(data["aerial"])}
-            data["count"] = data["aerial"] + len(data.get("improved", {})) + len(data.get("cached", {}))
+        if isinstance(data.get("aerial"), list):  # nightbake-manifest/3: the aerial lamps' ids, and no count
+            data = {**data, "count": len(data["aerial"]) + len(data.get("improved", {})) + len(data.get("cached", {}))}
         return super().from_json(data)
 
     @classmethod
@@ -292,11 +295,12 @@ class LampStates(Record):
         """The states as nightbake-manifest/2 kept them: a record per lamp."""
         out = cls(count=len(data))
         for i, v in data.items():
-            if v["state"] == "aerial":
-                out.aerial += 1
-            else:
+            if v["state"] != "aerial":
                 getattr(out, v["state"])[i] = v["key"]
         return out
+
+    def to_json(self) -> dict:
+        return {"count": self.count, "aerial": self.aerial, **dataclasses.asdict(self)}
 
     def __getitem__(self, lamp_id: str) -> LampState:
         """The state of the scene's lamp ``lamp_id``: aerial unless it is listed."""
